@@ -1,0 +1,18 @@
+//! `recon._core`: thin pyo3 bindings over the pure-Rust cores.
+//!
+//! Each binding borrows numpy arrays, releases the GIL (`py.detach`), calls the core crate and
+//! converts back. Error mapping lives in one place: [`errors`].
+
+use pyo3::prelude::*;
+
+mod errors;
+mod gpis;
+mod raycast;
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    gpis::register(m)?;
+    raycast::register(m)?;
+    Ok(())
+}
