@@ -1,6 +1,32 @@
-//! Batched ray casting against triangle meshes, pure Rust.
+//! Batched ray casting against triangle meshes, pure Rust (no pyo3).
 //!
-//! No pyo3 here: the Python bindings live in the root crate (`src/`).
+//! - [`TriMesh`]: a triangle mesh with a binned-SAH BVH built once; batched first-hit
+//!   ([`TriMesh::cast_batch`]) and any-hit ([`TriMesh::occluded_batch`]) queries, exact in `f64`
+//!   (Möller–Trumbore, edges inclusive). Degenerate triangles are skipped.
+//! - [`Camera`]: the beam model, pinhole with a pixel stride or an explicit angular grid, in the
+//!   OpenCV camera frame (x right, y down, z forward).
+//! - [`render()`]: depth (z-depth), range, face-id and mesh-id images of a scene of meshes.
+//! - [`visible()`]: per-waypoint and per-trajectory visibility sets with occluders (the paper's
+//!   Algorithm 4 with gripper occlusion).
+//!
+//! Poses are [`Affine`] maps named `a_from_b`; points and directions are `[f64; 3]` ([`Vec3`]).
+//! The Python bindings live in the root crate (`src/`).
 
+mod bvh;
+mod camera;
 mod error;
+mod geom;
+mod kdtree;
+mod mesh;
+mod render;
+mod visibility;
+
+pub use camera::{BeamKind, Camera, Footprint};
 pub use error::{RaycastError, Result};
+pub use geom::{Aabb, Affine, Vec3};
+pub use kdtree::KdTree;
+pub use mesh::{Hit, RayHits, TriMesh};
+pub use render::{render, DepthImage};
+pub use visibility::{
+    visible, Occluder, Target, Visibility, VisibilityOptions, WaypointVisibility,
+};

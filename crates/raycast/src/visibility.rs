@@ -1,0 +1,257 @@
+//! Trajectory visibility (Algorithm 4 of the paper, with gripper occlusion): which surface points
+//! the camera sees at each waypoint of each candidate trajectory, and their union per trajectory.
+//!
+//! Fast paths: rays are cast in the object frame (the bundle is transformed, not the mesh); only
+//! rays inside the projected footprint of the object's bounding box are cast; every ray first
+//! meets the BVH root box, so rays that miss the object's bounds cost one slab test. Occluders are
+//! tested (any-hit, up to the object hit) only for rays that hit the object and lie inside the
+//! occluder's own footprint. Waypoints run in parallel (rayon).
+
+use rayon::prelude::*;
+
+use crate::camera::{Camera, Footprint};
+use crate::error::{RaycastError, Result};
+use crate::geom::{add, dot, scale, sub, Affine, Vec3};
+use crate::kdtree::KdTree;
+use crate::mesh::{inclusive, TriMesh};
+use crate::render::Placed;
+
+/// What a visible hit maps to.
+#[derive(Clone, Copy, Debug)]
+pub enum Target<'a> {
+    /// The vertex of the hit face nearest to the hit point (index into the mesh's vertices).
+    FaceVertex,
+    /// The nearest point of a given set (index into that set).
+    NearestPoint(&'a KdTree),
+}
+
+/// An occluding mesh with one `camera_from_occluder` pose per waypoint (same layout as the
+/// object's poses).
+#[derive(Clone, Copy, Debug)]
+pub struct Occluder<'a> {
+    /// The occluder's mesh in its own frame.
+    pub mesh: &'a TriMesh,
+    /// Poses, trajectory-major, one per waypoint.
+    pub camera_from_occluder: &'a [Affine],
+}
+
+/// Options of [`visible`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct VisibilityOptions {
+    /// Cast only the rays inside the projected bounding box of the object (identical result).
+    pub footprint: bool,
+    /// Keep the observed hit points (object frame) of every waypoint.
+    pub keep_points: bool,
+}
+
+impl Default for VisibilityOptions {
+    fn default() -> Self {
+        VisibilityOptions {
+            footprint: true,
+            keep_points: true,
+        }
+    }
+}
+
+/// What one waypoint sees.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct WaypointVisibility {
+    /// Sorted unique indices of the visible faces.
+    pub faces: Vec<u32>,
+    /// Sorted unique target indices (vertices or given points) seen.
+    pub indices: Vec<u32>,
+    /// Observed surface points in the object frame, one per unoccluded hit ray (beam order).
+    pub points: Vec<Vec3>,
+    /// Rays cast against the object.
+    pub rays: usize,
+    /// Rays that hit the object (before occlusion).
+    pub hits: usize,
+    /// Of those, rays whose hit an occluder hides.
+    pub occluded: usize,
+}
+
+/// Visibility of T trajectories x M waypoints.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Visibility {
+    /// T.
+    pub n_trajectories: usize,
+    /// M.
+    pub n_waypoints: usize,
+    /// T * M entries, trajectory-major.
+    pub waypoints: Vec<WaypointVisibility>,
+    /// Per trajectory, the sorted unique union of the waypoints' `indices` (S_c).
+    pub unions: Vec<Vec<u32>>,
+}
+
+impl Visibility {
+    /// Size of each trajectory's union, `(T,)`.
+    pub fn counts(&self) -> Vec<usize> {
+        self.unions.iter().map(|u| u.len()).collect()
+    }
+
+    /// Waypoint `m` of trajectory `t`.
+    pub fn waypoint(&self, t: usize, m: usize) -> &WaypointVisibility {
+        &self.waypoints[t * self.n_waypoints + m]
+    }
+}
+
+fn nearest_face_vertex(mesh: &TriMesh, face: u32, p: Vec3) -> u32 {
+    let f = mesh.faces()[face as usize];
+    let v = mesh.vertices();
+    let mut best = (f64::INFINITY, u32::MAX);
+    for &k in &f {
+        let d = sub(v[k as usize], p);
+        let d2 = dot(d, d);
+        if d2 < best.0 || (d2 == best.0 && k < best.1) {
+            best = (d2, k);
+        }
+    }
+    best.1
+}
+
+/// Visibility of `mesh` (the surface, object frame) from `camera` for T = `n_trajectories`
+/// trajectories of `camera_from_object.len() / T` waypoints each (poses trajectory-major).
+///
+/// A ray sees the surface at its first hit with z-depth in `[near, far]` unless an occluder is hit
+/// strictly nearer along the ray (occluders block from the camera centre on, regardless of
+/// `near`). Errors: `camera_from_object` empty or not divisible by T (named
+/// `camera_from_object`), `n_trajectories` zero, an occluder with a different number of poses
+/// (named `occluders`).
+pub fn visible(
+    mesh: &TriMesh,
+    camera: &Camera,
+    camera_from_object: &[Affine],
+    n_trajectories: usize,
+    occluders: &[Occluder],
+    target: Target,
+    opts: VisibilityOptions,
+) -> Result<Visibility> {
+    if n_trajectories == 0 {
+        return Err(RaycastError::invalid("n_trajectories", "must be >= 1"));
+    }
+    let n = camera_from_object.len();
+    if n == 0 || n % n_trajectories != 0 {
+        return Err(RaycastError::invalid(
+            "camera_from_object",
+            format!("{n} poses cannot be split into {n_trajectories} trajectories of equal length"),
+        ));
+    }
+    for o in occluders {
+        if o.camera_from_occluder.len() != n {
+            return Err(RaycastError::LengthMismatch {
+                name: "occluders",
+                other: "camera_from_object",
+                got: o.camera_from_occluder.len(),
+                expected: n,
+            });
+        }
+    }
+    let n_waypoints = n / n_trajectories;
+    let waypoints: Vec<WaypointVisibility> = (0..n)
+        .into_par_iter()
+        .map(|w| {
+            waypoint(
+                mesh,
+                camera,
+                &camera_from_object[w],
+                occluders,
+                w,
+                target,
+                opts,
+            )
+        })
+        .collect();
+    let unions: Vec<Vec<u32>> = (0..n_trajectories)
+        .into_par_iter()
+        .map(|t| {
+            let wps = &waypoints[t * n_waypoints..(t + 1) * n_waypoints];
+            let mut u: Vec<u32> = Vec::with_capacity(wps.iter().map(|w| w.indices.len()).sum());
+            for w in wps {
+                u.extend_from_slice(&w.indices);
+            }
+            u.sort_unstable();
+            u.dedup();
+            u
+        })
+        .collect();
+    Ok(Visibility {
+        n_trajectories,
+        n_waypoints,
+        waypoints,
+        unions,
+    })
+}
+
+fn waypoint(
+    mesh: &TriMesh,
+    camera: &Camera,
+    camera_from_object: &Affine,
+    occluders: &[Occluder],
+    w: usize,
+    target: Target,
+    opts: VisibilityOptions,
+) -> WaypointVisibility {
+    let mut out = WaypointVisibility::default();
+    let obj = Placed::new(
+        camera,
+        mesh,
+        camera_from_object,
+        camera.near(),
+        opts.footprint,
+    );
+    let Some(fp) = obj.footprint else {
+        return out;
+    };
+    // Occluders block from the camera centre on: footprint over z-depth [0, far].
+    let occ: Vec<Placed> = occluders
+        .iter()
+        .map(|o| {
+            Placed::new(
+                camera,
+                o.mesh,
+                &o.camera_from_occluder[w],
+                0.0,
+                opts.footprint,
+            )
+        })
+        .filter(|p| p.footprint.is_some())
+        .collect();
+    let cols = camera.cols();
+    let dirs = camera.directions();
+    let Footprint { r0, r1, c0, c1 } = fp;
+    for i in r0..r1 {
+        for j in c0..c1 {
+            let k = i * cols + j;
+            let d = dirs[k];
+            let (tmin, tmax) = camera.t_range(k);
+            out.rays += 1;
+            let d_obj = obj.inv.vector(d);
+            let Some(h) = mesh.cast_excl(obj.origin, d_obj, tmin, inclusive(tmax)) else {
+                continue;
+            };
+            out.hits += 1;
+            let hidden = occ.iter().any(|o| {
+                o.footprint.is_some_and(|f| f.contains(i, j))
+                    && o.mesh.occluded_excl(o.origin, o.inv.vector(d), 0.0, h.t)
+            });
+            if hidden {
+                out.occluded += 1;
+                continue;
+            }
+            let p = add(obj.origin, scale(d_obj, h.t));
+            out.faces.push(h.face);
+            if opts.keep_points {
+                out.points.push(p);
+            }
+            out.indices.push(match target {
+                Target::FaceVertex => nearest_face_vertex(mesh, h.face, p),
+                Target::NearestPoint(kd) => kd.nearest(p),
+            });
+        }
+    }
+    out.faces.sort_unstable();
+    out.faces.dedup();
+    out.indices.sort_unstable();
+    out.indices.dedup();
+    out
+}
