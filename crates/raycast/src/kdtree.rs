@@ -14,7 +14,7 @@ pub struct KdTree {
 impl KdTree {
     /// Build over `points` `(k, 3)` row-major. Errors name `points`.
     pub fn new(points: &[f64]) -> Result<Self> {
-        if points.is_empty() || points.len() % 3 != 0 {
+        if points.is_empty() || !points.len().is_multiple_of(3) {
             return Err(RaycastError::invalid(
                 "points",
                 "must be a non-empty (k, 3) array",

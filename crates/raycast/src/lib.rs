@@ -12,6 +12,10 @@
 //! Poses are [`Affine`] maps named `a_from_b`; points and directions are `[f64; 3]` ([`Vec3`]).
 //! The Python bindings live in the root crate (`src/`).
 
+// `!(a > b)` is deliberate throughout: it also rejects NaN. Per-axis index loops read better
+// than iterator zips for 3-vectors.
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
+
 mod bvh;
 mod camera;
 mod error;

@@ -83,7 +83,7 @@ impl TriMesh {
         if vertices.is_empty() {
             return Err(RaycastError::invalid("vertices", "mesh has no vertices"));
         }
-        if vertices.len() % 3 != 0 {
+        if !vertices.len().is_multiple_of(3) {
             return Err(RaycastError::invalid(
                 "vertices",
                 "length is not a multiple of 3",
@@ -92,7 +92,7 @@ impl TriMesh {
         if faces.is_empty() {
             return Err(RaycastError::invalid("faces", "mesh has no faces"));
         }
-        if faces.len() % 3 != 0 {
+        if !faces.len().is_multiple_of(3) {
             return Err(RaycastError::invalid(
                 "faces",
                 "length is not a multiple of 3",
@@ -318,13 +318,13 @@ fn validate_rays(
     min_distance: f64,
     max_distance: f64,
 ) -> Result<(Vec<Vec3>, Vec<Vec3>)> {
-    if origins.len() % 3 != 0 {
+    if !origins.len().is_multiple_of(3) {
         return Err(RaycastError::invalid(
             "origins",
             "length is not a multiple of 3",
         ));
     }
-    if directions.len() % 3 != 0 {
+    if !directions.len().is_multiple_of(3) {
         return Err(RaycastError::invalid(
             "directions",
             "length is not a multiple of 3",

@@ -130,7 +130,7 @@ pub fn visible(
         return Err(RaycastError::invalid("n_trajectories", "must be >= 1"));
     }
     let n = camera_from_object.len();
-    if n == 0 || n % n_trajectories != 0 {
+    if n == 0 || !n.is_multiple_of(n_trajectories) {
         return Err(RaycastError::invalid(
             "camera_from_object",
             format!("{n} poses cannot be split into {n_trajectories} trajectories of equal length"),
