@@ -1,6 +1,8 @@
 //! Integration tests of the public API against independent references: a brute-force
 //! plane-then-inside-test intersector, analytic boxes and spheres, and set identities.
 
+#![allow(clippy::needless_range_loop)]
+
 use raycast::{
     render, visible, Affine, Camera, KdTree, Occluder, Target, TriMesh, VisibilityOptions,
 };
