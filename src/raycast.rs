@@ -1,7 +1,310 @@
-//! Bindings for `raycast`.
+//! Bindings for `raycast`: borrow the arrays, release the GIL, call the core, convert back.
+//!
+//! Input normalisation (dtype, contiguity, shapes with argument names) is done by
+//! `python/recon/raycast.py`; what reaches here is re-checked only as far as memory safety needs.
 
+use std::sync::Arc;
+
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray2, PyReadonlyArray3,
+    PyUntypedArrayMethods,
+};
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+use raycast::{Affine, Camera, KdTree, Occluder, Target, TriMesh, VisibilityOptions};
 
-pub fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+use crate::errors::raycast_err;
+
+fn slice<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
+    a: &'a numpy::PyReadonlyArray<'_, T, D>,
+    name: &str,
+) -> PyResult<&'a [T]> {
+    a.as_slice()
+        .map_err(|_| PyValueError::new_err(format!("invalid argument `{name}`: array must be C-contiguous")))
+}
+
+fn check_cols(shape: &[usize], cols: usize, name: &str) -> PyResult<()> {
+    if shape[1] != cols {
+        return Err(PyValueError::new_err(format!(
+            "invalid argument `{name}`: expected shape (n, {cols}), got {shape:?}"
+        )));
+    }
+    Ok(())
+}
+
+fn poses(a: &PyReadonlyArray3<'_, f64>, name: &'static str) -> PyResult<Vec<Affine>> {
+    let shape = a.shape();
+    if shape[1] != 4 || shape[2] != 4 {
+        return Err(PyValueError::new_err(format!(
+            "invalid argument `{name}`: expected shape (n, 4, 4), got {shape:?}"
+        )));
+    }
+    slice(a, name)?
+        .chunks_exact(16)
+        .map(|c| Affine::from_matrix4(c.try_into().expect("chunk of 16"), name).map_err(raycast_err))
+        .collect()
+}
+
+fn flat3(v: Vec<[f64; 3]>) -> Vec<f64> {
+    v.into_iter().flatten().collect()
+}
+
+fn mat<'py>(py: Python<'py>, v: Vec<f64>, cols: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let n = v.len() / cols;
+    PyArray1::from_vec(py, v).reshape([n, cols])
+}
+
+/// A triangle mesh with its BVH (core: `raycast::TriMesh`).
+#[pyclass(name = "RayMesh", module = "recon._core", frozen)]
+pub struct PyRayMesh {
+    inner: Arc<TriMesh>,
+}
+
+#[pymethods]
+impl PyRayMesh {
+    #[new]
+    fn new(py: Python<'_>, vertices: PyReadonlyArray2<'_, f64>, faces: PyReadonlyArray2<'_, i64>) -> PyResult<Self> {
+        check_cols(vertices.shape(), 3, "vertices")?;
+        check_cols(faces.shape(), 3, "faces")?;
+        let (v, f) = (slice(&vertices, "vertices")?, slice(&faces, "faces")?);
+        let mesh = py.detach(|| TriMesh::new(v, f)).map_err(raycast_err)?;
+        Ok(PyRayMesh { inner: Arc::new(mesh) })
+    }
+
+    /// First hits: (distance (r,), face (r,), point (r,3), normal (r,3), barycentric (r,2)).
+    #[allow(clippy::type_complexity)]
+    fn cast<'py>(
+        &self,
+        py: Python<'py>,
+        origins: PyReadonlyArray2<'py, f64>,
+        directions: PyReadonlyArray2<'py, f64>,
+        min_distance: f64,
+        max_distance: f64,
+    ) -> PyResult<(
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<i64>>,
+        Bound<'py, PyArray2<f64>>,
+        Bound<'py, PyArray2<f64>>,
+        Bound<'py, PyArray2<f64>>,
+    )> {
+        check_cols(origins.shape(), 3, "origins")?;
+        check_cols(directions.shape(), 3, "directions")?;
+        let (o, d) = (slice(&origins, "origins")?, slice(&directions, "directions")?);
+        let mesh = &*self.inner;
+        let h = py
+            .detach(|| mesh.cast_batch(o, d, min_distance, max_distance))
+            .map_err(raycast_err)?;
+        let bary: Vec<f64> = h.barycentric.into_iter().flatten().collect();
+        Ok((
+            h.distance.into_pyarray(py),
+            h.face.into_pyarray(py),
+            mat(py, flat3(h.point), 3)?,
+            mat(py, flat3(h.normal), 3)?,
+            mat(py, bary, 2)?,
+        ))
+    }
+
+    /// Any-hit within [min_distance, max_distance]: (r,) bool.
+    fn occluded<'py>(
+        &self,
+        py: Python<'py>,
+        origins: PyReadonlyArray2<'py, f64>,
+        directions: PyReadonlyArray2<'py, f64>,
+        min_distance: f64,
+        max_distance: f64,
+    ) -> PyResult<Bound<'py, PyArray1<bool>>> {
+        check_cols(origins.shape(), 3, "origins")?;
+        check_cols(directions.shape(), 3, "directions")?;
+        let (o, d) = (slice(&origins, "origins")?, slice(&directions, "directions")?);
+        let mesh = &*self.inner;
+        let h = py
+            .detach(|| mesh.occluded_batch(o, d, min_distance, max_distance))
+            .map_err(raycast_err)?;
+        Ok(h.into_pyarray(py))
+    }
+
+    /// Number of degenerate (never hit) faces.
+    #[getter]
+    fn n_degenerate(&self) -> usize {
+        self.inner.n_degenerate()
+    }
+
+    /// Number of BVH nodes.
+    #[getter]
+    fn n_bvh_nodes(&self) -> usize {
+        self.inner.n_bvh_nodes()
+    }
+
+    /// Bounds of the non-degenerate triangles: (min (3,), max (3,)).
+    #[getter]
+    fn bounds(&self) -> ([f64; 3], [f64; 3]) {
+        let b = self.inner.bounds();
+        (b.min, b.max)
+    }
+}
+
+/// A camera beam (core: `raycast::Camera`).
+#[pyclass(name = "RayCamera", module = "recon._core", frozen)]
+pub struct PyRayCamera {
+    inner: Arc<Camera>,
+}
+
+#[pymethods]
+impl PyRayCamera {
+    #[staticmethod]
+    #[allow(clippy::too_many_arguments)]
+    fn pinhole(fx: f64, fy: f64, cx: f64, cy: f64, width: usize, height: usize, stride: usize, near: f64, far: f64) -> PyResult<Self> {
+        let c = Camera::pinhole(fx, fy, cx, cy, width, height, stride, near, far).map_err(raycast_err)?;
+        Ok(PyRayCamera { inner: Arc::new(c) })
+    }
+
+    #[staticmethod]
+    fn angular(horizontal_angles: Vec<f64>, vertical_angles: Vec<f64>, near: f64, far: f64) -> PyResult<Self> {
+        let c = Camera::angular(horizontal_angles, vertical_angles, near, far).map_err(raycast_err)?;
+        Ok(PyRayCamera { inner: Arc::new(c) })
+    }
+
+    #[getter]
+    fn rows(&self) -> usize {
+        self.inner.rows()
+    }
+
+    #[getter]
+    fn cols(&self) -> usize {
+        self.inner.cols()
+    }
+
+    /// Unit ray directions in the camera frame, (rows, cols, 3).
+    fn directions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray3<f64>>> {
+        let c = &self.inner;
+        PyArray1::from_vec(py, flat3(c.directions().to_vec())).reshape([c.rows(), c.cols(), 3])
+    }
+}
+
+fn image<'py, T: numpy::Element>(py: Python<'py>, v: Vec<T>, rows: usize, cols: usize) -> PyResult<Bound<'py, PyArray2<T>>> {
+    PyArray1::from_vec(py, v).reshape([rows, cols])
+}
+
+/// Render meshes with poses (k, 4, 4) camera_from_mesh: (depth, range, face, mesh) images.
+#[pyfunction]
+#[allow(clippy::type_complexity)]
+fn ray_render<'py>(
+    py: Python<'py>,
+    camera: PyRef<'py, PyRayCamera>,
+    meshes: Vec<PyRef<'py, PyRayMesh>>,
+    camera_from_mesh: PyReadonlyArray3<'py, f64>,
+    footprint: bool,
+) -> PyResult<(
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray2<i64>>,
+    Bound<'py, PyArray2<i64>>,
+)> {
+    let ps = poses(&camera_from_mesh, "camera_from_mesh")?;
+    if ps.len() != meshes.len() {
+        return Err(PyValueError::new_err(format!(
+            "invalid argument `camera_from_mesh`: {} poses for {} meshes",
+            ps.len(),
+            meshes.len()
+        )));
+    }
+    let ms: Vec<Arc<TriMesh>> = meshes.iter().map(|m| m.inner.clone()).collect();
+    let cam = camera.inner.clone();
+    let img = py.detach(|| {
+        let scene: Vec<(&TriMesh, Affine)> = ms.iter().map(|m| &**m).zip(ps.iter().copied()).collect();
+        raycast::render(&cam, &scene, footprint)
+    });
+    let (r, c) = (img.rows, img.cols);
+    Ok((image(py, img.depth, r, c)?, image(py, img.range, r, c)?, image(py, img.face, r, c)?, image(py, img.mesh, r, c)?))
+}
+
+/// Trajectory visibility; results flattened CSR-style, see `python/recon/raycast.py`.
+#[pyfunction]
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn ray_visible<'py>(
+    py: Python<'py>,
+    mesh: PyRef<'py, PyRayMesh>,
+    camera: PyRef<'py, PyRayCamera>,
+    camera_from_object: PyReadonlyArray3<'py, f64>,
+    n_trajectories: usize,
+    occluder_meshes: Vec<PyRef<'py, PyRayMesh>>,
+    occluder_poses: Vec<PyReadonlyArray3<'py, f64>>,
+    points: Option<PyReadonlyArray2<'py, f64>>,
+    footprint: bool,
+    keep_points: bool,
+) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+    let obj_poses = poses(&camera_from_object, "camera_from_object")?;
+    if occluder_meshes.len() != occluder_poses.len() {
+        return Err(PyValueError::new_err("invalid argument `occluders`: one pose array per mesh"));
+    }
+    let occ_poses: Vec<Vec<Affine>> = occluder_poses.iter().map(|p| poses(p, "occluders")).collect::<PyResult<_>>()?;
+    let occ_meshes: Vec<Arc<TriMesh>> = occluder_meshes.iter().map(|m| m.inner.clone()).collect();
+    let pts = match &points {
+        Some(p) => {
+            check_cols(p.shape(), 3, "points")?;
+            Some(slice(p, "points")?)
+        }
+        None => None,
+    };
+    let (m, cam) = (mesh.inner.clone(), camera.inner.clone());
+    let opts = VisibilityOptions { footprint, keep_points };
+    let vis = py
+        .detach(|| {
+            let kd = pts.map(KdTree::new).transpose()?;
+            let target = kd.as_ref().map_or(Target::FaceVertex, Target::NearestPoint);
+            let occ: Vec<Occluder> = occ_meshes
+                .iter()
+                .zip(&occ_poses)
+                .map(|(m, p)| Occluder { mesh: m, camera_from_occluder: p })
+                .collect();
+            raycast::visible(&m, &cam, &obj_poses, n_trajectories, &occ, target, opts)
+        })
+        .map_err(raycast_err)?;
+    let n = vis.waypoints.len();
+    let mut off_f = Vec::with_capacity(n + 1);
+    let mut off_i = Vec::with_capacity(n + 1);
+    let mut off_p = Vec::with_capacity(n + 1);
+    let (mut faces, mut idx, mut pts_out) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut rays, mut hits, mut occl) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+    off_f.push(0i64);
+    off_i.push(0i64);
+    off_p.push(0i64);
+    for w in vis.waypoints {
+        faces.extend(w.faces.iter().map(|&x| x as i64));
+        idx.extend(w.indices.iter().map(|&x| x as i64));
+        pts_out.extend(w.points.iter().flatten());
+        off_f.push(faces.len() as i64);
+        off_i.push(idx.len() as i64);
+        off_p.push((pts_out.len() / 3) as i64);
+        rays.push(w.rays as i64);
+        hits.push(w.hits as i64);
+        occl.push(w.occluded as i64);
+    }
+    let mut off_u = vec![0i64];
+    let mut uni = Vec::new();
+    for u in vis.unions {
+        uni.extend(u.iter().map(|&x| x as i64));
+        off_u.push(uni.len() as i64);
+    }
+    let d = pyo3::types::PyDict::new(py);
+    d.set_item("face_offsets", off_f.into_pyarray(py))?;
+    d.set_item("faces", faces.into_pyarray(py))?;
+    d.set_item("index_offsets", off_i.into_pyarray(py))?;
+    d.set_item("indices", idx.into_pyarray(py))?;
+    d.set_item("point_offsets", off_p.into_pyarray(py))?;
+    d.set_item("points", mat(py, pts_out, 3)?)?;
+    d.set_item("union_offsets", off_u.into_pyarray(py))?;
+    d.set_item("unions", uni.into_pyarray(py))?;
+    d.set_item("rays", rays.into_pyarray(py))?;
+    d.set_item("hits", hits.into_pyarray(py))?;
+    d.set_item("occluded", occl.into_pyarray(py))?;
+    Ok(d)
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyRayMesh>()?;
+    m.add_class::<PyRayCamera>()?;
+    m.add_function(wrap_pyfunction!(ray_render, m)?)?;
+    m.add_function(wrap_pyfunction!(ray_visible, m)?)?;
     Ok(())
 }

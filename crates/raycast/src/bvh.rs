@@ -4,6 +4,8 @@
 //! two siblings share a cache line; every test is computed in `f64`, so the boxes are strictly
 //! conservative and hit distances carry full double precision.
 
+use std::mem::MaybeUninit;
+
 use crate::geom::{cross, dot, norm, sub, Aabb, Vec3};
 
 /// Bins per axis for the SAH sweep.
@@ -316,7 +318,8 @@ impl Bvh {
         if hit_box(&self.nodes[0], r, tmin, best_t) == f64::INFINITY {
             return None;
         }
-        let mut stack: [(u32, f64); STACK] = [(0, 0.0); STACK];
+        // Uninitialised: only slots below `sp` are ever read (and all of those were written).
+        let mut stack: [MaybeUninit<(u32, f64)>; STACK] = [const { MaybeUninit::uninit() }; STACK];
         let mut sp = 0usize;
         let mut node = 0usize;
         loop {
@@ -342,7 +345,7 @@ impl Bvh {
                     } else {
                         (l + 1, l, tl)
                     };
-                    stack[sp] = (far as u32, tfar);
+                    stack[sp].write((far as u32, tfar));
                     sp += 1;
                     node = near;
                     continue;
@@ -365,7 +368,8 @@ impl Bvh {
                     });
                 }
                 sp -= 1;
-                let (n, t) = stack[sp];
+                // SAFETY: slot `sp` was written by the push that raised `sp` above it.
+                let (n, t) = unsafe { stack[sp].assume_init() };
                 if t < best_t {
                     node = n as usize;
                     break;
@@ -374,13 +378,101 @@ impl Bvh {
         }
     }
 
+    /// [`Bvh::closest`] counting visited nodes and tested triangles (diagnostics).
+    #[inline]
+    pub fn closest_counted(&self, r: &RayInv, tmin: f64, tlim: f64, nodes_visited: &mut usize, tris_tested: &mut usize) -> Option<RawHit> {
+        let mut best_t = tlim;
+        let mut best: Option<(usize, f64, f64)> = None;
+        if hit_box(&self.nodes[0], r, tmin, best_t) == f64::INFINITY {
+            return None;
+        }
+        // Uninitialised: only slots below `sp` are ever read (and all of those were written).
+        let mut stack: [MaybeUninit<(u32, f64)>; STACK] = [const { MaybeUninit::uninit() }; STACK];
+        let mut sp = 0usize;
+        let mut node = 0usize;
+        loop {
+            let nd = &self.nodes[node];
+            *nodes_visited += 1;
+            if nd.count > 0 {
+                let s = nd.start as usize;
+                for i in s..s + nd.count as usize {
+                    *tris_tested += 1;
+                    if let Some((t, u, v)) = self.tris[i].intersect(r.o, r.d, r.dlen, tmin, best_t)
+                    {
+                        best_t = t;
+                        best = Some((i, u, v));
+                    }
+                }
+            } else {
+                let l = nd.start as usize;
+                let tl = hit_box(&self.nodes[l], r, tmin, best_t);
+                let tr = hit_box(&self.nodes[l + 1], r, tmin, best_t);
+                let hl = tl < f64::INFINITY;
+                let hr = tr < f64::INFINITY;
+                if hl && hr {
+                    let (near, far, tfar) = if tl <= tr {
+                        (l, l + 1, tr)
+                    } else {
+                        (l + 1, l, tl)
+                    };
+                    stack[sp].write((far as u32, tfar));
+                    sp += 1;
+                    node = near;
+                    continue;
+                } else if hl {
+                    node = l;
+                    continue;
+                } else if hr {
+                    node = l + 1;
+                    continue;
+                }
+            }
+            // Pop the next subtree that may still hold a nearer hit.
+            loop {
+                if sp == 0 {
+                    return best.map(|(i, u, v)| RawHit {
+                        t: best_t,
+                        u,
+                        v,
+                        face: self.tri_face[i],
+                    });
+                }
+                sp -= 1;
+                // SAFETY: slot `sp` was written by the push that raised `sp` above it.
+                let (n, t) = unsafe { stack[sp].assume_init() };
+                if t < best_t {
+                    node = n as usize;
+                    break;
+                }
+            }
+        }
+    }
+
+    /// Diagnostics: (max leaf size, max depth, number of leaves).
+    pub fn shape_stats(&self) -> (usize, usize, usize) {
+        let mut st = vec![(0usize, 0usize)];
+        let (mut ml, mut md, mut nl) = (0, 0, 0);
+        while let Some((n, d)) = st.pop() {
+            let nd = &self.nodes[n];
+            md = md.max(d);
+            if nd.count > 0 {
+                ml = ml.max(nd.count as usize);
+                nl += 1;
+            } else {
+                st.push((nd.start as usize, d + 1));
+                st.push((nd.start as usize + 1, d + 1));
+            }
+        }
+        (ml, md, nl)
+    }
+
     /// Whether any triangle is hit with `tmin <= t < tlim`.
     #[inline]
     pub fn any(&self, r: &RayInv, tmin: f64, tlim: f64) -> bool {
         if hit_box(&self.nodes[0], r, tmin, tlim) == f64::INFINITY {
             return false;
         }
-        let mut stack: [u32; STACK] = [0; STACK];
+        let mut stack: [MaybeUninit<u32>; STACK] = [const { MaybeUninit::uninit() }; STACK];
         let mut sp = 0usize;
         let mut node = 0usize;
         loop {
@@ -400,7 +492,7 @@ impl Bvh {
                 let hl = hit_box(&self.nodes[l], r, tmin, tlim) < f64::INFINITY;
                 let hr = hit_box(&self.nodes[l + 1], r, tmin, tlim) < f64::INFINITY;
                 if hl && hr {
-                    stack[sp] = (l + 1) as u32;
+                    stack[sp].write((l + 1) as u32);
                     sp += 1;
                     node = l;
                     continue;
@@ -416,7 +508,8 @@ impl Bvh {
                 return false;
             }
             sp -= 1;
-            node = stack[sp] as usize;
+            // SAFETY: slot `sp` was written by the push that raised `sp` above it.
+            node = unsafe { stack[sp].assume_init() } as usize;
         }
     }
 }
