@@ -56,7 +56,7 @@ def _array(x: ArrayLike, name: str, dtype: type, shape: tuple[int | None, ...]) 
             raise ValueError(f"invalid argument `{name}`: expected integers, got dtype {a.dtype}")
     elif a.size and not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
         raise ValueError(f"invalid argument `{name}`: expected real numbers, got dtype {a.dtype}")
-    if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+    if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape, strict=True)):
         want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"invalid argument `{name}`: expected shape {want}, got {a.shape}")
     return np.ascontiguousarray(a, dtype=dtype)
@@ -215,7 +215,8 @@ class Camera:
             Explicit strictly increasing angle lists in (-pi/2, pi/2); override the defaults.
         """
         if not (math.isfinite(half_angle) and 0.0 < half_angle < math.pi / 2):
-            raise ValueError(f"invalid argument `half_angle`: must be in (0, pi/2), got {half_angle}")
+            raise ValueError(
+                f"invalid argument `half_angle`: must be in (0, pi/2), got {half_angle}")
         if not (math.isfinite(step) and step > 0.0):
             raise ValueError(f"invalid argument `step`: must be > 0, got {step}")
         n = int(math.floor(2.0 * half_angle / step + 1e-9)) + 1
