@@ -56,7 +56,9 @@ def _array(x: ArrayLike, name: str, dtype: type, shape: tuple[int | None, ...]) 
             raise ValueError(f"invalid argument `{name}`: expected integers, got dtype {a.dtype}")
     elif a.size and not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
         raise ValueError(f"invalid argument `{name}`: expected real numbers, got dtype {a.dtype}")
-    if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape, strict=True)):
+    bad = a.ndim != len(shape) or any(
+        s is not None and s != n for s, n in zip(shape, a.shape, strict=True))
+    if bad:
         want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"invalid argument `{name}`: expected shape {want}, got {a.shape}")
     return np.ascontiguousarray(a, dtype=dtype)
