@@ -19,8 +19,11 @@ fn slice<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
     a: &'a numpy::PyReadonlyArray<'_, T, D>,
     name: &str,
 ) -> PyResult<&'a [T]> {
-    a.as_slice()
-        .map_err(|_| PyValueError::new_err(format!("invalid argument `{name}`: array must be C-contiguous")))
+    a.as_slice().map_err(|_| {
+        PyValueError::new_err(format!(
+            "invalid argument `{name}`: array must be C-contiguous"
+        ))
+    })
 }
 
 fn check_cols(shape: &[usize], cols: usize, name: &str) -> PyResult<()> {
@@ -41,12 +44,10 @@ fn poses(a: &PyReadonlyArray3<'_, f64>, name: &'static str) -> PyResult<Vec<Affi
     }
     slice(a, name)?
         .chunks_exact(16)
-        .map(|c| Affine::from_matrix4(c.try_into().expect("chunk of 16"), name).map_err(raycast_err))
+        .map(|c| {
+            Affine::from_matrix4(c.try_into().expect("chunk of 16"), name).map_err(raycast_err)
+        })
         .collect()
-}
-
-fn flat3(v: Vec<[f64; 3]>) -> Vec<f64> {
-    v.into_iter().flatten().collect()
 }
 
 fn mat<'py>(py: Python<'py>, v: Vec<f64>, cols: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
@@ -63,12 +64,18 @@ pub struct PyRayMesh {
 #[pymethods]
 impl PyRayMesh {
     #[new]
-    fn new(py: Python<'_>, vertices: PyReadonlyArray2<'_, f64>, faces: PyReadonlyArray2<'_, i64>) -> PyResult<Self> {
+    fn new(
+        py: Python<'_>,
+        vertices: PyReadonlyArray2<'_, f64>,
+        faces: PyReadonlyArray2<'_, i64>,
+    ) -> PyResult<Self> {
         check_cols(vertices.shape(), 3, "vertices")?;
         check_cols(faces.shape(), 3, "faces")?;
         let (v, f) = (slice(&vertices, "vertices")?, slice(&faces, "faces")?);
         let mesh = py.detach(|| TriMesh::new(v, f)).map_err(raycast_err)?;
-        Ok(PyRayMesh { inner: Arc::new(mesh) })
+        Ok(PyRayMesh {
+            inner: Arc::new(mesh),
+        })
     }
 
     /// First hits: (distance (r,), face (r,), point (r,3), normal (r,3), barycentric (r,2)).
@@ -89,18 +96,21 @@ impl PyRayMesh {
     )> {
         check_cols(origins.shape(), 3, "origins")?;
         check_cols(directions.shape(), 3, "directions")?;
-        let (o, d) = (slice(&origins, "origins")?, slice(&directions, "directions")?);
+        let (o, d) = (
+            slice(&origins, "origins")?,
+            slice(&directions, "directions")?,
+        );
         let mesh = &*self.inner;
         let h = py
             .detach(|| mesh.cast_batch(o, d, min_distance, max_distance))
             .map_err(raycast_err)?;
-        let bary: Vec<f64> = h.barycentric.into_iter().flatten().collect();
+
         Ok((
             h.distance.into_pyarray(py),
             h.face.into_pyarray(py),
-            mat(py, flat3(h.point), 3)?,
-            mat(py, flat3(h.normal), 3)?,
-            mat(py, bary, 2)?,
+            mat(py, h.point.into_flattened(), 3)?,
+            mat(py, h.normal.into_flattened(), 3)?,
+            mat(py, h.barycentric.into_flattened(), 2)?,
         ))
     }
 
@@ -115,7 +125,10 @@ impl PyRayMesh {
     ) -> PyResult<Bound<'py, PyArray1<bool>>> {
         check_cols(origins.shape(), 3, "origins")?;
         check_cols(directions.shape(), 3, "directions")?;
-        let (o, d) = (slice(&origins, "origins")?, slice(&directions, "directions")?);
+        let (o, d) = (
+            slice(&origins, "origins")?,
+            slice(&directions, "directions")?,
+        );
         let mesh = &*self.inner;
         let h = py
             .detach(|| mesh.occluded_batch(o, d, min_distance, max_distance))
@@ -153,14 +166,31 @@ pub struct PyRayCamera {
 impl PyRayCamera {
     #[staticmethod]
     #[allow(clippy::too_many_arguments)]
-    fn pinhole(fx: f64, fy: f64, cx: f64, cy: f64, width: usize, height: usize, stride: usize, near: f64, far: f64) -> PyResult<Self> {
-        let c = Camera::pinhole(fx, fy, cx, cy, width, height, stride, near, far).map_err(raycast_err)?;
+    fn pinhole(
+        fx: f64,
+        fy: f64,
+        cx: f64,
+        cy: f64,
+        width: usize,
+        height: usize,
+        stride: usize,
+        near: f64,
+        far: f64,
+    ) -> PyResult<Self> {
+        let c = Camera::pinhole(fx, fy, cx, cy, width, height, stride, near, far)
+            .map_err(raycast_err)?;
         Ok(PyRayCamera { inner: Arc::new(c) })
     }
 
     #[staticmethod]
-    fn angular(horizontal_angles: Vec<f64>, vertical_angles: Vec<f64>, near: f64, far: f64) -> PyResult<Self> {
-        let c = Camera::angular(horizontal_angles, vertical_angles, near, far).map_err(raycast_err)?;
+    fn angular(
+        horizontal_angles: Vec<f64>,
+        vertical_angles: Vec<f64>,
+        near: f64,
+        far: f64,
+    ) -> PyResult<Self> {
+        let c =
+            Camera::angular(horizontal_angles, vertical_angles, near, far).map_err(raycast_err)?;
         Ok(PyRayCamera { inner: Arc::new(c) })
     }
 
@@ -177,11 +207,16 @@ impl PyRayCamera {
     /// Unit ray directions in the camera frame, (rows, cols, 3).
     fn directions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray3<f64>>> {
         let c = &self.inner;
-        PyArray1::from_vec(py, flat3(c.directions().to_vec())).reshape([c.rows(), c.cols(), 3])
+        PyArray1::from_slice(py, c.directions().as_flattened()).reshape([c.rows(), c.cols(), 3])
     }
 }
 
-fn image<'py, T: numpy::Element>(py: Python<'py>, v: Vec<T>, rows: usize, cols: usize) -> PyResult<Bound<'py, PyArray2<T>>> {
+fn image<'py, T: numpy::Element>(
+    py: Python<'py>,
+    v: Vec<T>,
+    rows: usize,
+    cols: usize,
+) -> PyResult<Bound<'py, PyArray2<T>>> {
     PyArray1::from_vec(py, v).reshape([rows, cols])
 }
 
@@ -211,11 +246,17 @@ fn ray_render<'py>(
     let ms: Vec<Arc<TriMesh>> = meshes.iter().map(|m| m.inner.clone()).collect();
     let cam = camera.inner.clone();
     let img = py.detach(|| {
-        let scene: Vec<(&TriMesh, Affine)> = ms.iter().map(|m| &**m).zip(ps.iter().copied()).collect();
+        let scene: Vec<(&TriMesh, Affine)> =
+            ms.iter().map(|m| &**m).zip(ps.iter().copied()).collect();
         raycast::render(&cam, &scene, footprint)
     });
     let (r, c) = (img.rows, img.cols);
-    Ok((image(py, img.depth, r, c)?, image(py, img.range, r, c)?, image(py, img.face, r, c)?, image(py, img.mesh, r, c)?))
+    Ok((
+        image(py, img.depth, r, c)?,
+        image(py, img.range, r, c)?,
+        image(py, img.face, r, c)?,
+        image(py, img.mesh, r, c)?,
+    ))
 }
 
 /// Trajectory visibility; results flattened CSR-style, see `python/recon/raycast.py`.
@@ -235,9 +276,14 @@ fn ray_visible<'py>(
 ) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
     let obj_poses = poses(&camera_from_object, "camera_from_object")?;
     if occluder_meshes.len() != occluder_poses.len() {
-        return Err(PyValueError::new_err("invalid argument `occluders`: one pose array per mesh"));
+        return Err(PyValueError::new_err(
+            "invalid argument `occluders`: one pose array per mesh",
+        ));
     }
-    let occ_poses: Vec<Vec<Affine>> = occluder_poses.iter().map(|p| poses(p, "occluders")).collect::<PyResult<_>>()?;
+    let occ_poses: Vec<Vec<Affine>> = occluder_poses
+        .iter()
+        .map(|p| poses(p, "occluders"))
+        .collect::<PyResult<_>>()?;
     let occ_meshes: Vec<Arc<TriMesh>> = occluder_meshes.iter().map(|m| m.inner.clone()).collect();
     let pts = match &points {
         Some(p) => {
@@ -247,7 +293,10 @@ fn ray_visible<'py>(
         None => None,
     };
     let (m, cam) = (mesh.inner.clone(), camera.inner.clone());
-    let opts = VisibilityOptions { footprint, keep_points };
+    let opts = VisibilityOptions {
+        footprint,
+        keep_points,
+    };
     let vis = py
         .detach(|| {
             let kd = pts.map(KdTree::new).transpose()?;
@@ -255,7 +304,10 @@ fn ray_visible<'py>(
             let occ: Vec<Occluder> = occ_meshes
                 .iter()
                 .zip(&occ_poses)
-                .map(|(m, p)| Occluder { mesh: m, camera_from_occluder: p })
+                .map(|(m, p)| Occluder {
+                    mesh: m,
+                    camera_from_occluder: p,
+                })
                 .collect();
             raycast::visible(&m, &cam, &obj_poses, n_trajectories, &occ, target, opts)
         })
@@ -265,7 +317,11 @@ fn ray_visible<'py>(
     let mut off_i = Vec::with_capacity(n + 1);
     let mut off_p = Vec::with_capacity(n + 1);
     let (mut faces, mut idx, mut pts_out) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut rays, mut hits, mut occl) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+    let (mut rays, mut hits, mut occl) = (
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+    );
     off_f.push(0i64);
     off_i.push(0i64);
     off_p.push(0i64);

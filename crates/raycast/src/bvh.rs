@@ -113,8 +113,19 @@ fn f32_up(x: f64) -> f32 {
 pub(crate) struct RayInv {
     pub o: Vec3,
     pub d: Vec3,
+    /// `1 / d`, clamped to `+-1e30` so that slab products never make `0 * inf = NaN`.
     pub inv: Vec3,
     pub dlen: f64,
+}
+
+#[inline(always)]
+fn safe_inv(x: f64) -> f64 {
+    let i = 1.0 / x;
+    if i.abs() > 1e30 {
+        1e30f64.copysign(i)
+    } else {
+        i
+    }
 }
 
 impl RayInv {
@@ -123,24 +134,44 @@ impl RayInv {
         RayInv {
             o,
             d,
-            inv: [1.0 / d[0], 1.0 / d[1], 1.0 / d[2]],
+            inv: [safe_inv(d[0]), safe_inv(d[1]), safe_inv(d[2])],
             dlen: norm(d),
         }
     }
 }
 
-/// Slab test; entry parameter if the box overlaps `[tmin, tmax]`, else +inf.
+/// `min` as one `minsd`: returns `b` when either operand is NaN.
+#[inline(always)]
+fn fmin(a: f64, b: f64) -> f64 {
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
+
+/// `max` as one `maxsd`: returns `b` when either operand is NaN.
+#[inline(always)]
+fn fmax(a: f64, b: f64) -> f64 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+/// Slab test; entry parameter if the box overlaps `[tmin, tmax]`, else +inf. With finite,
+/// validated rays and clamped `inv` no operand is NaN, so `fmin`/`fmax` are plain min/max.
 #[inline(always)]
 fn hit_box(n: &Node, r: &RayInv, tmin: f64, tmax: f64) -> f64 {
-    let mut t0 = tmin;
-    let mut t1 = tmax;
-    for k in 0..3 {
-        let a = (n.bmin[k] as f64 - r.o[k]) * r.inv[k];
-        let b = (n.bmax[k] as f64 - r.o[k]) * r.inv[k];
-        // f64::min/max drop a NaN operand (0 * inf when the origin lies on a slab plane).
-        t0 = t0.max(a.min(b));
-        t1 = t1.min(a.max(b));
-    }
+    let ax = (n.bmin[0] as f64 - r.o[0]) * r.inv[0];
+    let bx = (n.bmax[0] as f64 - r.o[0]) * r.inv[0];
+    let ay = (n.bmin[1] as f64 - r.o[1]) * r.inv[1];
+    let by = (n.bmax[1] as f64 - r.o[1]) * r.inv[1];
+    let az = (n.bmin[2] as f64 - r.o[2]) * r.inv[2];
+    let bz = (n.bmax[2] as f64 - r.o[2]) * r.inv[2];
+    let t0 = fmax(fmax(fmin(ax, bx), fmin(ay, by)), fmax(fmin(az, bz), tmin));
+    let t1 = fmin(fmin(fmax(ax, bx), fmax(ay, by)), fmin(fmax(az, bz), tmax));
     if t0 <= t1 {
         t0
     } else {
@@ -380,7 +411,14 @@ impl Bvh {
 
     /// [`Bvh::closest`] counting visited nodes and tested triangles (diagnostics).
     #[inline]
-    pub fn closest_counted(&self, r: &RayInv, tmin: f64, tlim: f64, nodes_visited: &mut usize, tris_tested: &mut usize) -> Option<RawHit> {
+    pub fn closest_counted(
+        &self,
+        r: &RayInv,
+        tmin: f64,
+        tlim: f64,
+        nodes_visited: &mut usize,
+        tris_tested: &mut usize,
+    ) -> Option<RawHit> {
         let mut best_t = tlim;
         let mut best: Option<(usize, f64, f64)> = None;
         if hit_box(&self.nodes[0], r, tmin, best_t) == f64::INFINITY {

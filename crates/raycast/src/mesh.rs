@@ -209,7 +209,8 @@ impl TriMesh {
     pub fn traversal_cost(&self, origin: Vec3, direction: Vec3) -> (usize, usize) {
         let (mut n, mut t) = (0, 0);
         let r = RayInv::new(origin, direction);
-        self.bvh.closest_counted(&r, 0.0, f64::INFINITY, &mut n, &mut t);
+        self.bvh
+            .closest_counted(&r, 0.0, f64::INFINITY, &mut n, &mut t);
         (n, t)
     }
 
@@ -263,43 +264,44 @@ impl TriMesh {
         min_distance: f64,
         max_distance: f64,
     ) -> Result<RayHits> {
-        let (os, ds) = validate_rays(origins, directions, min_distance, max_distance)?;
-        let hits: Vec<Option<Hit>> = os
-            .par_chunks(CHUNK)
-            .zip(ds.par_chunks(CHUNK))
-            .flat_map_iter(|(oc, dc)| {
-                oc.iter()
-                    .zip(dc.iter())
-                    .map(|(&o, &d)| self.cast(o, d, min_distance, max_distance))
-                    .collect::<Vec<_>>()
-            })
-            .collect();
-        let n = hits.len();
+        validate_rays(origins, directions, min_distance, max_distance)?;
+        let n = origins.len() / 3;
         let mut out = RayHits {
-            distance: Vec::with_capacity(n),
-            face: Vec::with_capacity(n),
-            point: Vec::with_capacity(n),
-            normal: Vec::with_capacity(n),
-            barycentric: Vec::with_capacity(n),
+            distance: vec![0.0; n],
+            face: vec![0; n],
+            point: vec![[0.0; 3]; n],
+            normal: vec![[0.0; 3]; n],
+            barycentric: vec![[0.0; 2]; n],
         };
-        for (i, h) in hits.iter().enumerate() {
-            match h {
-                Some(h) => {
-                    out.distance.push(h.t);
-                    out.face.push(h.face as i64);
-                    out.point.push(add(os[i], scale(ds[i], h.t)));
-                    out.normal.push(self.normals[h.face as usize]);
-                    out.barycentric.push([h.u, h.v]);
+        out.distance
+            .par_chunks_mut(CHUNK)
+            .zip(out.face.par_chunks_mut(CHUNK))
+            .zip(out.point.par_chunks_mut(CHUNK))
+            .zip(out.normal.par_chunks_mut(CHUNK))
+            .zip(out.barycentric.par_chunks_mut(CHUNK))
+            .enumerate()
+            .for_each(|(c, ((((dist, face), point), normal), bary))| {
+                for k in 0..dist.len() {
+                    let r = c * CHUNK + k;
+                    let (o, d) = ray_at(origins, directions, r);
+                    match self.cast(o, d, min_distance, max_distance) {
+                        Some(h) => {
+                            dist[k] = h.t;
+                            face[k] = h.face as i64;
+                            point[k] = add(o, scale(d, h.t));
+                            normal[k] = self.normals[h.face as usize];
+                            bary[k] = [h.u, h.v];
+                        }
+                        None => {
+                            dist[k] = f64::INFINITY;
+                            face[k] = -1;
+                            point[k] = [f64::NAN; 3];
+                            normal[k] = [f64::NAN; 3];
+                            bary[k] = [f64::NAN; 2];
+                        }
+                    }
                 }
-                None => {
-                    out.distance.push(f64::INFINITY);
-                    out.face.push(-1);
-                    out.point.push([f64::NAN; 3]);
-                    out.normal.push([f64::NAN; 3]);
-                    out.barycentric.push([f64::NAN; 2]);
-                }
-            }
-        }
+            });
         Ok(out)
     }
 
@@ -312,27 +314,37 @@ impl TriMesh {
         min_distance: f64,
         max_distance: f64,
     ) -> Result<Vec<bool>> {
-        let (os, ds) = validate_rays(origins, directions, min_distance, max_distance)?;
-        Ok(os
-            .par_chunks(CHUNK)
-            .zip(ds.par_chunks(CHUNK))
-            .flat_map_iter(|(oc, dc)| {
-                oc.iter()
-                    .zip(dc.iter())
-                    .map(|(&o, &d)| self.occluded(o, d, min_distance, max_distance))
-                    .collect::<Vec<_>>()
-            })
-            .collect())
+        validate_rays(origins, directions, min_distance, max_distance)?;
+        let mut out = vec![false; origins.len() / 3];
+        out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, hit)| {
+            for (k, h) in hit.iter_mut().enumerate() {
+                let (o, d) = ray_at(origins, directions, c * CHUNK + k);
+                *h = self.occluded(o, d, min_distance, max_distance);
+            }
+        });
+        Ok(out)
     }
 }
 
-/// Check ray arrays; returns origins and unit directions.
+/// Ray `r` of validated arrays: origin and unit direction.
+#[inline]
+fn ray_at(origins: &[f64], directions: &[f64], r: usize) -> (Vec3, Vec3) {
+    let o = [origins[3 * r], origins[3 * r + 1], origins[3 * r + 2]];
+    let d = [
+        directions[3 * r],
+        directions[3 * r + 1],
+        directions[3 * r + 2],
+    ];
+    (o, scale(d, 1.0 / norm(d)))
+}
+
+/// Check ray arrays (shapes, finiteness, non-zero directions, distance range).
 fn validate_rays(
     origins: &[f64],
     directions: &[f64],
     min_distance: f64,
     max_distance: f64,
-) -> Result<(Vec<Vec3>, Vec<Vec3>)> {
+) -> Result<()> {
     if !origins.len().is_multiple_of(3) {
         return Err(RaycastError::invalid(
             "origins",
@@ -365,18 +377,15 @@ fn validate_rays(
             format!("must be >= min_distance ({min_distance}), got {max_distance}"),
         ));
     }
-    let mut os = Vec::with_capacity(origins.len() / 3);
-    for (i, c) in origins.chunks_exact(3).enumerate() {
-        let o = [c[0], c[1], c[2]];
-        if !is_finite3(o) {
-            return Err(RaycastError::invalid(
-                "origins",
-                format!("row {i} contains NaN or inf"),
-            ));
-        }
-        os.push(o);
+    if let Some(i) = origins
+        .chunks_exact(3)
+        .position(|c| !is_finite3([c[0], c[1], c[2]]))
+    {
+        return Err(RaycastError::invalid(
+            "origins",
+            format!("row {i} contains NaN or inf"),
+        ));
     }
-    let mut ds = Vec::with_capacity(directions.len() / 3);
     for (i, c) in directions.chunks_exact(3).enumerate() {
         let d = [c[0], c[1], c[2]];
         if !is_finite3(d) {
@@ -392,7 +401,6 @@ fn validate_rays(
                 format!("row {i} has zero (or non-representable) length"),
             ));
         }
-        ds.push(scale(d, 1.0 / l));
     }
-    Ok((os, ds))
+    Ok(())
 }

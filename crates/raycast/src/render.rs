@@ -74,42 +74,54 @@ pub fn render(camera: &Camera, scene: &[(&TriMesh, Affine)], use_footprint: bool
         .collect();
     let (rows, cols) = (camera.rows(), camera.cols());
     let dirs = camera.directions();
-    let px: Vec<(f64, f64, i64, i64)> = (0..rows)
-        .into_par_iter()
-        .flat_map_iter(|i| {
-            let placed = &placed;
-            (0..cols).map(move |j| {
+    let n = rows * cols;
+    let mut img = DepthImage {
+        rows,
+        cols,
+        depth: vec![f64::INFINITY; n],
+        range: vec![f64::INFINITY; n],
+        face: vec![-1; n],
+        mesh: vec![-1; n],
+    };
+    // Only rows inside some footprint need work.
+    let (r0, r1) = placed
+        .iter()
+        .filter_map(|p| p.footprint)
+        .fold((rows, 0), |(a, b), f| (a.min(f.r0), b.max(f.r1)));
+    if r0 >= r1 {
+        return img;
+    }
+    let (c0, c1) = placed
+        .iter()
+        .filter_map(|p| p.footprint)
+        .fold((cols, 0), |(a, b), f| (a.min(f.c0), b.max(f.c1)));
+    let span = r0 * cols..r1 * cols;
+    img.depth[span.clone()]
+        .par_chunks_mut(cols)
+        .zip(img.range[span.clone()].par_chunks_mut(cols))
+        .zip(img.face[span.clone()].par_chunks_mut(cols))
+        .zip(img.mesh[span].par_chunks_mut(cols))
+        .enumerate()
+        .for_each(|(ri, (((depth, range), face), mesh))| {
+            let i = r0 + ri;
+            for j in c0..c1 {
                 let k = i * cols + j;
                 let d = dirs[k];
                 let (tmin, tmax) = camera.t_range(k);
                 let mut best = inclusive(tmax);
-                let mut out = (f64::INFINITY, f64::INFINITY, -1i64, -1i64);
                 for (mi, p) in placed.iter().enumerate() {
                     if !p.footprint.is_some_and(|f| f.contains(i, j)) {
                         continue;
                     }
                     if let Some(h) = p.mesh.cast_excl(p.origin, p.inv.vector(d), tmin, best) {
                         best = h.t;
-                        out = (h.t * d[2], h.t, h.face as i64, mi as i64);
+                        depth[j] = h.t * d[2];
+                        range[j] = h.t;
+                        face[j] = h.face as i64;
+                        mesh[j] = mi as i64;
                     }
                 }
-                out
-            })
-        })
-        .collect();
-    let mut img = DepthImage {
-        rows,
-        cols,
-        depth: Vec::with_capacity(px.len()),
-        range: Vec::with_capacity(px.len()),
-        face: Vec::with_capacity(px.len()),
-        mesh: Vec::with_capacity(px.len()),
-    };
-    for (z, t, f, m) in px {
-        img.depth.push(z);
-        img.range.push(t);
-        img.face.push(f);
-        img.mesh.push(m);
-    }
+            }
+        });
     img
 }
