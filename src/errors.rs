@@ -19,6 +19,8 @@ pub fn gpis_err(e: gpis_core::GpisError) -> PyErr {
 pub fn raycast_err(e: raycast::RaycastError) -> PyErr {
     use raycast::RaycastError as E;
     match e {
-        E::InvalidArgument { .. } | E::LengthMismatch { .. } => PyValueError::new_err(e.to_string()),
+        E::InvalidArgument { .. } | E::LengthMismatch { .. } => {
+            PyValueError::new_err(e.to_string())
+        }
     }
 }
