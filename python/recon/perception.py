@@ -1,0 +1,268 @@
+"""Object points from one RGB-D frame, as the paper's PCL steps (Section IV-A).
+
+1. RANSAC fit of the table plane (:func:`fit_plane_ransac`),
+2. keep the points standing above it,
+3. Euclidean clustering with a KD-tree (:func:`euclidean_clusters`),
+4. the object is the cluster resting on the table nearest the work area
+   (:func:`segment_object`).
+
+No simulator mask is used. (During execution, robot pixels may be dropped beforehand with the
+frame's ``robot_mask``; that stands in for the paper's DART arm tracker.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "Plane",
+    "Segmentation",
+    "euclidean_clusters",
+    "fit_plane_ransac",
+    "segment_object",
+]
+
+
+def _check_points(name: str, points: np.ndarray, min_count: int = 1) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (n, 3), got {points.shape}")
+    if len(points) < min_count:
+        raise ValueError(f"{name} needs at least {min_count} points, got {len(points)}")
+    if not np.all(np.isfinite(points)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return points
+
+
+@dataclass
+class Plane:
+    """Plane ``normal . x + offset = 0`` (unit ``normal``; metres).
+
+    Attributes
+    ----------
+    normal : (3,) float64, unit length
+    offset : float, metres
+    inliers : (n,) bool, inlier mask over the fitted points (may be empty)
+    """
+
+    normal: np.ndarray
+    offset: float
+    inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """Signed distances (n,) in metres of points (n, 3) (positive on the normal's side)."""
+        return _check_points("points", points) @ self.normal + self.offset
+
+
+def _plane_from_points(pts: np.ndarray) -> tuple[np.ndarray, float]:
+    centroid = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - centroid, full_matrices=False)
+    normal = vt[-1]
+    return normal, float(-normal @ centroid)
+
+
+def fit_plane_ransac(
+    points: np.ndarray,
+    distance_threshold: float = 0.005,
+    iterations: int = 300,
+    seed: int = 0,
+    normal_hint: np.ndarray | None = None,
+    max_angle_deg: float = 15.0,
+    score_samples: int = 20000,
+) -> Plane:
+    """Fit the dominant plane by RANSAC, refined by least squares on its inliers.
+
+    Parameters
+    ----------
+    points : (n, 3) float64, metres, n >= 3
+    distance_threshold : float, metres
+        Inlier distance.
+    iterations : int
+        Random 3-point hypotheses.
+    seed : int
+    normal_hint : (3,) float64 or None
+        If given, hypotheses whose normal is more than ``max_angle_deg`` from it are rejected
+        (PCL's perpendicular-plane model) and the returned normal points along it.
+    max_angle_deg : float
+    score_samples : int
+        Hypotheses are scored on at most this many random points (all points for the final
+        inlier set).
+
+    Returns
+    -------
+    Plane
+        With ``inliers`` over all ``points``.
+    """
+    points = _check_points("points", points, min_count=3)
+    if not (np.isfinite(distance_threshold) and distance_threshold > 0):
+        raise ValueError(f"distance_threshold must be positive, got {distance_threshold}")
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    rng = np.random.default_rng(seed)
+    hint = None
+    if normal_hint is not None:
+        hint = np.asarray(normal_hint, dtype=np.float64)
+        if hint.shape != (3,) or not np.all(np.isfinite(hint)) or np.linalg.norm(hint) == 0:
+            raise ValueError("normal_hint must be a finite non-zero (3,) vector")
+        hint = hint / np.linalg.norm(hint)
+    n = len(points)
+    score_pts = points if n <= score_samples else points[rng.choice(n, score_samples, False)]
+    tri = points[rng.integers(0, n, size=(iterations, 3))]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norms = np.linalg.norm(normals, axis=1)
+    ok = norms > 1e-12
+    normals[ok] /= norms[ok, None]
+    if hint is not None:
+        ok &= np.abs(normals @ hint) >= np.cos(np.radians(max_angle_deg))
+    if not np.any(ok):
+        raise ValueError("fit_plane_ransac found no valid plane hypothesis in points")
+    normals, tri = normals[ok], tri[ok]
+    offsets = -np.einsum("ij,ij->i", normals, tri[:, 0])
+    best, best_count = 0, -1
+    for start in range(0, len(normals), 64):
+        dist = np.abs(score_pts @ normals[start : start + 64].T + offsets[start : start + 64])
+        counts = (dist <= distance_threshold).sum(axis=0)
+        k = int(np.argmax(counts))
+        if counts[k] > best_count:
+            best, best_count = start + k, int(counts[k])
+    normal, offset = normals[best], float(offsets[best])
+    inliers = np.abs(points @ normal + offset) <= distance_threshold
+    for _ in range(2):  # least-squares refinement on the inliers
+        if inliers.sum() < 3:
+            break
+        normal, offset = _plane_from_points(points[inliers])
+        inliers = np.abs(points @ normal + offset) <= distance_threshold
+    if hint is not None and normal @ hint < 0:
+        normal, offset = -normal, -offset
+    return Plane(normal=normal, offset=offset, inliers=inliers)
+
+
+def euclidean_clusters(
+    points: np.ndarray,
+    tolerance: float = 0.01,
+    min_size: int = 30,
+    max_size: int | None = None,
+) -> list[np.ndarray]:
+    """Euclidean cluster extraction (PCL's ``EuclideanClusterExtraction``) on a KD-tree.
+
+    Two points belong to one cluster when a chain of points with gaps <= ``tolerance``
+    connects them.
+
+    Parameters
+    ----------
+    points : (n, 3) float64, metres
+    tolerance : float, metres
+    min_size, max_size : int
+        Clusters outside ``[min_size, max_size]`` points are dropped.
+
+    Returns
+    -------
+    list of (k,) int64 index arrays into ``points``, largest cluster first.
+    """
+    points = _check_points("points", points, min_count=0)
+    if not (np.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be positive, got {tolerance}")
+    n = len(points)
+    if n == 0:
+        return []
+    pairs = cKDTree(points).query_pairs(tolerance, output_type="ndarray")
+    graph = coo_matrix(
+        (np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n)
+    )
+    count, labels = connected_components(graph, directed=False)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(count + 1))
+    clusters = [order[bounds[i] : bounds[i + 1]] for i in range(count)]
+    hi = n if max_size is None else int(max_size)
+    clusters = [c for c in clusters if int(min_size) <= len(c) <= hi]
+    clusters.sort(key=len, reverse=True)
+    return clusters
+
+
+@dataclass
+class Segmentation:
+    """Result of :func:`segment_object`.
+
+    Attributes
+    ----------
+    object_points : (k, 3) float64, metres, world frame (the training set S_t)
+    object_indices : (k,) int64, indices into the input points
+    table_plane : Plane (normal pointing up)
+    clusters : list of (m,) int64 index arrays into the input points (all candidate clusters)
+    """
+
+    object_points: np.ndarray
+    object_indices: np.ndarray
+    table_plane: Plane
+    clusters: list[np.ndarray]
+
+
+def segment_object(
+    points_in_world: np.ndarray,
+    work_area_centre: np.ndarray | None = None,
+    up: np.ndarray = (0.0, 0.0, 1.0),
+    plane_threshold: float = 0.005,
+    min_height: float | None = None,
+    max_height: float = 0.45,
+    cluster_tolerance: float = 0.01,
+    min_cluster_size: int = 50,
+    support_tolerance: float = 0.02,
+    seed: int = 0,
+) -> Segmentation:
+    """Segment the single object resting on the table from a world-frame point cloud.
+
+    Parameters
+    ----------
+    points_in_world : (n, 3) float64, metres
+    work_area_centre : (3,) float64 or None, metres
+        The object is the cluster whose centroid is nearest this point (default: the
+        centroid of the table inliers).
+    up : (3,) float64
+        Approximate table normal (world up).
+    plane_threshold : float, metres
+        RANSAC inlier distance.
+    min_height, max_height : float, metres
+        Points kept above the plane (``min_height`` defaults to ``plane_threshold``).
+    cluster_tolerance : float, metres
+    min_cluster_size : int
+    support_tolerance : float, metres
+        A candidate cluster must come within this height of the table (it rests on it); this
+        rejects e.g. the robot's arm hovering above the table.
+    seed : int
+        RANSAC seed.
+
+    Returns
+    -------
+    Segmentation
+
+    Raises
+    ------
+    ValueError
+        On bad input or when no object cluster is found.
+    """
+    points = _check_points("points_in_world", points_in_world, min_count=3)
+    plane = fit_plane_ransac(points, plane_threshold, seed=seed, normal_hint=np.asarray(up, float))
+    height = plane.signed_distance(points)
+    lo = plane_threshold if min_height is None else float(min_height)
+    above = np.nonzero((height > lo) & (height < max_height))[0]
+    clusters = [
+        above[c] for c in euclidean_clusters(points[above], cluster_tolerance, min_cluster_size)
+    ]
+    supported = [c for c in clusters if height[c].min() <= support_tolerance]
+    if not supported:
+        raise ValueError("segment_object found no cluster resting on the table plane")
+    if work_area_centre is None:
+        centre = points[plane.inliers].mean(axis=0)
+    else:
+        centre = np.asarray(work_area_centre, dtype=np.float64)
+        if centre.shape != (3,) or not np.all(np.isfinite(centre)):
+            raise ValueError("work_area_centre must be a finite (3,) vector")
+    dists = [np.linalg.norm(points[c].mean(axis=0) - centre) for c in supported]
+    chosen = supported[int(np.argmin(dists))]
+    chosen = np.sort(chosen)
+    return Segmentation(points[chosen], chosen, plane, clusters)
