@@ -196,8 +196,14 @@ def object_mesh(object_name: str) -> trimesh.Trimesh:
 
 
 @contextlib.contextmanager
-def _silence_stdout():
-    """Silence C-level stdout (V-HACD prints its progress there)."""
+def silence_stdout():
+    """Silence C-level stdout (V-HACD and the URDF importer print there)."""
+    import sys
+
+    try:
+        sys.stdout.flush()
+    except (AttributeError, ValueError):
+        pass
     try:
         fd = os.dup(1)
     except OSError:
@@ -238,7 +244,7 @@ def object_collision_path(object_name: str) -> Path:
     if not path.is_file():
         tmp = path.with_name(f"{path.stem}.tmp{os.getpid()}.obj")
         log = path.with_suffix(".log")
-        with _silence_stdout():
+        with silence_stdout():
             p.vhacd(
                 str(visual),
                 str(tmp),

@@ -17,7 +17,7 @@ import numpy as np
 import pybullet as p
 import trimesh
 
-from .assets import FINGER_TRAVEL, baxter_urdf_path
+from .assets import FINGER_TRAVEL, baxter_urdf_path, silence_stdout
 
 __all__ = [
     "ARM_JOINTS",
@@ -189,11 +189,12 @@ class BaxterKinematics:
         self._own_client = client_id is None
         self.client_id = p.connect(p.DIRECT) if client_id is None else int(client_id)
         cid = self.client_id
-        self.robot_id = p.loadURDF(
-            str(baxter_urdf_path(kinematics_only=True)),
-            useFixedBase=True,
-            physicsClientId=cid,
-        )
+        with silence_stdout():  # the URDF importer warns about links without inertia
+            self.robot_id = p.loadURDF(
+                str(baxter_urdf_path(kinematics_only=True)),
+                useFixedBase=True,
+                physicsClientId=cid,
+            )
         names = {}
         self._movable: list[int] = []
         for j in range(p.getNumJoints(self.robot_id, physicsClientId=cid)):

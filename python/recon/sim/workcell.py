@@ -24,6 +24,7 @@ import pybullet as p
 from .assets import (
     baxter_urdf_path,
     example_robot_data_share,
+    silence_stdout,
     object_collision_path,
     object_mesh,
     object_visual_path,
@@ -110,7 +111,8 @@ class GraspResult:
         ``"ok"`` or why it failed.
     q_grasp : (7,) float64 or None, radians, measured joints when the gripper closed
     world_from_gripper_at_grasp : (4, 4) float64 or None
-    gripper_from_ycb_true : (4, 4) float64 or None, after attachment
+    gripper_from_ycb_true : (4, 4) float64 or None
+        True object pose in the gripper after attachment and lift; transitions keep it fixed.
     finger_position : float, metres per jaw after closing
     lift_m : float, measured rise of the object (m)
     """
@@ -195,12 +197,13 @@ class Workcell:
         p.setAdditionalSearchPath(str(example_robot_data_share()), physicsClientId=cid)
         p.setGravity(0, 0, -9.81, physicsClientId=cid)
         p.setTimeStep(_DT, physicsClientId=cid)
-        self.robot_id = p.loadURDF(
-            str(baxter_urdf_path()),
-            useFixedBase=True,
-            flags=p.URDF_USE_INERTIA_FROM_FILE,
-            physicsClientId=cid,
-        )
+        with silence_stdout():  # the URDF importer warns about links without inertia
+            self.robot_id = p.loadURDF(
+                str(baxter_urdf_path()),
+                useFixedBase=True,
+                flags=p.URDF_USE_INERTIA_FROM_FILE,
+                physicsClientId=cid,
+            )
         index = {}
         for j in range(p.getNumJoints(self.robot_id, physicsClientId=cid)):
             info = p.getJointInfo(self.robot_id, j, physicsClientId=cid)
@@ -455,8 +458,13 @@ class Workcell:
         trajectory: np.ndarray,
         capture_every: int | None = None,
         steps_between: int = 0,
+        snap: bool = False,
     ) -> list[Frame]:
-        """Move through the waypoints; optionally capture at each waypoint and in between."""
+        """Move through the waypoints; optionally capture at each waypoint and in between.
+
+        ``snap``: keep an attached object exactly at its grasp-time pose in the gripper
+        (rigid attachment) by resetting its pose after every physics step.
+        """
         frames: list[Frame] = []
         q_prev = self._q_target
         for i, q in enumerate(trajectory):
@@ -470,6 +478,8 @@ class Workcell:
             for s in range(1, n + 1):
                 self._set_arm(q_prev + delta * (s / n))
                 self._step(1)
+                if snap and self._attachment is not None:
+                    self._snap_object()
                 if s in marks and s < n:
                     frames.append(self.capture())
             q_prev = q
@@ -591,6 +601,11 @@ class Workcell:
         self._follow(q_lift[None])
         self._step(10)
         lift = float(self._object_centre()[2] - z_before)
+        # from here on the object is carried rigidly at the pose it settled to in the gripper
+        self._gripper_from_ycb = np.linalg.inv(self.world_from_gripper()) @ (
+            self.world_from_object_true()
+        )
+        gripper_from_ycb = self._gripper_from_ycb.copy()
         if lift < min_lift:
             return GraspResult(
                 False,
@@ -630,6 +645,16 @@ class Workcell:
             self.world_from_object_true()
         )
 
+    def _snap_object(self) -> None:
+        world_from_ycb = self.world_from_gripper() @ self._gripper_from_ycb
+        centre = self.object_mesh_ycb.bounds.mean(axis=0)
+        pos = world_from_ycb[:3, :3] @ centre + world_from_ycb[:3, 3]
+        cid = self.client_id
+        p.resetBasePositionAndOrientation(
+            self.object_id, pos.tolist(), _quat(world_from_ycb[:3, :3]), physicsClientId=cid
+        )
+        p.resetBaseVelocity(self.object_id, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
+
     def execute_transition(self, trajectory: np.ndarray, steps_between: int = 0) -> ExecutionResult:
         """Carry the attached object along ``trajectory`` (M, 7), capturing frames.
 
@@ -643,7 +668,7 @@ class Workcell:
             return ExecutionResult(False, "no object attached (grasp first)")
         if not all(self.kin.within_limits(q) for q in traj):
             return ExecutionResult(False, "trajectory violates the joint limits")
-        frames = self._follow(traj, capture_every=1, steps_between=int(steps_between))
+        frames = self._follow(traj, capture_every=1, steps_between=int(steps_between), snap=True)
         drift = np.linalg.norm(
             (self.world_from_gripper() @ self._gripper_from_ycb)[:3, 3]
             - self.world_from_object_true()[:3, 3]
@@ -678,7 +703,7 @@ class Workcell:
             q, err = self.kin.ik(pose, q_seed=q)
             if err > 0.01:
                 return ExecutionResult(False, f"goal unreachable (IK error {err * 1000:.1f} mm)")
-            self._follow(q[None])
+            self._follow(q[None], snap=True)
         world_from_ycb = self.world_from_object_true()
         lowest = float(
             np.min(
@@ -692,7 +717,7 @@ class Workcell:
         q_down, err = self.kin.ik(pose, q_seed=q)
         if err > 0.01:
             return ExecutionResult(False, f"set-down pose unreachable ({err * 1000:.1f} mm)")
-        self._follow(q_down[None])
+        self._follow(q_down[None], snap=True)
         p.removeConstraint(self._attachment, physicsClientId=self.client_id)
         self._attachment = None
         self._set_fingers(self.kin.finger_travel)
