@@ -11,7 +11,6 @@ import numpy as np
 import pybullet as p
 import pytest
 import trimesh
-
 from recon.sim import (
     PAPER_OBJECTS,
     BaxterKinematics,
@@ -81,8 +80,9 @@ def test_forward_kinematics_matches_pybullet(wc):
     for q in _random_q(kin, rng, 5):
         for j, v in zip(wc._arm, q, strict=True):
             p.resetJointState(wc.robot_id, j, v, physicsClientId=wc.client_id)
-        s = p.getLinkState(wc.robot_id, link, computeForwardKinematics=True,
-                           physicsClientId=wc.client_id)
+        s = p.getLinkState(
+            wc.robot_id, link, computeForwardKinematics=True, physicsClientId=wc.client_id
+        )
         rot = np.asarray(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
         world_from_base = np.eye(4)
         world_from_base[:3, :3], world_from_base[:3, 3] = rot, s[4]
@@ -104,8 +104,15 @@ def test_jacobian_matches_pybullet_calculate_jacobian(kin):
         com_rot = np.asarray(p.getMatrixFromQuaternion(s[1])).reshape(3, 3)
         point = kin.gripper_pose(q)[:3, 3]
         local = com_rot.T @ (point - np.asarray(s[0]))  # in the link's COM frame
-        lin, ang = p.calculateJacobian(rid, link, local.tolist(), full, [0.0] * len(full),
-                                       [0.0] * len(full), physicsClientId=cid)
+        lin, ang = p.calculateJacobian(
+            rid,
+            link,
+            local.tolist(),
+            full,
+            [0.0] * len(full),
+            [0.0] * len(full),
+            physicsClientId=cid,
+        )
         cols = [movable.index(int(j)) for j in kin.arm_joint_indices]
         expected = np.vstack([np.asarray(lin)[:, cols], np.asarray(ang)[:, cols]])
         np.testing.assert_allclose(kin.jacobian(q), expected, atol=1e-4)
@@ -164,8 +171,9 @@ def test_gripper_mesh_has_pads_at_the_jaw_tips(kin):
     assert isinstance(mesh, trimesh.Trimesh) and len(mesh.faces) > 0
     h = kin.jaw_half_gap()
     # rays along the jaw axis from the centre hit the pads at +-h
-    locs, _, _ = mesh.ray.intersects_location(np.zeros((2, 3)), np.array([[1.0, 0, 0],
-                                                                           [-1.0, 0, 0]]))
+    locs, _, _ = mesh.ray.intersects_location(
+        np.zeros((2, 3)), np.array([[1.0, 0, 0], [-1.0, 0, 0]])
+    )
     assert np.min(np.abs(locs[:, 0])) == pytest.approx(h, abs=1e-3)
     # nothing of the gripper between the pads
     assert not mesh.contains(np.array([[0.0, 0.0, 0.0], [0.5 * h, 0.0, 0.0]])).any()
@@ -199,8 +207,9 @@ def test_ik_unreachable_reports_error_not_exception(kin):
 def test_project_unproject_round_trip():
     intr = CameraIntrinsics.from_fov(640, 480, 58.0, 45.0)
     rng = np.random.default_rng(4)
-    pts = np.column_stack([rng.uniform(-0.5, 0.5, 200), rng.uniform(-0.4, 0.4, 200),
-                           rng.uniform(0.5, 3.0, 200)])
+    pts = np.column_stack(
+        [rng.uniform(-0.5, 0.5, 200), rng.uniform(-0.4, 0.4, 200), rng.uniform(0.5, 3.0, 200)]
+    )
     pixels, depth = project_points(pts, intr)
     np.testing.assert_allclose(pixels_to_points(pixels, depth, intr), pts, atol=1e-12)
     # the FOV is Kinect's
@@ -231,8 +240,12 @@ def test_renderer_matches_pinhole_model():
             vis = p.createVisualShape(p.GEOM_SPHERE, radius=radius, physicsClientId=cid)
             ids.append(p.createMultiBody(0, -1, vis, c.tolist(), physicsClientId=cid))
         _, _, _, zbuf, seg = p.getCameraImage(
-            intr.width, intr.height, opengl_view(world_from_camera), opengl_projection(intr),
-            renderer=p.ER_TINY_RENDERER, physicsClientId=cid,
+            intr.width,
+            intr.height,
+            opengl_view(world_from_camera),
+            opengl_projection(intr),
+            renderer=p.ER_TINY_RENDERER,
+            physicsClientId=cid,
         )
         from recon.sim.camera import depth_buffer_to_metres
 
@@ -276,8 +289,13 @@ def test_table_box_signed_distance_matches_trimesh():
     np.testing.assert_allclose(sd, -trimesh.proximity.signed_distance(ref, pts), atol=1e-6)
     grad = box.gradient(pts)
     eps = 1e-6
-    num = np.stack([(box.signed_distance(pts + eps * e) - box.signed_distance(pts - eps * e))
-                    / (2 * eps) for e in np.eye(3)], axis=1)
+    num = np.stack(
+        [
+            (box.signed_distance(pts + eps * e) - box.signed_distance(pts - eps * e)) / (2 * eps)
+            for e in np.eye(3)
+        ],
+        axis=1,
+    )
     np.testing.assert_allclose(grad, num, atol=1e-5)
     assert box.top_z == pytest.approx(-0.2)
 
@@ -301,8 +319,13 @@ def test_view_cone_signed_distance_and_gradient():
     grad = cone.gradient(pts)
     np.testing.assert_allclose(np.linalg.norm(grad, axis=1), 1.0, atol=1e-9)
     eps = 1e-6
-    num = np.stack([(cone.signed_distance(pts + eps * e) - cone.signed_distance(pts - eps * e))
-                    / (2 * eps) for e in np.eye(3)], axis=1)
+    num = np.stack(
+        [
+            (cone.signed_distance(pts + eps * e) - cone.signed_distance(pts - eps * e)) / (2 * eps)
+            for e in np.eye(3)
+        ],
+        axis=1,
+    )
     smooth = np.abs(sd) > 1e-3
     agree = np.all(np.abs(grad - num) < 1e-4, axis=1)
     assert agree[smooth].mean() > 0.97  # kinks only on medial surfaces

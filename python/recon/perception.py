@@ -212,6 +212,7 @@ def segment_object(
     cluster_tolerance: float = 0.01,
     min_cluster_size: int = 50,
     support_tolerance: float = 0.02,
+    merge_distance: float = 0.03,
     seed: int = 0,
 ) -> Segmentation:
     """Segment the single object resting on the table from a world-frame point cloud.
@@ -220,8 +221,8 @@ def segment_object(
     ----------
     points_in_world : (n, 3) float64, metres
     work_area_centre : (3,) float64 or None, metres
-        The object is the cluster whose centroid is nearest this point (default: the
-        centroid of the table inliers).
+        The object is the supported cluster whose centroid is nearest this point (default:
+        the largest supported cluster, as there is one object on the table).
     up : (3,) float64
         Approximate table normal (world up).
     plane_threshold : float, metres
@@ -233,6 +234,9 @@ def segment_object(
     support_tolerance : float, metres
         A candidate cluster must come within this height of the table (it rests on it); this
         rejects e.g. the robot's arm hovering above the table.
+    merge_distance : float, metres
+        Smaller supported clusters within this distance of the chosen one are merged into it
+        (surfaces seen at grazing angles break into sparse fragments).
     seed : int
         RANSAC seed.
 
@@ -249,7 +253,32 @@ def segment_object(
     plane = fit_plane_ransac(points, plane_threshold, seed=seed, normal_hint=np.asarray(up, float))
     height = plane.signed_distance(points)
     lo = plane_threshold if min_height is None else float(min_height)
-    above = np.nonzero((height > lo) & (height < max_height))[0]
+    above = (height > lo) & (height < max_height)
+    # keep what stands over the table: inside the convex hull of the plane inliers (PCL's
+    # ExtractPolygonalPrismData), which drops e.g. the robot's body behind the table edge
+    u = np.cross(plane.normal, [1.0, 0.0, 0.0])
+    if np.linalg.norm(u) < 0.1:
+        u = np.cross(plane.normal, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(plane.normal, u)
+    flat = np.column_stack([points @ u, points @ v])
+    table_2d = flat[plane.inliers]
+    if len(table_2d) > 4000:  # the table is the largest connected patch of inliers
+        rng = np.random.default_rng(seed)
+        table_2d = table_2d[rng.choice(len(table_2d), 4000, replace=False)]
+    if len(table_2d) >= 3:
+        patches = euclidean_clusters(
+            np.column_stack([table_2d, np.zeros(len(table_2d))]), 0.05, min_size=1
+        )
+        table_2d = table_2d[patches[0]]
+    if len(table_2d) >= 3:
+        from scipy.spatial import ConvexHull, Delaunay
+
+        hull = ConvexHull(table_2d)
+        tri = Delaunay(table_2d[hull.vertices])
+        idx = np.nonzero(above)[0]
+        above[idx] = tri.find_simplex(flat[idx]) >= 0
+    above = np.nonzero(above)[0]
     clusters = [
         above[c] for c in euclidean_clusters(points[above], cluster_tolerance, min_cluster_size)
     ]
@@ -257,12 +286,16 @@ def segment_object(
     if not supported:
         raise ValueError("segment_object found no cluster resting on the table plane")
     if work_area_centre is None:
-        centre = points[plane.inliers].mean(axis=0)
+        k = 0  # clusters are sorted by size: the largest supported one
     else:
         centre = np.asarray(work_area_centre, dtype=np.float64)
         if centre.shape != (3,) or not np.all(np.isfinite(centre)):
             raise ValueError("work_area_centre must be a finite (3,) vector")
-    dists = [np.linalg.norm(points[c].mean(axis=0) - centre) for c in supported]
-    chosen = supported[int(np.argmin(dists))]
-    chosen = np.sort(chosen)
+        k = int(np.argmin([np.linalg.norm(points[c].mean(axis=0) - centre) for c in supported]))
+    chosen = [supported[k]]
+    tree = cKDTree(points[supported[k]])
+    for j, c in enumerate(supported):
+        if j != k and np.min(tree.query(points[c], k=1)[0]) <= merge_distance:
+            chosen.append(c)
+    chosen = np.sort(np.concatenate(chosen))
     return Segmentation(points[chosen], chosen, plane, clusters)

@@ -24,10 +24,10 @@ import pybullet as p
 from .assets import (
     baxter_urdf_path,
     example_robot_data_share,
-    silence_stdout,
     object_collision_path,
     object_mesh,
     object_visual_path,
+    silence_stdout,
 )
 from .camera import (
     CameraIntrinsics,

@@ -1,0 +1,127 @@
+"""Tests of recon.perception: RANSAC table plane, KD-tree Euclidean clusters, object segmentation.
+
+Ground truth comes from the simulator (table geometry, segmentation mask) and scikit-learn's
+DBSCAN (single-linkage clusters), never from the code under test.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from recon.perception import Plane, euclidean_clusters, fit_plane_ransac, segment_object
+from recon.sim import PAPER_OBJECTS, Workcell, depth_to_points, transform_points
+from recon.sim.camera import valid_depth_mask
+from sklearn.cluster import DBSCAN
+
+
+@pytest.fixture(scope="module")
+def wc():
+    cell = Workcell("003_cracker_box", seed=0)
+    yield cell
+    cell.close()
+
+
+def _cloud(frame):
+    pts = transform_points(frame.world_from_camera, depth_to_points(frame.depth, frame.intrinsics))
+    labels = frame.object_mask_true[valid_depth_mask(frame.depth, frame.intrinsics)]
+    return pts, labels
+
+
+def _plane_errors(plane: Plane, top_z: float) -> tuple[float, float]:
+    angle = np.degrees(np.arccos(np.clip(plane.normal[2], -1.0, 1.0)))
+    height = -plane.offset / plane.normal[2]
+    return float(angle), float(abs(height - top_z))
+
+
+def test_ransac_synthetic_plane_with_outliers():
+    rng = np.random.default_rng(0)
+    normal = np.array([0.1, -0.2, 1.0])
+    normal /= np.linalg.norm(normal)
+    base = rng.uniform(-1, 1, (3000, 3))
+    on_plane = base - (base @ normal - 0.3)[:, None] * normal  # n.x = 0.3
+    on_plane += rng.normal(scale=0.001, size=on_plane.shape)
+    outliers = rng.uniform(-1, 1, (1500, 3))
+    pts = np.vstack([on_plane, outliers])
+    plane = fit_plane_ransac(pts, distance_threshold=0.004, seed=1, normal_hint=(0, 0, 1))
+    assert np.degrees(np.arccos(plane.normal @ normal)) < 0.2
+    assert plane.offset == pytest.approx(-0.3, abs=1e-3)
+    assert plane.inliers[:3000].mean() > 0.99
+    assert plane.inliers[3000:].mean() < 0.02
+    np.testing.assert_allclose(plane.signed_distance(on_plane[:10]), 0.0, atol=0.005)
+
+
+@pytest.mark.parametrize("noise", [False, True])
+def test_ransac_recovers_table_plane(wc, noise):
+    wc.depth_noise = noise
+    try:
+        wc.reset_object("021_bleach_cleanser", seed=4)
+        pts, _ = _cloud(wc.capture())
+    finally:
+        wc.depth_noise = False
+    plane = fit_plane_ransac(
+        pts, distance_threshold=0.01 if noise else 0.005, normal_hint=(0, 0, 1)
+    )
+    angle, offset = _plane_errors(plane, wc.table.top_z)
+    assert angle < 1.0
+    assert offset < 0.005
+    assert plane.normal[2] > 0
+
+
+def test_euclidean_clusters_match_dbscan_single_linkage():
+    rng = np.random.default_rng(2)
+    centres = rng.uniform(-0.5, 0.5, (6, 3))
+    pts = np.vstack([c + rng.normal(scale=0.01, size=(200, 3)) for c in centres])
+    pts = np.vstack([pts, rng.uniform(-0.6, 0.6, (100, 3))])
+    tol = 0.012
+    clusters = euclidean_clusters(pts, tolerance=tol, min_size=1)
+    labels = DBSCAN(eps=tol, min_samples=1).fit_predict(pts)
+    ours = {frozenset(c.tolist()) for c in clusters}
+    ref = {frozenset(np.nonzero(labels == k)[0].tolist()) for k in np.unique(labels)}
+    assert ours == ref
+    assert [len(c) for c in clusters] == sorted((len(c) for c in clusters), reverse=True)
+    big = euclidean_clusters(pts, tolerance=tol, min_size=50)
+    assert all(len(c) >= 50 for c in big) and len(big) >= 1
+    assert euclidean_clusters(np.zeros((0, 3))) == []
+
+
+@pytest.mark.parametrize("name", PAPER_OBJECTS)
+def test_segmentation_precision_recall_against_sim_mask(wc, name):
+    wc.reset_object(name, seed=5)
+    pts, labels = _cloud(wc.capture())
+    seg = segment_object(pts)
+    pred = np.zeros(len(pts), dtype=bool)
+    pred[seg.object_indices] = True
+    tp = np.sum(pred & labels)
+    precision, recall = tp / pred.sum(), tp / labels.sum()
+    assert precision >= 0.95, precision
+    assert recall >= 0.95, recall
+    np.testing.assert_array_equal(seg.object_points, pts[seg.object_indices])
+    angle, offset = _plane_errors(seg.table_plane, wc.table.top_z)
+    assert angle < 1.0 and offset < 0.005
+
+
+def test_segmentation_skips_the_hovering_arm(wc):
+    """The arm above the table is a cluster too, but it does not rest on the table."""
+    wc.reset_object("007_tuna_fish_can", seed=6)
+    frame = wc.capture()
+    pts, labels = _cloud(frame)
+    robot = frame.robot_mask[valid_depth_mask(frame.depth, frame.intrinsics)]
+    seg = segment_object(pts, work_area_centre=frame.world_from_gripper[:3, 3])
+    assert not robot[seg.object_indices].any()
+    assert labels[seg.object_indices].mean() > 0.95
+
+
+def test_bad_input_raises_value_error_naming_argument():
+    with pytest.raises(ValueError, match="points"):
+        fit_plane_ransac(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="points"):
+        fit_plane_ransac(np.full((10, 3), np.nan))
+    with pytest.raises(ValueError, match="distance_threshold"):
+        fit_plane_ransac(np.random.default_rng(0).random((10, 3)), distance_threshold=-1)
+    with pytest.raises(ValueError, match="tolerance"):
+        euclidean_clusters(np.zeros((5, 3)), tolerance=0)
+    with pytest.raises(ValueError, match="points_in_world"):
+        segment_object(np.zeros((5, 2)))
+    flat = np.column_stack([np.random.default_rng(1).random((500, 2)), np.zeros(500)])
+    with pytest.raises(ValueError, match="no cluster"):
+        segment_object(flat)
