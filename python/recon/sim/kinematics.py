@@ -236,6 +236,15 @@ class BaxterKinematics:
             raise RuntimeError("URDF chain to the right gripper lacks some arm joints")
         chain_links = [child for *_, child in self._chain]
         self._arm_link = [chain_links[self._chain_arm_index.index(k)] for k in range(7)]
+        # fused fixed transforms: previous arm joint frame -> next joint frame, last -> tip
+        self._fixed_before = []
+        fused = np.eye(4)
+        for (_, origin, _, _), k in zip(self._chain, self._chain_arm_index, strict=True):
+            fused = fused @ origin
+            if k >= 0:
+                self._fixed_before.append(fused)
+                fused = np.eye(4)
+        self._fixed_tip = fused
         sphere_links, sphere_local, sphere_radii = [], [], []
         for link, a, b, radius, count in _SPHERE_SEGMENTS:
             for t in np.linspace(0.0, 1.0, count):
@@ -251,6 +260,10 @@ class BaxterKinematics:
         for (_, _, _, child), k in zip(self._chain, self._chain_arm_index, strict=True):
             count += k >= 0
             self._chain_count[child] = count
+        # (s, 7) True where joint k does not move sphere s
+        self._sphere_mask = np.array(
+            [[k >= self._chain_count[link] for k in range(7)] for link in self._sphere_links]
+        )
         for name, value in LEFT_ARM_PARK.items():
             p.resetJointState(self.robot_id, names[name], value, physicsClientId=cid)
         self._q_cache: np.ndarray | None = None
@@ -287,32 +300,48 @@ class BaxterKinematics:
         return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
 
     def _set(self, q: np.ndarray) -> None:
-        """Forward kinematics of the chain at ``q`` (numpy; cached for the last ``q``)."""
+        """Forward kinematics of the arm links at ``q`` (numpy; cached for the last ``q``)."""
         if self._q_cache is not None and np.array_equal(self._q_cache, q):
             return
+        frames = {}
+        pose = np.eye(4)
+        cos, sin = np.cos(q), np.sin(q)
+        for k in range(7):
+            pose = pose @ self._fixed_before[k]
+            c0 = pose[:3, 0].copy()
+            pose[:3, 0] = cos[k] * c0 + sin[k] * pose[:3, 1]
+            pose[:3, 1] = cos[k] * pose[:3, 1] - sin[k] * c0
+            frames[self._arm_link[k]] = pose
+        frames[_GRIPPER_BASE_LINK] = pose @ self._fixed_tip
+        self._frames = frames
+        arm = [frames[name] for name in self._arm_link]
+        self._axes = np.array([f[:3, 2] for f in arm])  # every arm joint turns about its z
+        self._origins = np.array([f[:3, 3] for f in arm])
+        self._q_cache = np.array(q, dtype=np.float64)
+
+    def _chain_frames(self, q: np.ndarray) -> dict[str, np.ndarray]:
+        """World frames of every link on the root -> gripper chain (slow path)."""
         frames = {}
         pose = np.eye(4)
         for (_, origin, _, child), k in zip(self._chain, self._chain_arm_index, strict=True):
             pose = pose @ origin
             if k >= 0:
                 c, s = np.cos(q[k]), np.sin(q[k])
-                rot = np.array(
-                    [[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
-                )
-                pose = pose @ rot
+                pose = pose @ np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
             frames[child] = pose
-        self._frames = frames
-        self._q_cache = np.array(q, dtype=np.float64)
+        return frames
 
     def _point_jacobian(self, q: np.ndarray, link: str, point: np.ndarray) -> np.ndarray:
         """(6, 7) [linear; angular] Jacobian of a world point rigidly attached to ``link``."""
         self._set(q)
+        n = self._chain_count[link]
         jac = np.zeros((6, 7))
-        for k in range(self._chain_count[link]):
-            frame = self._frames[self._arm_link[k]]
-            axis = frame[:3, 2]  # every Baxter arm joint turns about its child link's z axis
-            jac[:3, k] = np.cross(axis, point - frame[:3, 3])
-            jac[3:, k] = axis
+        axes = self._axes[:n]
+        r = point - self._origins[:n]
+        jac[0, :n] = axes[:, 1] * r[:, 2] - axes[:, 2] * r[:, 1]
+        jac[1, :n] = axes[:, 2] * r[:, 0] - axes[:, 0] * r[:, 2]
+        jac[2, :n] = axes[:, 0] * r[:, 1] - axes[:, 1] * r[:, 0]
+        jac[3:, :n] = axes.T
         return jac
 
     # ------------------------------------------------------------------ public API
@@ -326,10 +355,10 @@ class BaxterKinematics:
             E.g. ``"right_wrist"`` or ``"right_gripper_base_link"``.
         """
         q = self.check_q(q)
-        self._set(q)
-        if link_name not in self._frames:
-            raise ValueError(f"unknown link_name {link_name!r}; valid: {', '.join(self._frames)}")
-        return self._frames[link_name].copy()
+        frames = self._chain_frames(q)
+        if link_name not in frames:
+            raise ValueError(f"unknown link_name {link_name!r}; valid: {', '.join(frames)}")
+        return frames[link_name]
 
     def gripper_pose(self, q: np.ndarray) -> np.ndarray:
         """``world_from_gripper`` (4, 4) at joint angles ``q`` (7,), radians."""
@@ -385,12 +414,15 @@ class BaxterKinematics:
         """
         q = self.check_q(q)
         self._set(q)
-        centres = np.empty((len(self._sphere_links), 3))
-        jacs = np.empty((len(self._sphere_links), 3, 7))
-        for i, (link, local) in enumerate(zip(self._sphere_links, self._sphere_local, strict=True)):
-            frame = self._frames[link]
-            centres[i] = frame[:3, :3] @ local + frame[:3, 3]
-            jacs[i] = self._point_jacobian(q, link, centres[i])[:3]
+        frames = [self._frames[link] for link in self._sphere_links]
+        rot = np.array([f[:3, :3] for f in frames])
+        centres = np.einsum("sij,sj->si", rot, self._sphere_local) + np.array(
+            [f[:3, 3] for f in frames]
+        )
+        r = centres[:, None, :] - self._origins[None, :, :]  # (s, 7, 3)
+        cross = np.cross(np.broadcast_to(self._axes, r.shape), r)
+        cross[self._sphere_mask] = 0.0
+        jacs = np.transpose(cross, (0, 2, 1))
         return centres, self._sphere_radii.copy(), jacs
 
     def gripper_mesh(self, finger_position: float | None = None) -> trimesh.Trimesh:
