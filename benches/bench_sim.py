@@ -44,15 +44,21 @@ def bench_capture(repeats: int) -> None:
 
         def raw(wc=wc):
             p.getCameraImage(
-                wc.camera_intrinsics.width, wc.camera_intrinsics.height, viewMatrix=wc._view,
-                projectionMatrix=wc._proj, renderer=p.ER_TINY_RENDERER, shadow=0,
+                wc.camera_intrinsics.width,
+                wc.camera_intrinsics.height,
+                viewMatrix=wc._view,
+                projectionMatrix=wc._proj,
+                renderer=p.ER_TINY_RENDERER,
+                shadow=0,
                 physicsClientId=wc.client_id,
             )
 
         t_ours = _best(wc.capture, repeats)
         t_raw = _best(raw, repeats)
-        print(f"  {size[0]:>4}x{size[1]:<5} {1 / t_ours:>10.2f} {1 / t_raw:>15.2f} "
-              f"{t_ours / t_raw:>6.2f}")
+        print(
+            f"  {size[0]:>4}x{size[1]:<5} {1 / t_ours:>10.2f} {1 / t_raw:>15.2f} "
+            f"{t_ours / t_raw:>6.2f}"
+        )
         wc.close()
 
 
@@ -65,8 +71,10 @@ def bench_clusters(repeats: int) -> None:
     above = pts[(plane.signed_distance(pts) > 0.005) & (plane.signed_distance(pts) < 0.45)]
     t_ours = _best(lambda: euclidean_clusters(above, 0.01, min_size=1), max(1, repeats // 3))
     t_ref = _best(lambda: DBSCAN(eps=0.01, min_samples=1).fit(above), max(1, repeats // 3))
-    print(f"euclidean clusters on {len(above)} points above the table: ours {t_ours * 1e3:.0f} ms,"
-          f" DBSCAN {t_ref * 1e3:.0f} ms, ratio ours/DBSCAN {t_ours / t_ref:.2f}")
+    print(
+        f"euclidean clusters on {len(above)} points above the table: ours {t_ours * 1e3:.0f} ms,"
+        f" DBSCAN {t_ref * 1e3:.0f} ms, ratio ours/DBSCAN {t_ours / t_ref:.2f}"
+    )
 
 
 def bench_jacobian(repeats: int) -> None:
@@ -89,13 +97,16 @@ def bench_jacobian(repeats: int) -> None:
                 p.resetJointState(rid, int(j), float(v), physicsClientId=cid)
             full = [s[0] for s in p.getJointStates(rid, movable, physicsClientId=cid)]
             zero = [0.0] * len(full)
-            p.calculateJacobian(rid, link, [0.0, 0.0, 0.1177], full, zero, zero,
-                                physicsClientId=cid)
+            p.calculateJacobian(
+                rid, link, [0.0, 0.0, 0.1177], full, zero, zero, physicsClientId=cid
+            )
 
     t_ours = _best(ours, repeats) / len(qs)
     t_ref = _best(pybullet_jac, repeats) / len(qs)
-    print(f"gripper Jacobian: ours {t_ours * 1e6:.0f} us, pybullet {t_ref * 1e6:.0f} us, "
-          f"ratio ours/pybullet {t_ours / t_ref:.2f}")
+    print(
+        f"gripper Jacobian: ours {t_ours * 1e6:.0f} us, pybullet {t_ref * 1e6:.0f} us, "
+        f"ratio ours/pybullet {t_ours / t_ref:.2f}"
+    )
     kin.close()
 
 

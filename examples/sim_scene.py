@@ -40,15 +40,19 @@ def main() -> None:
     seg = segment_object(points_in_world, plane_threshold=0.01 if args.noise else 0.005)
     n = len(seg.object_points)
     normal = seg.table_plane.normal
-    print(f"perception: {len(points_in_world)} points, table normal {np.round(normal, 4)}, "
-          f"{len(seg.clusters)} clusters, object cluster {n} points")
+    print(
+        f"perception: {len(points_in_world)} points, table normal {np.round(normal, 4)}, "
+        f"{len(seg.clusters)} clusters, object cluster {n} points"
+    )
 
     traj, reason = wc.scripted_top_grasp()
     if traj is None:
         raise SystemExit(f"no scripted grasp: {reason}")
     grasp = wc.execute_grasp(traj)
-    print(f"grasp: success={grasp.success} ({grasp.reason}), lift {grasp.lift_m * 100:.1f} cm, "
-          f"jaw opening {2 * wc.kin.jaw_half_gap(max(grasp.finger_position, 0.0)) * 100:.1f} cm")
+    print(
+        f"grasp: success={grasp.success} ({grasp.reason}), lift {grasp.lift_m * 100:.1f} cm, "
+        f"jaw opening {2 * wc.kin.jaw_half_gap(max(grasp.finger_position, 0.0)) * 100:.1f} cm"
+    )
     lifted = wc.capture()
 
     fig, axes = plt.subplots(2, 2, figsize=(12, 9))
@@ -63,7 +67,8 @@ def main() -> None:
     fig.colorbar(im, ax=ax, label="depth (m)")
     ax.set_title("metric depth")
     ax = axes[1, 0]
-    sub = points_in_world[::20]
+    rng = np.random.default_rng(0)
+    sub = points_in_world[rng.choice(len(points_in_world), 8000, replace=False)]
     ax.scatter(sub[:, 0], sub[:, 1], s=0.2, c="0.6")
     ax.scatter(seg.object_points[:, 0], seg.object_points[:, 1], s=0.5, c="lime")
     ax.set_xlim(0.2, 1.4)

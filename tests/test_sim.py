@@ -439,3 +439,30 @@ def test_transition_captures_rigidly_carried_object_and_place(wc):
     lowest = (wc.object_mesh_ycb.vertices @ obj[:3, :3].T + obj[:3, 3])[:, 2].min()
     assert lowest == pytest.approx(wc.table.top_z, abs=0.01)
     assert not wc.place().success
+
+
+def test_link_clearance_against_brute_force(kin):
+    rng = np.random.default_rng(8)
+    q = _random_q(kin, rng, 1)[0]
+    table = TableBox(
+        centre=np.array([0.8, -0.25, -0.55]), half_extents=np.array([0.45, 0.75, 0.39])
+    )
+    cloud = rng.uniform([0.3, -0.8, -0.2], [1.0, 0.3, 0.5], (500, 3))
+    clear, jac = kin.link_clearance(q, table=table, points=cloud)
+    centres, radii, _ = kin.collision_spheres(q)
+    brute_cloud = np.linalg.norm(centres[:, None] - cloud[None], axis=2).min(axis=1) - radii
+    box = trimesh.creation.box(extents=2 * table.half_extents)
+    box.apply_translation(table.centre)
+    brute_table = -trimesh.proximity.signed_distance(box, centres) - radii
+    np.testing.assert_allclose(clear, np.minimum(brute_cloud, brute_table), atol=1e-6)
+    eps = 1e-6
+    for k in range(7):
+        dq = np.zeros(7)
+        dq[k] = eps
+        num = (
+            kin.link_clearance(q + dq, table, cloud)[0]
+            - kin.link_clearance(q - dq, table, cloud)[0]
+        ) / (2 * eps)
+        np.testing.assert_allclose(jac[:, k], num, atol=1e-5)
+    with pytest.raises(ValueError, match="table"):
+        kin.link_clearance(q)

@@ -12,8 +12,9 @@ Changes made to the Baxter URDF (in the generated copy only; the installed file 
 * The right electric gripper's finger travel is widened from 0.020833 m to
   :data:`FINGER_TRAVEL` per finger (``r_gripper_l_finger_joint`` upper limit,
   ``r_gripper_r_finger_joint`` lower limit). Stock travel opens the jaws to ~4.8 cm between the
-  pads, too narrow for e.g. the cracker box or the pudding box; the real gripper accepts fingers
-  in wider slots, so a wider range is a fair stand-in.
+  pads, too narrow for e.g. the cracker box or the pudding box; with 0.06 m per finger they open
+  to ~12.7 cm (the widest of the paper's objects across its narrowest chord is the pudding box,
+  ~9 cm). The real gripper accepts fingers in wider slots, so a wider range is a fair stand-in.
 * A kinematics-only variant drops every ``<visual>`` and ``<collision>`` element so a private
   kinematics client loads in milliseconds instead of seconds.
 """

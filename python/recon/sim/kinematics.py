@@ -425,6 +425,52 @@ class BaxterKinematics:
         jacs = np.transpose(cross, (0, 2, 1))
         return centres, self._sphere_radii.copy(), jacs
 
+    def link_clearance(
+        self,
+        q: np.ndarray,
+        table=None,
+        points: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Signed clearance of each collision sphere from the table box and/or a point cloud.
+
+        For the collision constraint ``C(theta, X) >= 0``: per sphere, the smallest of
+        ``table.signed_distance(centre) - radius`` and ``min_j |centre - x_j| - radius``.
+
+        Parameters
+        ----------
+        q : (7,) float64, radians
+        table : TableBox or None
+        points : (n, 3) float64 or None, metres, world frame (obstacle points)
+
+        Returns
+        -------
+        clearance : (s,) float64, metres (negative = penetration)
+        jacobian : (s, 7) float64, d clearance / d q
+        """
+        if table is None and points is None:
+            raise ValueError("link_clearance needs table and/or points")
+        centres, radii, jacs = self.collision_spheres(q)
+        best = np.full(len(centres), np.inf)
+        grad = np.zeros_like(centres)
+        if table is not None:
+            best = table.signed_distance(centres) - radii
+            grad = table.gradient(centres)
+        if points is not None:
+            points = np.asarray(points, dtype=np.float64)
+            if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+                raise ValueError("points must be a finite (n, 3) array")
+            if len(points):
+                from scipy.spatial import cKDTree
+
+                dist, idx = cKDTree(points).query(centres, k=1)
+                d = dist - radii
+                closer = d < best
+                diff = centres - points[idx]
+                norm = np.maximum(dist, 1e-12)[:, None]
+                best = np.where(closer, d, best)
+                grad = np.where(closer[:, None], diff / norm, grad)
+        return best, np.einsum("si,sij->sj", grad, jacs)
+
     def gripper_mesh(self, finger_position: float | None = None) -> trimesh.Trimesh:
         """Hand and fingers as one triangle mesh in the gripper frame (an occluder model).
 
