@@ -1,0 +1,138 @@
+"""Reconstruction metrics against the ground-truth mesh, in millimetres (DESIGN.md protocol).
+
+Both meshes must be in the same frame and in metres. Distances are point-to-surface distances
+measured with MeshLab's Hausdorff filter (``get_hausdorff_distance`` in pymeshlab), the tool
+the paper used (Section V): points are sampled on one mesh and the closest point on the other
+mesh's surface is found.
+
+Definitions (``R`` reconstruction, ``G`` ground truth, ``d(x, M)`` distance from x to surface M):
+
+* ``hausdorff_{mean,std,max}_mm``: statistics of d(x, G) over samples x on R, the paper's
+  one-directional Hausdorff distance (Fig. 5 plots mean and std).
+* ``reverse_hausdorff_{mean,std,max}_mm``: the same for samples on G measured against R.
+* ``chamfer_mm``: mean of the two directional means,
+  (mean_{x in R} d(x, G) + mean_{y in G} d(y, R)) / 2.
+* ``completeness_5mm``: share of samples on G with d(y, R) <= 5 mm (area-weighted when sampling
+  faces); ``completeness`` uses ``threshold_mm`` instead of 5 mm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+__all__ = ["directional_distances", "evaluate_reconstruction"]
+
+
+def _check_mesh(mesh: trimesh.Trimesh, name: str) -> trimesh.Trimesh:
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise ValueError(f"{name} must be a trimesh.Trimesh, got {type(mesh).__name__}")
+    if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
+        raise ValueError(f"{name} is empty (no faces)")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise ValueError(f"{name} has NaN or inf vertices")
+    if mesh.area <= 0:
+        raise ValueError(f"{name} has zero surface area")
+    return mesh
+
+
+def directional_distances(
+    sampled: trimesh.Trimesh,
+    target: trimesh.Trimesh,
+    n_samples: int = 20000,
+    sampling: str = "face",
+) -> np.ndarray:
+    """Distances from points sampled on ``sampled`` to the surface of ``target`` (MeshLab).
+
+    Parameters
+    ----------
+    sampled, target : trimesh.Trimesh, metres, same frame
+    n_samples : int
+        Number of samples (face sampling); with vertex sampling every vertex is used.
+    sampling : {"face", "vertex"}
+        "face": area-uniform samples on the triangles (MeshLab's Montecarlo face sampling);
+        "vertex": the mesh's vertices (MeshLab's default).
+
+    Returns
+    -------
+    distances : (k,) float64, metres
+    """
+    import pymeshlab
+
+    _check_mesh(sampled, "sampled")
+    _check_mesh(target, "target")
+    if sampling not in ("face", "vertex"):
+        raise ValueError(f"sampling must be 'face' or 'vertex', got {sampling!r}")
+    if int(n_samples) < 1:
+        raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.asarray(sampled.vertices, np.float64), sampled.faces))
+    ms.add_mesh(pymeshlab.Mesh(np.asarray(target.vertices, np.float64), target.faces))
+    before = ms.mesh_number()
+    diag = float(np.linalg.norm(np.ptp(np.vstack([sampled.bounds, target.bounds]), axis=0)))
+    ms.get_hausdorff_distance(
+        sampledmesh=0,
+        targetmesh=1,
+        savesample=True,
+        samplevert=sampling == "vertex",
+        sampleedge=False,
+        samplefauxedge=False,
+        sampleface=sampling == "face",
+        samplenum=int(n_samples) if sampling == "face" else len(sampled.vertices),
+        # every sample counts: MeshLab ignores samples beyond maxdist
+        maxdist=pymeshlab.PureValue(10.0 * diag + 1.0),
+    )
+    # savesample adds two layers: the samples (quality = distance) and their closest points
+    samples = ms.mesh(before)
+    distances = np.asarray(samples.vertex_scalar_array(), dtype=np.float64)
+    if distances.size == 0:
+        raise ValueError("MeshLab's Hausdorff filter returned no samples")
+    return distances
+
+
+def evaluate_reconstruction(
+    reconstruction: trimesh.Trimesh,
+    ground_truth: trimesh.Trimesh,
+    *,
+    threshold_mm: float = 5.0,
+    n_samples: int = 20000,
+    sampling: str = "face",
+) -> dict[str, float]:
+    """Metrics of ``reconstruction`` against ``ground_truth`` (same frame, metres) in mm.
+
+    Parameters
+    ----------
+    reconstruction, ground_truth : trimesh.Trimesh, metres, same frame
+    threshold_mm : float, completeness threshold (``completeness``), millimetres
+    n_samples : int, samples per direction
+    sampling : {"face", "vertex"}, see :func:`directional_distances`
+
+    Returns
+    -------
+    dict with hausdorff_mean_mm, hausdorff_std_mm, hausdorff_max_mm, hausdorff_rms_mm,
+    reverse_hausdorff_mean_mm, reverse_hausdorff_std_mm, reverse_hausdorff_max_mm, chamfer_mm,
+    completeness_5mm, completeness, completeness_threshold_mm (see the module docstring),
+    plus recon_area_m2, gt_area_m2, recon_watertight (0/1).
+    """
+    _check_mesh(reconstruction, "reconstruction")
+    _check_mesh(ground_truth, "ground_truth")
+    if not (np.isfinite(threshold_mm) and threshold_mm > 0):
+        raise ValueError(f"threshold_mm must be positive, got {threshold_mm}")
+    forward = directional_distances(reconstruction, ground_truth, n_samples, sampling) * 1e3
+    backward = directional_distances(ground_truth, reconstruction, n_samples, sampling) * 1e3
+    return {
+        "hausdorff_mean_mm": float(forward.mean()),
+        "hausdorff_std_mm": float(forward.std()),
+        "hausdorff_max_mm": float(forward.max()),
+        "hausdorff_rms_mm": float(np.sqrt(np.mean(forward**2))),
+        "reverse_hausdorff_mean_mm": float(backward.mean()),
+        "reverse_hausdorff_std_mm": float(backward.std()),
+        "reverse_hausdorff_max_mm": float(backward.max()),
+        "chamfer_mm": float(0.5 * (forward.mean() + backward.mean())),
+        "completeness_5mm": float(np.mean(backward <= 5.0)),
+        "completeness": float(np.mean(backward <= threshold_mm)),
+        "completeness_threshold_mm": float(threshold_mm),
+        "recon_area_m2": float(reconstruction.area),
+        "gt_area_m2": float(ground_truth.area),
+        "recon_watertight": float(reconstruction.is_watertight),
+    }
