@@ -265,6 +265,9 @@ def icp_point_to_plane(
     max_iterations: int = 20,
     max_distance: float = 0.01,
     tolerance: float = 1e-7,
+    damping: float = 1e-3,
+    source_normals: np.ndarray | None = None,
+    max_normal_angle: float = np.deg2rad(30.0),
 ) -> ICPResult:
     """Rigid point-to-plane ICP (Chen & Medioni; linearised Gauss-Newton, Low 2004).
 
@@ -280,6 +283,11 @@ def icp_point_to_plane(
     max_iterations : int
     max_distance : float, metres
     tolerance : float, stop when the update's translation + rotation (m + rad) is below it
+    damping : float, Levenberg damping relative to the mean diagonal of the normal equations
+    source_normals : (n, 3), optional
+        Unoriented normals of source; when given, pairs whose normals differ by more than
+        ``max_normal_angle`` (radians) are rejected. This keeps source points outside the
+        overlap from pulling towards the target's boundary (partial overlap).
 
     Returns
     -------
@@ -291,12 +299,22 @@ def icp_point_to_plane(
     if nrm.shape != tgt.shape:
         raise ValueError("target_normals must have the shape of target")
     transform = np.eye(4) if init is None else _as_transform(init, "init").copy()
+    src_n = None
+    if source_normals is not None:
+        src_n = _as_points(source_normals, "source_normals")
+        if src_n.shape != src.shape:
+            raise ValueError("source_normals must have the shape of source")
+    cos_max = float(np.cos(max_normal_angle))
     tree = cKDTree(tgt)
     rmse, inlier_fraction, converged, it = float("inf"), 0.0, False, 0
     for it in range(1, max_iterations + 1):  # noqa: B007
         moved = transform_points(transform, src)
         dist, idx = tree.query(moved, distance_upper_bound=max_distance)
         ok = np.isfinite(dist)
+        if src_n is not None:
+            rotated_n = src_n @ transform[:3, :3].T
+            cos = np.abs(np.einsum("ij,ij->i", rotated_n, nrm[np.minimum(idx, len(tgt) - 1)]))
+            ok &= cos >= cos_max
         inlier_fraction = float(ok.mean())
         if ok.sum() < 6:
             break
@@ -304,7 +322,10 @@ def icp_point_to_plane(
         a = np.hstack([np.cross(p, n), n])  # (k, 6): d/d[omega, t]
         b = -np.einsum("ij,ij->i", p - q, n)
         rmse = float(np.sqrt(np.mean(b**2)))
-        ata = a.T @ a + 1e-12 * np.eye(6)
+        ata = a.T @ a
+        # damping (Levenberg) keeps weakly constrained directions (e.g. sliding along a
+        # plane when the overlap is a single face) from drifting
+        ata = ata + damping * np.trace(ata) / 6.0 * np.eye(6) + 1e-12 * np.eye(6)
         x = np.linalg.solve(ata, a.T @ b)
         step = np.eye(4)
         step[:3, :3] = _rotation_from_vector(x[:3])
@@ -402,6 +423,7 @@ def fuse_clouds(
                 src,
                 model,
                 model_normals,
+                source_normals=estimate_normals(src, normal_k),
                 max_iterations=icp_iterations,
                 max_distance=icp_max_distance,
             )

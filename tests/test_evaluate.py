@@ -1,0 +1,78 @@
+"""Tests for recon.evaluate: analytic cases and an independent trimesh.proximity reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from recon.evaluate import directional_distances, evaluate_reconstruction
+
+
+def sphere(radius: float) -> trimesh.Trimesh:
+    return trimesh.creation.icosphere(subdivisions=5, radius=radius)
+
+
+def test_sphere_against_sphere_1mm_larger_is_1mm():
+    m = evaluate_reconstruction(sphere(0.05), sphere(0.051), n_samples=5000)
+    for key in ("hausdorff_mean_mm", "hausdorff_max_mm", "reverse_hausdorff_mean_mm",
+                "reverse_hausdorff_max_mm", "chamfer_mm"):
+        assert m[key] == pytest.approx(1.0, abs=0.02), key
+    assert m["hausdorff_std_mm"] < 0.02
+    assert m["completeness_5mm"] == 1.0
+
+
+def test_vertex_sampling_gives_the_same_on_spheres():
+    m = evaluate_reconstruction(sphere(0.05), sphere(0.051), sampling="vertex")
+    assert m["hausdorff_mean_mm"] == pytest.approx(1.0, abs=0.02)
+
+
+def test_completeness_threshold():
+    m = evaluate_reconstruction(sphere(0.05), sphere(0.057), n_samples=3000, threshold_mm=8.0)
+    assert m["completeness_5mm"] == 0.0
+    assert m["completeness"] == 1.0
+
+
+def test_agrees_with_trimesh_proximity_on_box_vs_sphere():
+    rec = trimesh.creation.box((0.09, 0.08, 0.07))
+    gt = sphere(0.05)
+    m = evaluate_reconstruction(rec, gt, n_samples=20000)
+    samples_r = trimesh.sample.sample_surface(rec, 20000, seed=0)[0]
+    samples_g = trimesh.sample.sample_surface(gt, 20000, seed=1)[0]
+    d_fwd = trimesh.proximity.closest_point(gt, samples_r)[1] * 1e3
+    d_bwd = trimesh.proximity.closest_point(rec, samples_g)[1] * 1e3
+    assert m["hausdorff_mean_mm"] == pytest.approx(d_fwd.mean(), rel=0.03)
+    assert m["hausdorff_std_mm"] == pytest.approx(d_fwd.std(), rel=0.05)
+    assert m["hausdorff_max_mm"] == pytest.approx(d_fwd.max(), rel=0.05)
+    assert m["reverse_hausdorff_mean_mm"] == pytest.approx(d_bwd.mean(), rel=0.03)
+    assert m["chamfer_mm"] == pytest.approx(0.5 * (d_fwd.mean() + d_bwd.mean()), rel=0.03)
+    assert m["completeness_5mm"] == pytest.approx(np.mean(d_bwd <= 5.0), abs=0.02)
+    # the directions differ on this pair: the metric is not symmetric
+    assert abs(m["hausdorff_mean_mm"] - m["reverse_hausdorff_mean_mm"]) > 1.0
+
+
+def test_half_reconstruction_completeness_matches_reference():
+    gt = sphere(0.05)
+    half = gt.submesh([np.nonzero(gt.triangles_center[:, 2] > 0)[0]], append=True)
+    m = evaluate_reconstruction(half, gt, n_samples=20000)
+    assert m["hausdorff_mean_mm"] < 0.05  # every reconstructed point lies on the GT
+    samples = trimesh.sample.sample_surface(gt, 20000, seed=2)[0]
+    d = trimesh.proximity.closest_point(half, samples)[1] * 1e3
+    assert m["completeness_5mm"] == pytest.approx(np.mean(d <= 5.0), abs=0.02)
+    assert 0.5 < m["completeness_5mm"] < 0.6
+
+
+def test_directional_distances_shape_and_units():
+    d = directional_distances(sphere(0.05), sphere(0.052), n_samples=1000)
+    assert d.shape == (1000,)
+    np.testing.assert_allclose(d, 0.002, atol=5e-5)
+
+
+def test_bad_input_names_the_argument():
+    with pytest.raises(ValueError, match="reconstruction"):
+        evaluate_reconstruction(trimesh.Trimesh(), sphere(0.05))
+    with pytest.raises(ValueError, match="ground_truth"):
+        evaluate_reconstruction(sphere(0.05), "not a mesh")
+    with pytest.raises(ValueError, match="threshold_mm"):
+        evaluate_reconstruction(sphere(0.05), sphere(0.05), threshold_mm=-1.0)
+    with pytest.raises(ValueError, match="sampling"):
+        directional_distances(sphere(0.05), sphere(0.05), sampling="edges")

@@ -1,0 +1,246 @@
+"""Tests for recon.reconstruct on synthetic depth images (analytic sphere, ray-cast box)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from recon.evaluate import evaluate_reconstruction
+from recon.reconstruct import (
+    backproject,
+    estimate_normals,
+    fuse_clouds,
+    fuse_frames,
+    icp_point_to_plane,
+    orient_normals,
+    poisson_reconstruct,
+    statistical_outlier_mask,
+    transform_points,
+    voxel_downsample,
+)
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+from sklearn.neighbors import NearestNeighbors
+
+K = np.array([[300.0, 0.0, 80.0], [0.0, 300.0, 60.0], [0.0, 0.0, 1.0]])
+W, H = 160, 120
+
+
+def look_at(eye: np.ndarray, target: np.ndarray | None = None) -> np.ndarray:
+    """object_from_camera of an OpenCV camera at ``eye`` looking at ``target``."""
+    target = np.zeros(3) if target is None else target
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    up = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.column_stack([x, y, z])
+    pose[:3, 3] = eye
+    return pose
+
+
+def pixel_rays(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True), d
+
+
+def sphere_depth(pose: np.ndarray, radius: float) -> np.ndarray:
+    """Analytic depth (z along the optical axis) of a sphere at the origin; inf = miss."""
+    dn, _ = pixel_rays(pose)
+    dirs = dn @ pose[:3, :3].T
+    o = pose[:3, 3]
+    b = dirs @ o
+    disc = b * b - (o @ o - radius**2)
+    t = -b - np.sqrt(np.maximum(disc, 0.0))
+    t[disc < 0] = np.inf
+    return t * dn[..., 2]
+
+
+def mesh_depth(pose: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
+    """Depth of a trimesh by trimesh's ray casting (independent of our back-projection)."""
+    dn, _ = pixel_rays(pose)
+    dirs = (dn @ pose[:3, :3].T).reshape(-1, 3)
+    origins = np.repeat(pose[:3, 3][None], len(dirs), axis=0)
+    locs, ray_idx, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+    depth = np.full(H * W, np.inf)
+    depth[ray_idx] = (locs - pose[:3, 3]) @ pose[:3, 2]
+    return depth.reshape(H, W)
+
+
+SIX_EYES = [np.array(e, float) * 0.4 for e in
+            [(1, 0, 0.1), (-1, 0, 0.1), (0.1, 1, 0), (0, -1, 0.1), (0.1, 0, 1), (0, 0.1, -1)]]
+
+
+def test_backproject_reprojects_to_pixels():
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.3, 1.0, (H, W))
+    depth[5, 7] = 0.0
+    depth[9, 11] = np.nan
+    mask = np.ones((H, W), bool)
+    mask[0] = False
+    pts = backproject(depth, K, mask)
+    assert len(pts) == H * W - W - 2
+    proj = pts @ K.T
+    uv = proj[:, :2] / proj[:, 2:]
+    v, u = np.nonzero(mask & np.isfinite(depth) & (depth > 0))
+    np.testing.assert_allclose(uv, np.column_stack([u, v]), atol=1e-9)
+    np.testing.assert_allclose(pts[:, 2], depth[v, u])
+
+
+def test_backproject_rejects_bad_input():
+    with pytest.raises(ValueError, match="mask"):
+        backproject(np.ones((4, 4)), K, np.ones((3, 3), bool))
+    with pytest.raises(ValueError, match="intrinsics"):
+        backproject(np.ones((4, 4)), np.eye(2))
+    with pytest.raises(ValueError, match="depth"):
+        backproject(np.ones(4), K)
+
+
+def test_voxel_downsample_matches_independent_grouping():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-0.05, 0.05, (3000, 3))
+    attr = rng.normal(size=(3000, 2))
+    size = 0.01
+    down, attr_down = voxel_downsample(pts, size, attr)
+    groups: dict[tuple, list[int]] = {}
+    for i, key in enumerate(map(tuple, np.floor(pts / size).astype(int))):
+        groups.setdefault(key, []).append(i)
+    assert len(down) == len(groups)
+    expected = {k: (pts[v].mean(0), attr[v].mean(0)) for k, v in groups.items()}
+    for p, a in zip(down, attr_down, strict=True):
+        key = tuple(np.floor(p / size).astype(int))  # the mean stays inside its voxel
+        np.testing.assert_allclose(p, expected[key][0])
+        np.testing.assert_allclose(a, expected[key][1])
+
+
+def test_statistical_outlier_mask_matches_sklearn():
+    rng = np.random.default_rng(2)
+    pts = np.vstack([rng.normal(0, 0.01, (500, 3)), rng.uniform(0.2, 0.4, (10, 3))])
+    mask = statistical_outlier_mask(pts, k=8, std_ratio=1.5)
+    dist, _ = NearestNeighbors(n_neighbors=9).fit(pts).kneighbors(pts)
+    md = dist[:, 1:].mean(1)
+    np.testing.assert_array_equal(mask, md <= md.mean() + 1.5 * md.std())
+    assert not mask[500:].any()
+
+
+def test_normals_of_sphere_are_radial_and_oriented_to_camera():
+    pts = trimesh.sample.sample_surface(trimesh.creation.icosphere(4, radius=0.05), 4000,
+                                        seed=3)[0]
+    normals = estimate_normals(pts, k=15)
+    radial = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    assert np.all(np.abs(np.einsum("ij,ij->i", normals, radial)) > 0.98)
+    eye = np.array([0.0, 0.0, 0.5])
+    oriented = orient_normals(normals, eye - pts)
+    assert np.all(np.einsum("ij,ij->i", oriented, eye - pts) >= 0)
+    np.testing.assert_allclose(np.abs(oriented), np.abs(normals))
+
+
+def test_icp_recovers_a_known_perturbation():
+    box = trimesh.creation.box((0.12, 0.08, 0.05))
+    target = trimesh.sample.sample_surface(box, 6000, seed=4)[0]
+    normals = estimate_normals(target, 12)
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.from_rotvec([0.03, -0.04, 0.05]).as_matrix()
+    truth[:3, 3] = [0.004, -0.003, 0.002]
+    source = transform_points(np.linalg.inv(truth),
+                              trimesh.sample.sample_surface(box, 3000, seed=5)[0])
+    res = icp_point_to_plane(source, target, normals, max_iterations=40, max_distance=0.02)
+    err = np.linalg.inv(truth) @ res.target_from_source
+    assert np.linalg.norm(err[:3, 3]) < 5e-4
+    assert Rotation.from_matrix(err[:3, :3]).magnitude() < np.deg2rad(0.3)
+    assert res.inlier_fraction > 0.95
+
+
+def test_fuse_and_poisson_sphere_from_six_views():
+    radius = 0.05
+    poses = np.array([look_at(e) for e in SIX_EYES])
+    rng = np.random.default_rng(6)
+    depths = [sphere_depth(p, radius) + rng.normal(0, 5e-4, (H, W)) for p in poses]
+    fused = fuse_frames(depths, K, poses, voxel_size=0.002, icp=True)
+    radial_error = np.abs(np.linalg.norm(fused.points_in_object, axis=1) - radius)
+    assert np.median(radial_error) < 1e-3
+    outward = np.einsum("ij,ij->i", fused.normals_in_object,
+                        fused.points_in_object / np.linalg.norm(fused.points_in_object, axis=1,
+                                                                keepdims=True))
+    assert np.mean(outward > 0.9) > 0.98
+    mesh = poisson_reconstruct(fused.points_in_object, fused.normals_in_object, depth=7,
+                               trim="none")
+    assert mesh.is_watertight
+    metrics = evaluate_reconstruction(mesh, trimesh.creation.icosphere(5, radius=radius),
+                                      n_samples=5000)
+    assert metrics["hausdorff_mean_mm"] < 2.0
+    assert metrics["completeness_5mm"] > 0.99
+
+
+def test_fuse_frames_with_masks_and_pose_noise_icp_undoes_it():
+    """An asymmetric object (box + ball + cylinder) seen from an arc of 6 cameras whose poses
+    carry ~2 mm / ~1 deg errors: frame-to-model ICP undoes most of each error."""
+    box = trimesh.creation.box((0.10, 0.07, 0.05))
+    ball = trimesh.creation.icosphere(3, radius=0.03)
+    ball.apply_translation([0.04, 0.03, 0.03])
+    cyl = trimesh.creation.cylinder(0.015, 0.08)
+    cyl.apply_translation([-0.03, -0.02, 0.04])
+    obj = trimesh.util.concatenate([box, ball, cyl])
+    angles = np.deg2rad([0, 40, 80, 120, 160, 200])
+    eyes = [0.45 * np.array([np.cos(a), np.sin(a), 0.6]) for a in angles]
+    poses = np.array([look_at(e) for e in eyes])
+    depths = [mesh_depth(p, obj) for p in poses]
+    masks = [np.isfinite(d) for d in depths]
+    rng = np.random.default_rng(7)
+    noisy = poses.copy()
+    deltas = [np.eye(4)]
+    for i in range(1, len(noisy)):
+        delta = np.eye(4)
+        delta[:3, :3] = Rotation.from_rotvec(rng.normal(0, 1, 3) * np.deg2rad(0.6)).as_matrix()
+        delta[:3, 3] = rng.normal(0, 0.002, 3)
+        noisy[i] = delta @ noisy[i]
+        deltas.append(delta)
+    dense = trimesh.sample.sample_surface(obj, 100000, seed=0)[0]
+    surface = dense[::50]
+    mean_dist = {}
+    for icp in (False, True):
+        fused = fuse_frames(depths, K, noisy, masks, voxel_size=0.002, icp=icp,
+                            icp_max_distance=0.008)
+        mean_dist[icp] = float(np.mean(cKDTree(dense).query(fused.points_in_object)[0]))
+    for i in range(1, len(poses)):
+        # the correction should undo the pose error: corrections[i] @ deltas[i] ~ identity
+        before = np.linalg.norm(transform_points(deltas[i], surface) - surface, axis=1).mean()
+        residual = fused.icp_corrections[i] @ deltas[i]
+        after = np.linalg.norm(transform_points(residual, surface) - surface, axis=1).mean()
+        assert after < 0.5 * before, (i, before, after)
+    assert all(entry["accepted"] == 1.0 for entry in fused.icp)
+    assert mean_dist[True] < 0.5 * mean_dist[False]
+
+
+def test_poisson_distance_trim_removes_unsupported_surface():
+    """A hemisphere of points: the Poisson surface bulges over the open side (to the octree's
+    bounding box); trimming by distance keeps only surface near the points."""
+    sphere = trimesh.creation.icosphere(4, radius=0.05)
+    pts, fi = trimesh.sample.sample_surface(sphere, 6000, seed=8)
+    keep = pts[:, 2] > 0
+    pts, normals = pts[keep], sphere.face_normals[fi][keep]
+    closed = poisson_reconstruct(pts, normals, depth=7, trim="none")
+    trimmed = poisson_reconstruct(pts, normals, depth=7, trim="distance", trim_distance=0.005)
+    assert trimmed.area < 0.8 * closed.area
+    _, dist, _ = trimesh.proximity.closest_point(sphere, trimmed.vertices)
+    assert np.max(dist) < 0.01
+    dens = poisson_reconstruct(pts, normals, depth=7, trim="density", trim_density_quantile=0.3)
+    assert dens.area < closed.area
+    assert "density" in closed.vertex_attributes
+
+
+def test_fuse_clouds_and_poisson_reject_bad_input():
+    with pytest.raises(ValueError, match="camera_centres_in_object"):
+        fuse_clouds([np.zeros((5, 3))], np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"clouds_in_object\[0\]"):
+        fuse_clouds([np.full((5, 3), np.nan)], np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="points"):
+        poisson_reconstruct(np.zeros((5, 2)), np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="trim"):
+        poisson_reconstruct(np.random.default_rng(0).normal(size=(50, 3)),
+                            np.ones((50, 3)), trim="bogus")
+    with pytest.raises(ValueError, match="object_from_camera"):
+        fuse_frames([np.ones((4, 4))], K, np.eye(4)[None].repeat(2, 0))
