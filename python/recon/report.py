@@ -1,0 +1,390 @@
+"""Tables and figures of a sweep: results CSV/Markdown, Fig. 5-style bars, Fig. 6-style gallery.
+
+Aggregation: per (object, planner) the successful runs' values are averaged over seeds
+(``mean``) with their standard deviation over seeds (``std``, population, 0 for one seed).
+The bar chart plots, like the paper's Fig. 5, the mean one-directional Hausdorff distance
+reconstruction -> ground truth with an error bar of the spread of that distance over the
+reconstruction's surface (``hausdorff_std_mm``, averaged over seeds); the per-seed means are
+drawn as dots so that the seed-to-seed spread is visible too.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "SUMMARY_METRICS",
+    "plot_bars",
+    "plot_gallery",
+    "render_mesh",
+    "summarise",
+    "write_report",
+]
+
+#: Metrics aggregated in the tables (lower is better except completeness).
+SUMMARY_METRICS: tuple[str, ...] = (
+    "hausdorff_mean_mm",
+    "hausdorff_std_mm",
+    "hausdorff_max_mm",
+    "reverse_hausdorff_mean_mm",
+    "chamfer_mm",
+    "completeness_5mm",
+    "entropy_planned",
+    "n_frames",
+)
+
+RUN_COLUMNS: tuple[str, ...] = (
+    "object",
+    "planner",
+    "seed",
+    "success",
+    "failure_reason",
+    *SUMMARY_METRICS,
+    "time_total_s",
+)
+
+PLANNER_COLOURS = {"recon-aware": "#1f77b4", "rotate-180": "#ff7f0e", "direct": "#2ca02c"}
+
+
+def _number(value: Any) -> float | None:
+    if isinstance(value, bool) or value is None:
+        return None
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _ordered(values: Sequence[str], preferred: Sequence[str] | None) -> list[str]:
+    seen = list(dict.fromkeys(values))
+    if preferred is None:
+        return seen
+    return [v for v in preferred if v in seen] + [v for v in seen if v not in preferred]
+
+
+def summarise(
+    rows: Sequence[dict[str, Any]],
+    objects: Sequence[str] | None = None,
+    planners: Sequence[str] | None = None,
+) -> list[dict[str, Any]]:
+    """Mean and std over seeds per (object, planner).
+
+    Parameters
+    ----------
+    rows : metrics dicts of runs (keys as in metrics.json)
+
+    Returns
+    -------
+    list of dicts: object, planner, n_runs, n_success, and ``<metric>_mean`` /
+    ``<metric>_std`` for each of SUMMARY_METRICS (None without successful runs)
+    """
+    objs = _ordered([r["object"] for r in rows], objects)
+    plans = _ordered([r["planner"] for r in rows], planners)
+    out = []
+    for obj in objs:
+        for plan in plans:
+            group = [r for r in rows if r["object"] == obj and r["planner"] == plan]
+            if not group:
+                continue
+            ok = [r for r in group if r.get("success")]
+            entry: dict[str, Any] = {
+                "object": obj,
+                "planner": plan,
+                "n_runs": len(group),
+                "n_success": len(ok),
+            }
+            for metric in SUMMARY_METRICS:
+                vals = [v for v in (_number(r.get(metric)) for r in ok) if v is not None]
+                entry[f"{metric}_mean"] = float(np.mean(vals)) if vals else None
+                entry[f"{metric}_std"] = float(np.std(vals)) if vals else None
+                entry[f"{metric}_values"] = vals
+            out.append(entry)
+    return out
+
+
+def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(header)
+        writer.writerows(rows)
+    tmp.replace(path)
+
+
+def _fmt(mean: float | None, std: float | None, digits: int = 2) -> str:
+    if mean is None:
+        return "n/a"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _markdown(summary: list[dict[str, Any]], objects: list[str], planners: list[str]) -> str:
+    lookup = {(s["object"], s["planner"]): s for s in summary}
+    lines = []
+    for metric, title, digits, better in (
+        ("hausdorff_mean_mm", "Hausdorff distance reconstruction → ground truth, mean (mm)",
+         2, min),
+        ("hausdorff_std_mm", "Hausdorff distance reconstruction → ground truth, std over the "
+         "surface (mm)", 2, None),
+        ("reverse_hausdorff_mean_mm", "Hausdorff distance ground truth → reconstruction, "
+         "mean (mm)", 2, min),
+        ("chamfer_mm", "Chamfer distance (mean of the two directional means, mm)", 2, min),
+        ("completeness_5mm", "Completeness (share of ground truth within 5 mm)", 3, max),
+    ):
+        lines += [f"### {title}", "", "Mean ± std over seeds; (successful runs / runs); "
+                  "**bold** = best mean per object.", ""]
+        lines.append("| object | " + " | ".join(planners) + " |")
+        lines.append("|---|" + "---|" * len(planners))
+        wins = dict.fromkeys(planners, 0)
+        for obj in objects:
+            cells, means = [], {}
+            for plan in planners:
+                s = lookup.get((obj, plan))
+                if s is None:
+                    cells.append("—")
+                    continue
+                m = s[f"{metric}_mean"]
+                if m is not None:
+                    means[plan] = m
+                cells.append(f"{_fmt(m, s[f'{metric}_std'], digits)} "
+                             f"({s['n_success']}/{s['n_runs']})")
+            if better is not None and means:
+                best = better(means, key=means.get)
+                wins[best] += 1
+                cells[planners.index(best)] = f"**{cells[planners.index(best)]}**"
+            lines.append(f"| {obj} | " + " | ".join(cells) + " |")
+        if better is not None:
+            lines += ["", "Best on: " + ", ".join(f"{p} {n}" for p, n in wins.items())
+                      + " objects."]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_bars(
+    summary: list[dict[str, Any]],
+    path: Path,
+    objects: list[str],
+    planners: list[str],
+    metric: str = "hausdorff_mean_mm",
+    error_metric: str | None = "hausdorff_std_mm",
+) -> Path:
+    """Grouped bar chart (objects x planners) with error bars, like the paper's Fig. 5 (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    lookup = {(s["object"], s["planner"]): s for s in summary}
+    width = 0.8 / max(len(planners), 1)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(objects) + 2), 4.2))
+    x = np.arange(len(objects))
+    for j, plan in enumerate(planners):
+        heights, errors, dots_x, dots_y = [], [], [], []
+        for i, obj in enumerate(objects):
+            s = lookup.get((obj, plan))
+            h = s[f"{metric}_mean"] if s else None
+            heights.append(np.nan if h is None else h)
+            e = s[f"{error_metric}_mean"] if (s and error_metric) else None
+            errors.append(0.0 if e is None else e)
+            for v in (s[f"{metric}_values"] if s else []):
+                dots_x.append(x[i] + (j - (len(planners) - 1) / 2) * width)
+                dots_y.append(v)
+        pos = x + (j - (len(planners) - 1) / 2) * width
+        ax.bar(pos, heights, width, yerr=errors, capsize=2, label=plan,
+               color=PLANNER_COLOURS.get(plan), alpha=0.85, error_kw={"linewidth": 0.8})
+        ax.scatter(dots_x, dots_y, s=6, color="k", zorder=3)
+    ax.set_xticks(x)
+    ax.set_xticklabels([o.split("_", 1)[-1].replace("_", " ") for o in objects], rotation=35,
+                       ha="right", fontsize=8)
+    ax.set_ylabel("Hausdorff distance recon → GT (mm)")
+    ax.set_title("Reconstruction error (bars: mean over seeds; error bars: spread over surface)",
+                 fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def _rotation(elevation: float, azimuth: float) -> np.ndarray:
+    """camera_from_object rotation of an orthographic view (radians); view along -z_cam."""
+    ca, sa, ce, se = np.cos(azimuth), np.sin(azimuth), np.cos(elevation), np.sin(elevation)
+    rz = np.array([[ca, sa, 0], [-sa, ca, 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, se, ce], [0, -ce, se]])
+    return rx @ rz
+
+
+def render_mesh(
+    mesh: Any,
+    size: int = 220,
+    elevation: float = np.deg2rad(25.0),
+    azimuth: float = np.deg2rad(35.0),
+    colour: Sequence[float] = (0.6, 0.7, 0.9),
+    n_points: int = 60_000,
+    extent: float | None = None,
+) -> np.ndarray:
+    """Depth-buffered, Lambert-shaded orthographic raster of a mesh (point splatting).
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    size : image width and height, pixels
+    elevation, azimuth : viewing direction, radians
+    colour : RGB in [0, 1]
+    n_points : surface samples splatted
+    extent : half width of the view, metres; default fits the mesh
+
+    Returns
+    -------
+    image : (size, size, 3) uint8, white background
+    """
+    import trimesh
+
+    image = np.ones((size, size, 3))
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        return (image * 255).astype(np.uint8)
+    points, face_idx = trimesh.sample.sample_surface(mesh, n_points, seed=0)
+    normals = mesh.face_normals[face_idx]
+    rot = _rotation(elevation, azimuth)
+    centre = mesh.bounds.mean(axis=0)
+    p = (points - centre) @ rot.T
+    n = normals @ rot.T
+    half = extent if extent is not None else float(np.abs(p[:, :2]).max()) * 1.05 + 1e-9
+    u = ((p[:, 0] / half + 1) * 0.5 * (size - 1)).round().astype(int)
+    v = ((1 - (p[:, 1] / half + 1) * 0.5) * (size - 1)).round().astype(int)
+    # 2 x 2 pixel footprint per sample closes the gaps between samples
+    u = np.concatenate([u, u + 1, u, u + 1])
+    v = np.concatenate([v, v, v + 1, v + 1])
+    p = np.tile(p, (4, 1))
+    n = np.tile(n, (4, 1))
+    ok = (u >= 0) & (u < size) & (v >= 0) & (v < size)
+    u, v, depth, n = u[ok], v[ok], p[ok, 2], n[ok]
+    pix = v * size + u
+    order = np.lexsort((-depth, pix))  # per pixel, the nearest (largest z) first
+    pix, first = np.unique(pix[order], return_index=True)
+    n = n[order][first]
+    light = np.array([0.3, 0.4, 0.87])
+    light /= np.linalg.norm(light)
+    shade = 0.25 + 0.75 * np.abs(n @ light)
+    flat = image.reshape(-1, 3)
+    flat[pix] = shade[:, None] * np.asarray(colour)[None]
+    return (np.clip(image, 0, 1) * 255).astype(np.uint8)
+
+
+def plot_gallery(
+    rows: Sequence[dict[str, Any]],
+    path: Path,
+    objects: list[str],
+    planners: list[str],
+    mesh_name: str = "reconstruction.ply",
+) -> Path:
+    """Grid of reconstructions, objects (rows) x planners (columns), like the paper's Fig. 6.
+
+    Each cell shows the successful run with the lowest seed; empty cells say why.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    import trimesh
+
+    fig, axes = plt.subplots(len(objects), len(planners),
+                             figsize=(2.2 * len(planners), 2.2 * len(objects)), squeeze=False)
+    for i, obj in enumerate(objects):
+        for j, plan in enumerate(planners):
+            ax = axes[i, j]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            runs = sorted((r for r in rows if r["object"] == obj and r["planner"] == plan),
+                          key=lambda r: r.get("seed") or 0)
+            ok = [r for r in runs if r.get("success") and r.get("run_dir")
+                  and (Path(r["run_dir"]) / mesh_name).exists()]
+            if ok:
+                run = ok[0]
+                mesh = trimesh.load(Path(run["run_dir"]) / mesh_name, force="mesh")
+                colour = PLANNER_COLOURS.get(plan, "#888888")
+                rgb = matplotlib.colors.to_rgb(colour)
+                ax.imshow(render_mesh(mesh, colour=rgb))
+                h = _number(run.get("hausdorff_mean_mm"))
+                label = f"seed {run['seed']}" + (f", {h:.1f} mm" if h is not None else "")
+                ax.set_xlabel(label, fontsize=7)
+            else:
+                reason = runs[0].get("failure_reason") if runs else "not run"
+                ax.text(0.5, 0.5, "\n".join(_wrap(str(reason or "no mesh"), 22)[:4]),
+                        ha="center", va="center", fontsize=6, transform=ax.transAxes)
+            if i == 0:
+                ax.set_title(plan, fontsize=9)
+            if j == 0:
+                ax.set_ylabel(obj.split("_", 1)[-1].replace("_", " "), fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _wrap(text: str, width: int) -> list[str]:
+    import textwrap
+
+    return textwrap.wrap(text, width) or [text]
+
+
+def write_report(
+    rows: Sequence[dict[str, Any]],
+    out_dir: str | Path,
+    objects: Sequence[str] | None = None,
+    planners: Sequence[str] | None = None,
+) -> dict[str, Path]:
+    """Write results_runs.csv, results.csv, results.md, fig_hausdorff.png, fig_gallery.png.
+
+    Returns
+    -------
+    dict name -> path of the files written (figures only when some run succeeded)
+    """
+    out = Path(out_dir)
+    rows = list(rows)
+    objs = _ordered([r["object"] for r in rows], objects)
+    plans = _ordered([r["planner"] for r in rows], planners)
+    outputs: dict[str, Path] = {}
+
+    run_rows = []
+    for r in rows:
+        timings = r.get("timings_s") if isinstance(r.get("timings_s"), dict) else {}
+        values = {**r, "time_total_s": timings.get("total")}
+        run_rows.append(["" if values.get(c) is None else values.get(c) for c in RUN_COLUMNS])
+    outputs["runs_csv"] = out / "results_runs.csv"
+    _write_csv(outputs["runs_csv"], RUN_COLUMNS, run_rows)
+
+    summary = summarise(rows, objs, plans)
+    header = ["object", "planner", "n_runs", "n_success"]
+    for metric in SUMMARY_METRICS:
+        header += [f"{metric}_mean", f"{metric}_std"]
+    outputs["summary_csv"] = out / "results.csv"
+    _write_csv(outputs["summary_csv"], header,
+               [["" if s.get(h) is None else s.get(h) for h in header] for s in summary])
+
+    failures = [r for r in rows if not r.get("success")]
+    md = ["# Results", "",
+          f"{len(rows)} runs, {len(rows) - len(failures)} successful, "
+          f"{len(objs)} objects x {len(plans)} planners.", "",
+          _markdown(summary, objs, plans)]
+    if failures:
+        md += ["### Failed runs", "", "| run | reason |", "|---|---|"]
+        md += [f"| {r['object']} / {r['planner']} / seed {r['seed']} | "
+               f"{str(r.get('failure_reason')).replace('|', '/')} |" for r in failures]
+        md.append("")
+    outputs["summary_md"] = out / "results.md"
+    tmp = out / ".results.md.tmp"
+    tmp.write_text("\n".join(md))
+    tmp.replace(outputs["summary_md"])
+
+    if any(r.get("success") for r in rows):
+        outputs["bars_png"] = plot_bars(summary, out / "fig_hausdorff.png", objs, plans)
+        outputs["gallery_png"] = plot_gallery(rows, out / "fig_gallery.png", objs, plans)
+    return outputs
