@@ -48,6 +48,7 @@ __all__ = [
     "apply_overrides",
     "config_from_dict",
     "config_to_dict",
+    "config_to_toml",
     "load_config",
     "parse_override",
 ]
@@ -262,6 +263,26 @@ def config_to_dict(config: Config) -> dict[str, dict[str, Any]]:
             values[f.name] = list(v) if isinstance(v, tuple) else v
         out[section.name] = values
     return out
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return repr(value)
+
+
+def config_to_toml(config: Config) -> str:
+    """TOML text of ``config`` (every section and key); ``load_config`` reads it back."""
+    lines = []
+    for section, values in config_to_dict(config).items():
+        lines.append(f"[{section}]")
+        lines += [f"{key} = {_toml_value(v)}" for key, v in values.items()]
+        lines.append("")
+    return "\n".join(lines)
 
 
 def _field_types(section_cls: type) -> dict[str, Any]:

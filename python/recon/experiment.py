@@ -4,6 +4,7 @@ Layout of a sweep folder ``out_dir``::
 
     out_dir/
       config.json                     the configuration of the sweep
+      sweep.json                      its objects, planners and seeds (the report's order)
       runs/<object>__<planner>__seed<k>/
           metrics.json                written last (tmp + rename): its presence = run finished
           ...                         the run's artifacts (meshes, trajectory, frames)
@@ -49,6 +50,7 @@ __all__ = [
     "execute_run",
     "ensure_writable_dir",
     "failure_metrics",
+    "normalise_metrics",
     "run_sweep",
     "write_json_atomic",
 ]
@@ -150,7 +152,8 @@ def failure_metrics(spec: RunSpec, reason: str, **extra: Any) -> dict[str, Any]:
     return metrics
 
 
-def _normalise(spec: RunSpec, metrics: Any) -> dict[str, Any]:
+def normalise_metrics(spec: RunSpec, metrics: Any) -> dict[str, Any]:
+    """Metrics with every required key, the run's identity, NaN/inf as None."""
     if not isinstance(metrics, dict):
         return failure_metrics(
             spec, f"run function returned {type(metrics).__name__}, expected dict"
@@ -211,7 +214,8 @@ def execute_run(
     fn = run_fn if run_fn is not None else _default_run_fn()
     start = time.perf_counter()
     try:
-        metrics = _normalise(spec, fn(config, spec.object_name, spec.planner, spec.seed, tmp))
+        raw = fn(config, spec.object_name, spec.planner, spec.seed, tmp)
+        metrics = normalise_metrics(spec, raw)
     except Exception as exc:  # noqa: BLE001 - a failed run is data, the sweep goes on
         (tmp / "traceback.txt").write_text(traceback.format_exc())
         metrics = failure_metrics(spec, f"{type(exc).__name__}: {exc}")
@@ -318,6 +322,8 @@ def run_sweep(
     for stale in runs_dir.glob(".tmp-*"):  # runs in flight when a previous sweep died
         shutil.rmtree(stale, ignore_errors=True)
     write_json_atomic(out / "config.json", config_to_dict(config))
+    write_json_atomic(out / "sweep.json",
+                      {"objects": objects, "planners": planners, "seeds": seed_list})
 
     specs = _specs(objects, planners, seed_list)
     skipped = [s for s in specs if _is_finished(runs_dir, s, retry_failed)]
