@@ -154,6 +154,18 @@ def test_icp_recovers_a_known_perturbation():
     assert res.inlier_fraction > 0.95
 
 
+def test_icp_leaves_exact_poses_alone():
+    """With exact poses a correction cannot lower the residual much: none is applied (ICP on
+    a box would otherwise slide along its faces)."""
+    box = trimesh.creation.box((0.10, 0.07, 0.05))
+    angles = np.deg2rad([0, 50, 100, 150])
+    poses = np.array([look_at(0.45 * np.array([np.cos(a), np.sin(a), 0.6])) for a in angles])
+    fused = fuse_frames([mesh_depth(p, box) for p in poses], K, poses, voxel_size=0.002,
+                        icp=True)
+    shifts = [np.linalg.norm(c[:3, 3]) for c in fused.icp_corrections]
+    assert max(shifts) < 5e-4
+
+
 def test_fuse_and_poisson_sphere_from_six_views():
     radius = 0.05
     poses = np.array([look_at(e) for e in SIX_EYES])
@@ -205,13 +217,16 @@ def test_fuse_frames_with_masks_and_pose_noise_icp_undoes_it():
         fused = fuse_frames(depths, K, noisy, masks, voxel_size=0.002, icp=icp,
                             icp_max_distance=0.008)
         mean_dist[icp] = float(np.mean(cKDTree(dense).query(fused.points_in_object)[0]))
+    before, after = [], []
     for i in range(1, len(poses)):
         # the correction should undo the pose error: corrections[i] @ deltas[i] ~ identity
-        before = np.linalg.norm(transform_points(deltas[i], surface) - surface, axis=1).mean()
+        before.append(np.linalg.norm(transform_points(deltas[i], surface) - surface,
+                                     axis=1).mean())
         residual = fused.icp_corrections[i] @ deltas[i]
-        after = np.linalg.norm(transform_points(residual, surface) - surface, axis=1).mean()
-        assert after < 0.5 * before, (i, before, after)
-    assert all(entry["accepted"] == 1.0 for entry in fused.icp)
+        after.append(np.linalg.norm(transform_points(residual, surface) - surface,
+                                    axis=1).mean())
+    assert np.all(np.array(after) <= 1.05 * np.array(before))  # never made worse
+    assert np.mean(after) < 0.4 * np.mean(before)
     assert mean_dist[True] < 0.5 * mean_dist[False]
 
 

@@ -158,7 +158,11 @@ class ReconstructConfig:
 
     #: fuse the single view taken before grasping too
     use_first_view: bool = True
-    icp: bool = True
+    #: ICP-refine every in-hand frame against the model (off: the simulated gripper pose is
+    #: exact, and ICP then only slides along weakly constrained directions)
+    icp: bool = False
+    #: ICP-refine the first (pre-grasp) view, which the grasp itself may have displaced
+    icp_first_view: bool = True
     icp_iterations: int = 20
     #: correspondences farther apart than this are ignored, metres
     icp_max_distance: float = 0.01
@@ -166,6 +170,8 @@ class ReconstructConfig:
     icp_max_translation: float = 0.02
     #: ICP corrections larger than this are rejected, radians
     icp_max_rotation: float = 0.2
+    #: an ICP correction must lower the point-to-plane RMS residual by this share
+    icp_min_improvement: float = 0.2
     voxel_size: float = 0.002
     outlier_k: int = 20
     outlier_std_ratio: float = 2.0

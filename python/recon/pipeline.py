@@ -115,6 +115,13 @@ def _dilate(mask: np.ndarray, iterations: int) -> np.ndarray:
     return binary_dilation(m, iterations=iterations) if iterations > 0 and m.any() else m
 
 
+def _inside_gripper_box(points_in_gripper: np.ndarray, config: Config) -> np.ndarray:
+    """The points (gripper frame) inside the box around the gripper that holds the object."""
+    pc = config.perception
+    offset = np.abs(points_in_gripper - np.asarray(pc.gripper_box_centre))
+    return points_in_gripper[np.all(offset <= np.asarray(pc.gripper_box_half_extents), axis=1)]
+
+
 def _frame_object_points(
     frame: Any,
     table: Any,
@@ -135,11 +142,9 @@ def _frame_object_points(
         points_in_world = points_in_world[
             np.asarray(table.signed_distance(points_in_world)) > pc.table_margin
         ]
-    points_in_gripper = transform_points(gripper_from_world, points_in_world)
-    offset = np.abs(points_in_gripper - np.asarray(pc.gripper_box_centre))
-    points_in_gripper = points_in_gripper[
-        np.all(offset <= np.asarray(pc.gripper_box_half_extents), axis=1)
-    ]
+    points_in_gripper = _inside_gripper_box(
+        transform_points(gripper_from_world, points_in_world), config
+    )
     centre = transform_points(gripper_from_world, world_from_camera[:3, 3][None])[0]
     return points_in_gripper, centre
 
@@ -329,7 +334,8 @@ def run_pipeline(
                 # last, so that ICP aligns it to the in-hand model (the grasp may have moved
                 # the object a little)
                 gripper_from_world = np.linalg.inv(world_from_gripper_at_grasp)
-                clouds.append(transform_points(gripper_from_world, object_points_world))
+                clouds.append(_inside_gripper_box(
+                    transform_points(gripper_from_world, object_points_world), config))
                 centres.append(transform_points(
                     gripper_from_world, np.asarray(frame0.world_from_camera)[:3, 3][None])[0])
             metrics["n_frames"] = int(sum(len(c) > 0 for c in clouds))
@@ -340,8 +346,12 @@ def run_pipeline(
                     f"{len(clouds)} frames"
                 )
             r = config.reconstruct
+            first_view = [len(clouds) - 1] if config.reconstruct.use_first_view else []
             fused = fuse_clouds(
-                clouds, np.array(centres), voxel_size=r.voxel_size, icp=r.icp,
+                clouds, np.array(centres), voxel_size=r.voxel_size,
+                icp=r.icp or (r.icp_first_view and bool(first_view)),
+                icp_frames=None if r.icp else first_view,
+                icp_min_improvement=r.icp_min_improvement,
                 icp_iterations=r.icp_iterations, icp_max_distance=r.icp_max_distance,
                 icp_max_translation=r.icp_max_translation,
                 icp_max_rotation=r.icp_max_rotation, outlier_k=r.outlier_k,

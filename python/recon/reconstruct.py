@@ -31,6 +31,7 @@ __all__ = [
     "fuse_frames",
     "icp_point_to_plane",
     "orient_normals",
+    "point_to_plane_residual",
     "poisson_reconstruct",
     "statistical_outlier_mask",
     "transform_points",
@@ -243,6 +244,28 @@ def _rotation_from_vector(omega: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * kx + (1 - np.cos(theta)) * kx @ kx
 
 
+def point_to_plane_residual(
+    source: np.ndarray,
+    target_tree: cKDTree,
+    target_normals: np.ndarray,
+    target_from_source: np.ndarray,
+    max_distance: float,
+) -> tuple[float, float]:
+    """RMS point-to-plane residual (m) and inlier share of ``source`` moved onto the target.
+
+    Correspondences are nearest neighbours closer than ``max_distance``; returns (inf, 0) when
+    there are none.
+    """
+    moved = transform_points(target_from_source, source)
+    dist, idx = target_tree.query(moved, distance_upper_bound=max_distance)
+    ok = np.isfinite(dist)
+    if not ok.any():
+        return float("inf"), 0.0
+    q = target_tree.data[idx[ok]]
+    r = np.einsum("ij,ij->i", moved[ok] - q, target_normals[idx[ok]])
+    return float(np.sqrt(np.mean(r**2))), float(ok.mean())
+
+
 @dataclass
 class ICPResult:
     """Outcome of :func:`icp_point_to_plane`."""
@@ -266,6 +289,7 @@ def icp_point_to_plane(
     max_distance: float = 0.01,
     tolerance: float = 1e-7,
     damping: float = 1e-3,
+    degeneracy_ratio: float = 1e-2,
     source_normals: np.ndarray | None = None,
     max_normal_angle: float = np.deg2rad(30.0),
 ) -> ICPResult:
@@ -283,7 +307,10 @@ def icp_point_to_plane(
     max_iterations : int
     max_distance : float, metres
     tolerance : float, stop when the update's translation + rotation (m + rad) is below it
-    damping : float, Levenberg damping relative to the mean diagonal of the normal equations
+    damping : float, Levenberg damping relative to the largest eigenvalue of the normal
+        equations
+    degeneracy_ratio : float
+        Directions whose eigenvalue is below this share of the largest are not updated.
     source_normals : (n, 3), optional
         Unoriented normals of source; when given, pairs whose normals differ by more than
         ``max_normal_angle`` (radians) are rejected. This keeps source points outside the
@@ -319,19 +346,25 @@ def icp_point_to_plane(
         if ok.sum() < 6:
             break
         p, q, n = moved[ok], tgt[idx[ok]], nrm[idx[ok]]
-        a = np.hstack([np.cross(p, n), n])  # (k, 6): d/d[omega, t]
+        # linearise about the centroid, rotation scaled by the cloud's radius, so that the six
+        # unknowns share units (metres) and their eigenvalues are comparable
+        centre = p.mean(axis=0)
+        radius = float(np.sqrt(np.mean(np.sum((p - centre) ** 2, axis=1)))) + 1e-9
+        a = np.hstack([np.cross(p - centre, n) / radius, n])  # (k, 6)
         b = -np.einsum("ij,ij->i", p - q, n)
         rmse = float(np.sqrt(np.mean(b**2)))
-        ata = a.T @ a
-        # damping (Levenberg) keeps weakly constrained directions (e.g. sliding along a
-        # plane when the overlap is a single face) from drifting
-        ata = ata + damping * np.trace(ata) / 6.0 * np.eye(6) + 1e-12 * np.eye(6)
-        x = np.linalg.solve(ata, a.T @ b)
+        # degeneracy-aware solve (Zhang et al. 2016): no update along directions the overlap
+        # does not constrain (sliding along a plane, turning a cylinder), plus damping
+        evals, evecs = np.linalg.eigh(a.T @ a)
+        keep = evals > degeneracy_ratio * evals[-1]
+        inv = np.where(keep, 1.0 / (evals + damping * evals[-1]), 0.0)
+        x = evecs @ (inv * (evecs.T @ (a.T @ b)))
+        omega, t = x[:3] / radius, x[3:]
         step = np.eye(4)
-        step[:3, :3] = _rotation_from_vector(x[:3])
-        step[:3, 3] = x[3:]
+        step[:3, :3] = _rotation_from_vector(omega)
+        step[:3, 3] = centre - step[:3, :3] @ centre + t
         transform = step @ transform
-        if np.linalg.norm(x[:3]) + np.linalg.norm(x[3:]) < tolerance:
+        if np.linalg.norm(omega) + np.linalg.norm(t) < tolerance:
             converged = True
             break
     return ICPResult(transform, rmse, inlier_fraction, it, converged)
@@ -372,6 +405,8 @@ def fuse_clouds(
     icp_max_distance: float = 0.01,
     icp_max_translation: float = 0.02,
     icp_max_rotation: float = 0.2,
+    icp_min_improvement: float = 0.2,
+    icp_frames: Sequence[int] | None = None,
     outlier_k: int = 20,
     outlier_std_ratio: float = 2.0,
     normal_k: int = 20,
@@ -385,8 +420,11 @@ def fuse_clouds(
     voxel_size : float, metres
     icp : bool
         Refine each frame against the model fused so far (frame 0 is the reference), with
-        point-to-plane ICP; corrections beyond ``icp_max_translation`` (m) or
-        ``icp_max_rotation`` (rad), or with fewer than 30 % inliers, are rejected.
+        point-to-plane ICP. A correction is kept only when it lowers the point-to-plane RMS
+        residual by at least ``icp_min_improvement`` (share), stays within
+        ``icp_max_translation`` (m) and ``icp_max_rotation`` (rad) and has >= 30 % inliers:
+        with exact poses ICP can only slide along weakly constrained directions.
+    icp_frames : indices of the frames to refine (default: all but the first)
     outlier_k, outlier_std_ratio : statistical outlier removal (see statistical_outlier_mask)
     normal_k : neighbours for PCA normals
 
@@ -417,7 +455,8 @@ def fuse_clouds(
     for i, cloud in enumerate(clouds):
         if len(cloud) == 0:
             continue
-        if icp and model is not None and len(model) >= 20 and len(cloud) >= 20:
+        refine = icp_frames is None or i in set(icp_frames)
+        if icp and refine and model is not None and len(model) >= 20 and len(cloud) >= 20:
             src = voxel_downsample(cloud, voxel_size)[0]
             res = icp_point_to_plane(
                 src,
@@ -428,8 +467,14 @@ def fuse_clouds(
                 max_distance=icp_max_distance,
             )
             t = res.target_from_source
+            tree = cKDTree(model)
+            rmse_before, _ = point_to_plane_residual(src, tree, model_normals, np.eye(4),
+                                                     icp_max_distance)
+            rmse_after, inliers_after = point_to_plane_residual(src, tree, model_normals, t,
+                                                                icp_max_distance)
             accept = (
-                np.linalg.norm(t[:3, 3]) <= icp_max_translation
+                rmse_after <= (1.0 - icp_min_improvement) * rmse_before
+                and np.linalg.norm(t[:3, 3]) <= icp_max_translation
                 and _rotation_angle(t[:3, :3]) <= icp_max_rotation
                 and res.inlier_fraction >= 0.3
             )
@@ -437,8 +482,9 @@ def fuse_clouds(
                 {
                     "frame": float(i),
                     "accepted": float(accept),
-                    "rmse_m": res.rmse,
-                    "inlier_fraction": res.inlier_fraction,
+                    "rmse_before_m": rmse_before,
+                    "rmse_after_m": rmse_after,
+                    "inlier_fraction": inliers_after,
                     "translation_m": float(np.linalg.norm(t[:3, 3])),
                     "rotation_rad": _rotation_angle(t[:3, :3]),
                 }
