@@ -462,12 +462,14 @@ def test_pipeline_end_to_end_on_fake_modules(fake_world, tmp_path):
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert set(REQUIRED_METRIC_KEYS) <= set(saved)
     assert saved["hausdorff_mean_mm"] == pytest.approx(metrics["hausdorff_mean_mm"])
-    assert metrics["hausdorff_mean_mm"] < 3.0
+    assert metrics["hausdorff_mean_mm"] < 1.5
+    assert metrics["closed_mesh_watertight"]
     assert metrics["completeness_5mm"] > 0.7  # the jaws hide the top, the table the bottom
     assert metrics["n_frames"] == 11  # after-grasp view + 9 waypoints + first view
     assert metrics["entropy_planned"] == -12.5
     assert {"fusion", "poisson", "evaluation", "total"} <= set(metrics["timings_s"])
     assert {"min_cluster_size", "eta", "n_samples"} <= set(metrics["ignored_parameters"])
+    assert trimesh.load(tmp_path / "reconstruction_closed.ply").is_watertight
     for name in ("reconstruction.ply", "gpis_surface.ply", "fused_points.ply",
                  "trajectory.json", "frame_00.png", "strip.png", "config.json"):
         assert (tmp_path / name).exists(), name

@@ -177,12 +177,15 @@ class ReconstructConfig:
     outlier_std_ratio: float = 2.0
     normal_k: int = 20
     poisson_depth: int = 8
-    poisson_scale: float = 1.1
+    #: Poisson's bounding cube relative to the points' box: MeshLab's 1.1 clips the surface
+    #: grown over unseen regions (the jaws, the table contact), leaving it open; 2.0 closes it
+    poisson_scale: float = 2.0
     poisson_samples_per_node: float = 1.5
     poisson_point_weight: float = 4.0
     #: "distance" (faces far from every input point), "density" (low Poisson density) or "none"
     trim: str = "distance"
-    trim_distance: float = 0.02
+    #: 1 cm keeps hole fills near the data and cuts Poisson's balloons over unseen regions
+    trim_distance: float = 0.01
     trim_density_quantile: float = 0.02
     #: fewer fused points than this is a failed reconstruction
     min_points: int = 200

@@ -35,6 +35,7 @@ __all__ = [
     "poisson_reconstruct",
     "statistical_outlier_mask",
     "transform_points",
+    "trim_surface",
     "voxel_downsample",
 ]
 
@@ -574,6 +575,60 @@ def fuse_frames(
 # ----------------------------------------------------------------------------- meshing
 
 
+def trim_surface(
+    mesh: trimesh.Trimesh,
+    points: np.ndarray,
+    trim: str = "distance",
+    *,
+    trim_distance: float = 0.02,
+    trim_density_quantile: float = 0.02,
+    keep_largest_component: bool = True,
+) -> trimesh.Trimesh:
+    """Remove low-support surface from a Poisson mesh (see :func:`poisson_reconstruct`).
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh; for "density", ``vertex_attributes["density"]`` is required
+    points : (n, 3) the input points, metres
+    trim : {"distance", "density", "none"}
+    trim_distance : metres; faces whose vertices all lie farther from every point are removed
+    trim_density_quantile : share; faces touching a vertex below this density quantile go
+    keep_largest_component : keep only the connected component of largest area
+
+    Returns
+    -------
+    trimesh.Trimesh, a new mesh (``mesh`` is not modified)
+    """
+    p = _as_points(points, "points")
+    if trim not in ("distance", "density", "none"):
+        raise ValueError(f"trim must be 'distance', 'density' or 'none', got {trim!r}")
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    density = mesh.vertex_attributes.get("density")
+    if trim == "distance":
+        dist, _ = cKDTree(p).query(vertices)
+        far = dist > trim_distance
+        faces = faces[~far[faces].all(axis=1)]
+    elif trim == "density":
+        if density is None:
+            raise ValueError("mesh has no vertex_attributes['density'] for trim='density'")
+        density = np.asarray(density, dtype=np.float64)
+        low = density < np.quantile(density, trim_density_quantile)
+        faces = faces[~low[faces].any(axis=1)]
+    attrs = {} if density is None else {"density": np.asarray(density, dtype=np.float64)}
+    out = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_attributes=attrs,
+                          process=False)
+    out.remove_unreferenced_vertices()
+    if keep_largest_component and len(out.faces):
+        parts = out.split(only_watertight=False)
+        if len(parts) > 1:
+            out = max(parts, key=lambda m: m.area)
+    if len(out.faces) == 0:
+        raise ValueError("trimming removed the whole Poisson surface")
+    out.metadata.update(mesh.metadata)
+    return out
+
+
 def poisson_reconstruct(
     points: np.ndarray,
     normals: np.ndarray,
@@ -647,26 +702,15 @@ def poisson_reconstruct(
     )
     if len(faces) == 0:
         raise ValueError("Poisson reconstruction produced an empty mesh")
-    if trim == "distance":
-        dist, _ = cKDTree(p).query(vertices)
-        far = dist > trim_distance
-        faces = faces[~far[faces].all(axis=1)]
-    elif trim == "density":
-        low = density < np.quantile(density, trim_density_quantile)
-        faces = faces[~low[faces].any(axis=1)]
     mesh = trimesh.Trimesh(
         vertices=vertices,
         faces=faces,
         vertex_attributes={"density": density},
         process=False,
     )
-    mesh.remove_unreferenced_vertices()
-    if keep_largest_component and len(mesh.faces):
-        parts = mesh.split(only_watertight=False)
-        if len(parts) > 1:
-            mesh = max(parts, key=lambda m: m.area)
-    if len(mesh.faces) == 0:
-        raise ValueError("trimming removed the whole Poisson surface")
+    mesh = trim_surface(mesh, p, trim, trim_distance=trim_distance,
+                        trim_density_quantile=trim_density_quantile,
+                        keep_largest_component=keep_largest_component)
     mesh.metadata["poisson"] = {
         "depth": int(depth),
         "scale": float(scale),
