@@ -363,9 +363,9 @@ def _fake_modules(closed: list[bool]) -> dict[str, types.ModuleType]:
         def close(self):
             closed.append(True)
 
-    def segment_object(points_in_world, plane_distance=0.005, cluster_tolerance=0.01):
+    def segment_object(points_in_world, plane_threshold=0.005, cluster_tolerance=0.01, seed=0):
         pts = np.asarray(points_in_world)
-        return types.SimpleNamespace(object_points=pts[pts[:, 2] > plane_distance],
+        return types.SimpleNamespace(object_points=pts[pts[:, 2] > plane_threshold],
                                      table_plane=None)
 
     class GPIS:
@@ -397,6 +397,7 @@ def _fake_modules(closed: list[bool]) -> dict[str, types.ModuleType]:
         gpis: Any
         surface_mesh: Any
         occluder: Any
+        world_from_gripper_at_grasp: np.ndarray | None = None
 
     class Planner:
         def __init__(self, name, n_o, n_c):
@@ -404,6 +405,7 @@ def _fake_modules(closed: list[bool]) -> dict[str, types.ModuleType]:
 
         def plan(self, problem, seed=0):
             assert isinstance(problem.surface_mesh, trimesh.Trimesh)
+            assert problem.world_from_gripper_at_grasp[2, 3] < 0.1  # not the lifted pose
             ok = self.name != "direct"
             return types.SimpleNamespace(
                 success=ok, reason="" if ok else "no feasible trajectory",
@@ -411,8 +413,10 @@ def _fake_modules(closed: list[bool]) -> dict[str, types.ModuleType]:
                 history=[{"iteration": 0, "best": -12.5, "mean": -10.0, "n_rejected": 1}],
                 timings={"total": 0.01})
 
-    def get_planner(name, n_o=50, n_c=2):
-        return Planner(name, n_o, n_c)
+    def get_planner(name, n_orientations=50, n_components=2, **overrides):
+        if set(overrides) - {"n_waypoints", "p_t"}:
+            raise ValueError(f"unknown {name} setting {sorted(overrides)[0]!r}")
+        return Planner(name, n_orientations, n_components)
 
     def plan_grasp(kin, world_from_object_est, cloud_in_world, q0, table, config):
         assert config.p_g == 0.5 and q0.shape == (7,)
@@ -468,7 +472,8 @@ def test_pipeline_end_to_end_on_fake_modules(fake_world, tmp_path):
     assert metrics["n_frames"] == 11  # after-grasp view + 9 waypoints + first view
     assert metrics["entropy_planned"] == -12.5
     assert {"fusion", "poisson", "evaluation", "total"} <= set(metrics["timings_s"])
-    assert {"min_cluster_size", "eta", "n_samples"} <= set(metrics["ignored_parameters"])
+    assert {"min_cluster_size", "depth_noise", "prior_mean", "elite_quantile",
+            "max_iterations"} <= set(metrics["ignored_parameters"])
     assert trimesh.load(tmp_path / "reconstruction_closed.ply").is_watertight
     for name in ("reconstruction.ply", "gpis_surface.ply", "fused_points.ply",
                  "trajectory.json", "frame_00.png", "strip.png", "config.json"):

@@ -79,6 +79,8 @@ class SimConfig:
     gui: bool = False
     #: extra frames captured between consecutive transition waypoints
     steps_between: int = 1
+    #: seeded Kinect-like depth noise on every capture (the paper used a real sensor)
+    depth_noise: bool = True
 
 
 @dataclass(frozen=True)
@@ -86,7 +88,7 @@ class PerceptionConfig:
     """Single-view segmentation and point filtering (recon.perception)."""
 
     #: RANSAC inlier distance of the table plane, metres
-    plane_distance: float = 0.005
+    plane_threshold: float = 0.005
     #: Euclidean clustering tolerance, metres
     cluster_tolerance: float = 0.01
     #: smallest accepted object cluster, points
@@ -109,6 +111,8 @@ class GPISConfig:
     length_scale: float = 0.1
     variance: float = 2.0
     noise: float = 0.1
+    #: prior mean of the GPIS: "zero" (the paper), "sphere" or "ellipsoid"
+    prior_mean: str = "zero"
     #: marching-cubes grid spacing of the estimated surface S_e, metres
     surface_resolution: float = 0.005
 
@@ -122,7 +126,7 @@ class GraspConfig:
     #: number of grasp waypoints H
     n_waypoints: int = 10
     #: lift height after grasping, metres
-    lift_height: float = 0.15
+    lift_height: float = 0.10
 
 
 @dataclass(frozen=True)
@@ -133,13 +137,14 @@ class PlannerConfig:
     n_o: int = 50
     #: GMM components N_c
     n_c: int = 2
-    #: surface threshold eta on the GPIS mean
+    #: surface threshold eta on the GPIS mean (the planners use the GPIS mesh vertices as S_e;
+    #: kept for planners that threshold the mean)
     eta: float = 0.1
     #: weight p_t of Eq. 13
     p_t: float = 0.5
-    #: cross-entropy samples per iteration
+    #: cross-entropy samples per iteration (the original code's 20; recon.planning draws N_o)
     n_samples: int = 20
-    #: elite fraction of the cross-entropy method
+    #: elite fraction of the cross-entropy method (recon.planning: cost quantile of the elite)
     elite_fraction: float = 0.1
     #: transition waypoints M
     n_waypoints: int = 9

@@ -87,13 +87,42 @@ def _call(fn: Callable[..., Any], *args: Any, ignored: list[str], **kwargs: Any)
     for _ in range(len(kwargs) + 1):
         try:
             return fn(*args, **kwargs)
-        except TypeError as exc:
-            match = re.search(r"unexpected keyword argument '(\w+)'", str(exc))
+        except (TypeError, ValueError) as exc:
+            # "unexpected keyword argument 'x'" (TypeError) or "unknown ... setting 'x'"
+            match = re.search(r"(?:unexpected keyword argument|unknown .*?) '(\w+)'", str(exc))
             if not match or match.group(1) not in kwargs:
                 raise
             ignored.append(match.group(1))
             kwargs.pop(match.group(1))
     return fn(*args, **kwargs)
+
+
+#: config.planner key -> recon.planning setting (ReconAwareSettings / TransitionSettings)
+PLANNER_SETTING_NAMES = {
+    "n_o": "n_orientations",
+    "n_c": "n_components",
+    "elite_fraction": "elite_quantile",
+    "max_iterations": "max_iterations",
+    "n_waypoints": "n_waypoints",
+    "p_t": "p_t",
+}
+
+
+def _planner_overrides(config: Config) -> dict[str, Any]:
+    """Planner keyword overrides from ``config.planner`` in recon.planning's names."""
+    p = config.planner
+    return {name: getattr(p, key) for key, name in PLANNER_SETTING_NAMES.items()}
+
+
+def _grasp_config(planning: Any, config: Config, ignored: list[str]) -> Any:
+    """recon.planning.GraspConfig with the config's p_g and n_waypoints (or the raw section)."""
+    cls = getattr(planning, "GraspConfig", None)
+    if cls is None:
+        return config.grasp
+    fields = getattr(cls, "__dataclass_fields__", {})
+    values = {"p_g": config.grasp.p_g, "n_waypoints": config.grasp.n_waypoints}
+    ignored += [k for k in values if k not in fields]
+    return cls(**{k: v for k, v in values.items() if k in fields})
 
 
 def write_ply_points(path: Path, points: np.ndarray, normals: np.ndarray | None = None) -> None:
@@ -234,7 +263,8 @@ def run_pipeline(
         with _stage("scene", timings, state):
             from recon.sim import Workcell
 
-            wc = Workcell(object_name=object_name, seed=int(seed), gui=config.sim.gui)
+            wc = _call(Workcell, ignored=ignored, object_name=object_name, seed=int(seed),
+                       gui=config.sim.gui, depth_noise=config.sim.depth_noise)
 
         with _stage("first_view", timings, state):
             frame0 = wc.capture()
@@ -251,9 +281,9 @@ def run_pipeline(
 
             pc = config.perception
             seg = _call(segment_object, points0_world, ignored=ignored,
-                        plane_distance=pc.plane_distance,
+                        plane_threshold=pc.plane_threshold,
                         cluster_tolerance=pc.cluster_tolerance,
-                        min_cluster_size=pc.min_cluster_size)
+                        min_cluster_size=pc.min_cluster_size, seed=int(seed))
             object_points_world = np.asarray(seg.object_points, dtype=np.float64)
             metrics["n_segmented_points"] = int(len(object_points_world))
             if len(object_points_world) < pc.min_cluster_size:
@@ -263,25 +293,29 @@ def run_pipeline(
             from recon.gpis import GPIS
 
             g = config.gpis
-            gp = GPIS(kernel=g.kernel, length_scale=g.length_scale, variance=g.variance,
-                      noise=g.noise)
+            gp = _call(GPIS, ignored=ignored, kernel=g.kernel, length_scale=g.length_scale,
+                       variance=g.variance, noise=g.noise, prior_mean=g.prior_mean)
             gp.fit(object_points_world)
-            world_from_object_est = np.asarray(gp.centroid_pose(), dtype=np.float64)
             # the planning "object" frame is the world frame at the moment of grasp, so the
             # surface estimated now (before grasping) is already in it
             surface_in_object = gp.surface(resolution=g.surface_resolution)
+            # PCA pose of that surface (GPIS.centroid_pose uses the last surface computed)
+            world_from_object_est = np.asarray(gp.centroid_pose(), dtype=np.float64)
+            metrics["gpis_surface_vertices"] = int(len(surface_in_object.vertices))
 
         with _stage("grasp_plan", timings, state):
-            from recon.planning import plan_grasp
+            import recon.planning as planning
 
-            grasp_plan = plan_grasp(wc.kin, world_from_object_est, object_points_world,
-                                    np.asarray(frame0.q, dtype=np.float64), wc.table,
-                                    config.grasp)
+            grasp_plan = planning.plan_grasp(
+                wc.kin, world_from_object_est, object_points_world,
+                np.asarray(frame0.q, dtype=np.float64), wc.table,
+                _grasp_config(planning, config, ignored))
             if not grasp_plan.success:
                 raise StageFailure(f"grasp planning failed: {grasp_plan.reason}")
 
         with _stage("grasp", timings, state):
-            grasp = wc.execute_grasp(grasp_plan.trajectory)
+            grasp = _call(wc.execute_grasp, grasp_plan.trajectory, ignored=ignored,
+                          lift_height=config.grasp.lift_height)
             if not grasp.success:
                 raise StageFailure(f"grasp failed: {grasp.reason}")
             world_from_gripper_at_grasp = np.asarray(grasp.world_from_gripper_at_grasp)
@@ -289,13 +323,16 @@ def run_pipeline(
             frame_lifted = wc.capture()
 
         with _stage("transition_plan", timings, state):
-            from recon.planning import TransitionProblem, get_planner
             from recon.raycast import Camera
 
             intr = wc.camera_intrinsics
             camera = Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height,
                             stride=config.planner.camera_stride, near=intr.near, far=intr.far)
-            problem = TransitionProblem(
+            occluder = _call(wc.kin.gripper_mesh, ignored=ignored,
+                             finger_position=getattr(grasp, "finger_position", None))
+            problem = _call(
+                planning.TransitionProblem,
+                ignored=ignored,
                 kin=wc.kin,
                 q_start=np.asarray(frame_lifted.q, dtype=np.float64),
                 goal_position_in_world=np.asarray(config.planner.goal_position),
@@ -305,13 +342,12 @@ def run_pipeline(
                 table=wc.table,
                 gpis=gp,
                 surface_mesh=surface_in_object,
-                occluder=wc.kin.gripper_mesh(),
+                occluder=occluder,
+                # the object frame is the world at grasp; q_start is the lifted configuration
+                world_from_gripper_at_grasp=world_from_gripper_at_grasp,
             )
-            p = config.planner
-            planner_obj = _call(get_planner, planner, ignored=ignored, n_o=p.n_o, n_c=p.n_c,
-                                eta=p.eta, p_t=p.p_t, n_samples=p.n_samples,
-                                elite_fraction=p.elite_fraction, n_waypoints=p.n_waypoints,
-                                max_iterations=p.max_iterations)
+            planner_obj = _call(planning.get_planner, planner, ignored=ignored,
+                                **_planner_overrides(config))
             plan = planner_obj.plan(problem, seed=int(seed))
             metrics["entropy_planned"] = (
                 None if plan.entropy is None else float(plan.entropy)
@@ -326,7 +362,7 @@ def run_pipeline(
             metrics["execution_success"] = bool(execution.success)
             metrics["execution_reason"] = str(execution.reason)
             frames = [frame_lifted, *execution.frames]
-            if not execution.success and not execution.frames:
+            if not execution.success:  # e.g. the object slipped: the frames are unusable
                 raise StageFailure(f"execution failed: {execution.reason}")
 
         with _stage("fusion", timings, state):
