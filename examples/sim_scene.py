@@ -59,7 +59,7 @@ def main() -> None:
     ax = axes[0, 0]
     ax.imshow(frame.rgb)
     uv, _ = project_points(points_in_camera[seg.object_indices], frame.intrinsics)
-    ax.scatter(uv[::3, 0], uv[::3, 1], s=0.3, c="lime", alpha=0.6)
+    ax.scatter(uv[::3, 0], uv[::3, 1], s=0.3, c="magenta", alpha=0.6)
     ax.set_title(f"RGB + segmented object cloud ({n} points)")
     ax = axes[0, 1]
     depth = np.where(np.isfinite(frame.depth), frame.depth, np.nan)
@@ -70,13 +70,13 @@ def main() -> None:
     rng = np.random.default_rng(0)
     sub = points_in_world[rng.choice(len(points_in_world), 8000, replace=False)]
     ax.scatter(sub[:, 0], sub[:, 1], s=0.2, c="0.6")
-    ax.scatter(seg.object_points[:, 0], seg.object_points[:, 1], s=0.5, c="lime")
+    ax.scatter(seg.object_points[:, 0], seg.object_points[:, 1], s=0.5, c="magenta")
     ax.set_xlim(0.2, 1.4)
     ax.set_ylim(-1.0, 0.5)
     ax.set_aspect("equal")
     ax.set_xlabel("world x (m)")
     ax.set_ylabel("world y (m)")
-    ax.set_title("cloud from above (object in green)")
+    ax.set_title("cloud from above (object in magenta)")
     ax = axes[1, 1]
     ax.imshow(lifted.rgb)
     ax.contour(lifted.robot_mask, levels=[0.5], colors="red", linewidths=0.5)

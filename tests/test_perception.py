@@ -100,6 +100,22 @@ def test_segmentation_precision_recall_against_sim_mask(wc, name):
     assert angle < 1.0 and offset < 0.005
 
 
+@pytest.mark.parametrize("name", ["007_tuna_fish_can", "003_cracker_box"])
+def test_segmentation_with_kinect_noise(wc, name):
+    wc.depth_noise = True
+    try:
+        wc.reset_object(name, seed=7)
+        pts, labels = _cloud(wc.capture())
+    finally:
+        wc.depth_noise = False
+    seg = segment_object(pts, plane_threshold=0.005)
+    pred = np.zeros(len(pts), dtype=bool)
+    pred[seg.object_indices] = True
+    tp = np.sum(pred & labels)
+    assert tp / pred.sum() >= 0.95
+    assert tp / labels.sum() >= 0.95
+
+
 def test_segmentation_skips_the_hovering_arm(wc):
     """The arm above the table is a cluster too, but it does not rest on the table."""
     wc.reset_object("007_tuna_fish_can", seed=6)
