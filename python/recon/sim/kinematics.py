@@ -543,6 +543,8 @@ class BaxterKinematics:
 
     def _pybullet_ik(self, world_from_base: np.ndarray, start: np.ndarray) -> np.ndarray:
         cid = self.client_id
+        if cid is None or not p.isConnected(cid):
+            raise RuntimeError("BaxterKinematics.ik: the PyBullet client is closed")
         for j, v in zip(self.arm_joint_indices, start, strict=True):
             p.resetJointState(self.robot_id, int(j), float(v), physicsClientId=cid)
         lower, upper, ranges, rest = [], [], [], []

@@ -11,7 +11,16 @@ Physics: PyBullet at 240 Hz. Arm motion is kinematic (joints reset along an inte
 trajectory, one physics step per sub-configuration, joint motors holding the pose), so contact
 with the object is resolved by the solver without injecting momentum. The gripper fingers are
 position-controlled with a force limit. Once both jaws touch the object it is attached with a
-fixed constraint (the paper's rigid-attachment assumption).
+fixed constraint (the paper's rigid-attachment assumption); while a transition is executed the
+object is kept exactly at that grasp pose in the gripper. Because the arm is moved kinematically,
+arm-table collisions are not resolved by the simulator: trajectories must respect the table
+constraint themselves (see :meth:`BaxterKinematics.link_clearance`).
+
+Workspace: the table top is at z = -0.16 m (world = Baxter base frame); random object poses are
+drawn in :data:`PLACEMENT_REGION` (x 0.58-0.74 m, y -0.45 to -0.05 m), where the right arm
+reaches top-down grasps (x = 0.9 m is out of reach for top-down poses near the table). The
+camera (:data:`CAMERA_EYE`, 1.1 m in front of the grasp region, 0.66 m above the table) keeps
+the whole block x 0.5-0.8, y -0.55-0.05, 5-35 cm above the table inside its view cone.
 """
 
 from __future__ import annotations
