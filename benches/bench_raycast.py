@@ -310,7 +310,7 @@ def workload_planner(repeat: int, quick: bool) -> list[tuple[str, float]]:
         idx = set(range(0, n_t * n_m, every))
         scale = n_t * n_m / len(idx)
         for culled in ([False] if slow else [False, True]):
-            t = best_time(lambda peer=peer, culled=culled: peer_run(peer, idx, culled),
+            t = best_time(lambda peer=peer, idx=idx, culled=culled: peer_run(peer, idx, culled),
                           1 if slow else repeat)
             label = peer.name + (", culled beam" if culled else ", full beam")
             if slow:
