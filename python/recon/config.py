@@ -115,6 +115,8 @@ class GPISConfig:
     prior_mean: str = "zero"
     #: marching-cubes grid spacing of the estimated surface S_e, metres
     surface_resolution: float = 0.005
+    #: the segmented cloud is voxel-downsampled to this before fitting (exact GP: O(n^3)), m
+    fit_voxel: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -153,8 +155,9 @@ class PlannerConfig:
     #: ray-casting beam subsampling (every k-th pixel): 640x480 / 8^2 = 4800 rays ~ the
     #: original's 5.8k rays
     camera_stride: int = 8
-    #: placement goal position in the world frame, metres
-    goal_position: tuple[float, float, float] = (0.75, -0.25, 0.25)
+    #: placement goal of the carried object's centroid in the world frame, metres (to the
+    #: side of the table centre, above it; recon.planning's tested goal)
+    goal_position: tuple[float, float, float] = (0.62, -0.45, 0.05)
 
 
 @dataclass(frozen=True)
@@ -168,6 +171,9 @@ class ReconstructConfig:
     icp: bool = False
     #: ICP-refine the first (pre-grasp) view, which the grasp itself may have displaced
     icp_first_view: bool = True
+    #: ICP-refined frames farther than this (median) from the in-hand model are left out, m:
+    #: the jaws often push the object while closing, so the first view no longer matches
+    icp_gate_distance: float = 0.004
     icp_iterations: int = 20
     #: correspondences farther apart than this are ignored, metres
     icp_max_distance: float = 0.01
@@ -396,6 +402,7 @@ def _validate(config: Config) -> None:
         "gpis.length_scale": config.gpis.length_scale,
         "gpis.variance": config.gpis.variance,
         "gpis.surface_resolution": config.gpis.surface_resolution,
+        "gpis.fit_voxel": config.gpis.fit_voxel,
         "reconstruct.voxel_size": config.reconstruct.voxel_size,
         "reconstruct.trim_distance": config.reconstruct.trim_distance,
         "evaluate.threshold_mm": config.evaluate.threshold_mm,

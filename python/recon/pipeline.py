@@ -51,6 +51,7 @@ from recon.reconstruct import (
     poisson_reconstruct,
     transform_points,
     trim_surface,
+    voxel_downsample,
 )
 
 __all__ = ["StageFailure", "run_pipeline", "write_ply_points"]
@@ -295,7 +296,9 @@ def run_pipeline(
             g = config.gpis
             gp = _call(GPIS, ignored=ignored, kernel=g.kernel, length_scale=g.length_scale,
                        variance=g.variance, noise=g.noise, prior_mean=g.prior_mean)
-            gp.fit(object_points_world)
+            fit_points = voxel_downsample(object_points_world, g.fit_voxel)[0]
+            metrics["gpis_fit_points"] = int(len(fit_points))
+            gp.fit(fit_points)
             # the planning "object" frame is the world frame at the moment of grasp, so the
             # surface estimated now (before grasping) is already in it
             surface_in_object = gp.surface(resolution=g.surface_resolution)
@@ -394,6 +397,7 @@ def run_pipeline(
                 icp=r.icp or (r.icp_first_view and bool(first_view)),
                 icp_frames=None if r.icp else first_view,
                 icp_min_improvement=r.icp_min_improvement,
+                icp_gate_distance=r.icp_gate_distance,
                 icp_iterations=r.icp_iterations, icp_max_distance=r.icp_max_distance,
                 icp_max_translation=r.icp_max_translation,
                 icp_max_rotation=r.icp_max_rotation, outlier_k=r.outlier_k,
@@ -401,6 +405,9 @@ def run_pipeline(
             )
             metrics["n_fused_points"] = int(len(fused.points_in_object))
             metrics["icp_accepted"] = int(sum(e["accepted"] for e in fused.icp))
+            metrics["first_view_used"] = bool(first_view) and (
+                first_view[0] not in fused.dropped_frames)
+            metrics["n_frames"] -= len(fused.dropped_frames)
 
         with _stage("poisson", timings, state):
             closed_in_gripper = poisson_reconstruct(
@@ -424,6 +431,15 @@ def run_pipeline(
             metrics.update(evaluate_reconstruction(
                 mesh_in_ycb, ground_truth, threshold_mm=e.threshold_mm, n_samples=e.n_samples,
                 sampling=e.sampling))
+            closed_in_ycb = closed_in_gripper.copy()
+            closed_in_ycb.apply_transform(ycb_from_gripper)
+            closed_metrics = evaluate_reconstruction(
+                closed_in_ycb, ground_truth, threshold_mm=e.threshold_mm, n_samples=e.n_samples,
+                sampling=e.sampling)
+            # the untrimmed (closed) Poisson surface, for comparison with the trimmed one
+            for key in ("hausdorff_mean_mm", "hausdorff_std_mm", "chamfer_mm",
+                        "completeness_5mm"):
+                metrics[f"closed_{key}"] = closed_metrics[key]
             ycb_from_object = ycb_from_gripper @ np.linalg.inv(world_from_gripper_at_grasp)
             gpis_in_ycb = surface_in_object.copy()
             gpis_in_ycb.apply_transform(ycb_from_object)
@@ -438,8 +454,6 @@ def run_pipeline(
 
         with _stage("artifacts", timings, state):
             mesh_in_ycb.export(out / "reconstruction.ply")
-            closed_in_ycb = closed_in_gripper.copy()
-            closed_in_ycb.apply_transform(ycb_from_gripper)
             closed_in_ycb.export(out / "reconstruction_closed.ply")
             artifacts["reconstruction_closed"] = "reconstruction_closed.ply"
             gpis_in_ycb.export(out / "gpis_surface.ply")

@@ -390,6 +390,8 @@ class FusedCloud:
     icp: list[dict[str, float]] = field(default_factory=list)
     #: points before downsampling / after downsampling / after outlier removal
     counts: dict[str, int] = field(default_factory=dict)
+    #: frames left out by the ICP gate
+    dropped_frames: list[int] = field(default_factory=list)
 
 
 def _rotation_angle(rot: np.ndarray) -> float:
@@ -408,6 +410,7 @@ def fuse_clouds(
     icp_max_rotation: float = 0.2,
     icp_min_improvement: float = 0.2,
     icp_frames: Sequence[int] | None = None,
+    icp_gate_distance: float | None = None,
     outlier_k: int = 20,
     outlier_std_ratio: float = 2.0,
     normal_k: int = 20,
@@ -426,6 +429,9 @@ def fuse_clouds(
         ``icp_max_translation`` (m) and ``icp_max_rotation`` (rad) and has >= 30 % inliers:
         with exact poses ICP can only slide along weakly constrained directions.
     icp_frames : indices of the frames to refine (default: all but the first)
+    icp_gate_distance : float, optional, metres
+        A refined frame whose median distance to the model stays above this after ICP is
+        left out (``FusedCloud.dropped_frames``): e.g. a view taken before the object moved.
     outlier_k, outlier_std_ratio : statistical outlier removal (see statistical_outlier_mask)
     normal_k : neighbours for PCA normals
 
@@ -453,6 +459,7 @@ def fuse_clouds(
     view_dirs: list[np.ndarray] = []
     model: np.ndarray | None = None
     model_normals: np.ndarray | None = None
+    dropped: list[int] = []
     for i, cloud in enumerate(clouds):
         if len(cloud) == 0:
             continue
@@ -493,6 +500,13 @@ def fuse_clouds(
             if accept:
                 corrections[i] = t
                 cloud = transform_points(t, cloud)
+            if icp_gate_distance is not None:
+                median = float(np.median(cKDTree(model).query(cloud)[0]))
+                icp_log[-1]["median_distance_m"] = median
+                if median > icp_gate_distance:
+                    icp_log[-1]["dropped"] = 1.0
+                    dropped.append(i)
+                    continue
         centre = transform_points(corrections[i], centres[i][None])[0]
         d = centre - cloud
         view_dirs.append(d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12))
@@ -519,6 +533,7 @@ def fuse_clouds(
         points_per_frame=counts,
         icp=icp_log,
         counts={"raw": int(n_raw), "downsampled": int(n_down), "inliers": int(len(points))},
+        dropped_frames=dropped,
     )
 
 
