@@ -244,7 +244,8 @@ def test_summarise_and_render_mesh():
 # frame, so a frame mistake shows up as a large error.
 
 
-def _fake_modules(closed: list[bool]) -> dict[str, types.ModuleType]:
+def _fake_modules(closed: list[bool], push: float = 0.0) -> dict[str, types.ModuleType]:
+    """Fake modules; ``push`` (m) shifts the object in the jaws while they close."""
     from test_reconstruct import look_at
 
     box = trimesh.creation.box((0.07, 0.05, 0.10))
@@ -265,12 +266,13 @@ def _fake_modules(closed: list[bool]) -> dict[str, types.ModuleType]:
     world_from_gripper_grasp[:3, :3] = np.column_stack([[1, 0, 0], [0, -1, 0], [0, 0, -1]])
     world_from_gripper_grasp[:3, 3] = [0.7, -0.2, 0.085]
     gripper_from_ycb = np.linalg.inv(world_from_gripper_grasp) @ world_from_ycb0
-    camera_pose = look_at(np.array([1.25, -0.2, 0.32]), np.array([0.7, -0.2, 0.2]))
+    gripper_from_ycb[1, 3] += push  # along the jaw fingers
+    camera_pose = look_at(np.array([1.25, -0.2, 0.32]), np.array([0.7, -0.2, 0.15]))
 
     @dataclass
     class Intrinsics:
-        fx: float = 380.0
-        fy: float = 380.0
+        fx: float = 300.0
+        fy: float = 300.0
         cx: float = 100.0
         cy: float = 80.0
         width: int = 200
@@ -444,10 +446,10 @@ def _fake_modules(closed: list[bool]) -> dict[str, types.ModuleType]:
     return mods
 
 
-@pytest.fixture
-def fake_world(monkeypatch):
+@pytest.fixture(params=[0.0])
+def fake_world(monkeypatch, request):
     closed: list[bool] = []
-    mods = _fake_modules(closed)
+    mods = _fake_modules(closed, push=request.param)
     truth = mods.pop("_truth")
     for name, mod in mods.items():
         monkeypatch.setitem(sys.modules, name, mod)
@@ -468,7 +470,8 @@ def test_pipeline_end_to_end_on_fake_modules(fake_world, tmp_path):
     assert saved["hausdorff_mean_mm"] == pytest.approx(metrics["hausdorff_mean_mm"])
     assert metrics["hausdorff_mean_mm"] < 1.5
     assert metrics["closed_mesh_watertight"]
-    assert metrics["completeness_5mm"] > 0.7  # the jaws hide the top, the table the bottom
+    assert metrics["completeness_5mm"] > 0.6  # the jaws hide the top, the table the bottom
+    assert metrics["first_view_used"]
     assert metrics["n_frames"] == 11  # after-grasp view + 9 waypoints + first view
     assert metrics["entropy_planned"] == -12.5
     assert {"fusion", "poisson", "evaluation", "total"} <= set(metrics["timings_s"])
@@ -489,6 +492,23 @@ def test_pipeline_end_to_end_on_fake_modules(fake_world, tmp_path):
     assert np.percentile(distance, 99.5) < 3e-3
     traj = json.loads((tmp_path / "trajectory.json").read_text())
     assert np.asarray(traj["transition_trajectory"]).shape == (9, 7)
+
+
+@pytest.mark.parametrize("fake_world", [0.03], indirect=True)
+def test_pipeline_drops_a_first_view_the_grasp_displaced(fake_world, tmp_path):
+    """The jaws push the object 3 cm while closing: the first view no longer fits the
+    in-hand frames, the ICP gate leaves it out and the error stays small."""
+    from recon.pipeline import run_pipeline
+
+    config = apply_overrides(Config(), ["evaluate.n_samples=5000", "reconstruct.poisson_depth=7"])
+    metrics = run_pipeline(config, "003_cracker_box", "recon-aware", 0, tmp_path)
+    assert metrics["success"], metrics["failure_reason"]
+    assert not metrics["first_view_used"] and metrics["n_frames"] == 10
+    assert metrics["hausdorff_mean_mm"] < 1.5
+    kept = run_pipeline(apply_overrides(config, ["reconstruct.icp_gate_share=0.0"]),
+                        "003_cracker_box", "recon-aware", 0, tmp_path / "kept")
+    assert kept["first_view_used"]
+    assert kept["hausdorff_mean_mm"] > metrics["hausdorff_mean_mm"] + 1.0
 
 
 def test_pipeline_records_stage_failures(fake_world, tmp_path):

@@ -171,9 +171,11 @@ class ReconstructConfig:
     icp: bool = False
     #: ICP-refine the first (pre-grasp) view, which the grasp itself may have displaced
     icp_first_view: bool = True
-    #: ICP-refined frames farther than this (median) from the in-hand model are left out, m:
-    #: the jaws often push the object while closing, so the first view no longer matches
+    #: ICP-refined frames with less than icp_gate_share of their points within
+    #: icp_gate_distance (m) of the in-hand model are left out: the jaws often push the object
+    #: while closing, so the first view no longer matches
     icp_gate_distance: float = 0.004
+    icp_gate_share: float = 0.3
     icp_iterations: int = 20
     #: correspondences farther apart than this are ignored, metres
     icp_max_distance: float = 0.01

@@ -397,7 +397,7 @@ def run_pipeline(
                 icp=r.icp or (r.icp_first_view and bool(first_view)),
                 icp_frames=None if r.icp else first_view,
                 icp_min_improvement=r.icp_min_improvement,
-                icp_gate_distance=r.icp_gate_distance,
+                icp_gate_distance=r.icp_gate_distance, icp_gate_share=r.icp_gate_share,
                 icp_iterations=r.icp_iterations, icp_max_distance=r.icp_max_distance,
                 icp_max_translation=r.icp_max_translation,
                 icp_max_rotation=r.icp_max_rotation, outlier_k=r.outlier_k,

@@ -411,6 +411,7 @@ def fuse_clouds(
     icp_min_improvement: float = 0.2,
     icp_frames: Sequence[int] | None = None,
     icp_gate_distance: float | None = None,
+    icp_gate_share: float = 0.3,
     outlier_k: int = 20,
     outlier_std_ratio: float = 2.0,
     normal_k: int = 20,
@@ -430,8 +431,11 @@ def fuse_clouds(
         with exact poses ICP can only slide along weakly constrained directions.
     icp_frames : indices of the frames to refine (default: all but the first)
     icp_gate_distance : float, optional, metres
-        A refined frame whose median distance to the model stays above this after ICP is
-        left out (``FusedCloud.dropped_frames``): e.g. a view taken before the object moved.
+    icp_gate_share : float
+        A refined frame of which less than ``icp_gate_share`` of the points lie within
+        ``icp_gate_distance`` of the model after ICP is left out (``FusedCloud.dropped_frames``):
+        e.g. a view taken before the object moved. (A share, not the median: the frame may
+        also see parts the model lacks.)
     outlier_k, outlier_std_ratio : statistical outlier removal (see statistical_outlier_mask)
     normal_k : neighbours for PCA normals
 
@@ -501,9 +505,9 @@ def fuse_clouds(
                 corrections[i] = t
                 cloud = transform_points(t, cloud)
             if icp_gate_distance is not None:
-                median = float(np.median(cKDTree(model).query(cloud)[0]))
-                icp_log[-1]["median_distance_m"] = median
-                if median > icp_gate_distance:
+                near = float(np.mean(cKDTree(model).query(cloud)[0] <= icp_gate_distance))
+                icp_log[-1]["share_near_model"] = near
+                if near < icp_gate_share:
                     icp_log[-1]["dropped"] = 1.0
                     dropped.append(i)
                     continue
