@@ -390,6 +390,8 @@ class FusedCloud:
     icp: list[dict[str, float]] = field(default_factory=list)
     #: points before downsampling / after downsampling / after outlier removal
     counts: dict[str, int] = field(default_factory=dict)
+    #: frames left out by the ICP gate
+    dropped_frames: list[int] = field(default_factory=list)
 
 
 def _rotation_angle(rot: np.ndarray) -> float:
@@ -408,6 +410,8 @@ def fuse_clouds(
     icp_max_rotation: float = 0.2,
     icp_min_improvement: float = 0.2,
     icp_frames: Sequence[int] | None = None,
+    icp_gate_distance: float | None = None,
+    icp_gate_share: float = 0.3,
     outlier_k: int = 20,
     outlier_std_ratio: float = 2.0,
     normal_k: int = 20,
@@ -426,6 +430,12 @@ def fuse_clouds(
         ``icp_max_translation`` (m) and ``icp_max_rotation`` (rad) and has >= 30 % inliers:
         with exact poses ICP can only slide along weakly constrained directions.
     icp_frames : indices of the frames to refine (default: all but the first)
+    icp_gate_distance : float, optional, metres
+    icp_gate_share : float
+        A refined frame of which less than ``icp_gate_share`` of the points lie within
+        ``icp_gate_distance`` of the model after ICP is left out (``FusedCloud.dropped_frames``):
+        e.g. a view taken before the object moved. (A share, not the median: the frame may
+        also see parts the model lacks.)
     outlier_k, outlier_std_ratio : statistical outlier removal (see statistical_outlier_mask)
     normal_k : neighbours for PCA normals
 
@@ -453,6 +463,7 @@ def fuse_clouds(
     view_dirs: list[np.ndarray] = []
     model: np.ndarray | None = None
     model_normals: np.ndarray | None = None
+    dropped: list[int] = []
     for i, cloud in enumerate(clouds):
         if len(cloud) == 0:
             continue
@@ -493,6 +504,13 @@ def fuse_clouds(
             if accept:
                 corrections[i] = t
                 cloud = transform_points(t, cloud)
+            if icp_gate_distance is not None:
+                near = float(np.mean(cKDTree(model).query(cloud)[0] <= icp_gate_distance))
+                icp_log[-1]["share_near_model"] = near
+                if near < icp_gate_share:
+                    icp_log[-1]["dropped"] = 1.0
+                    dropped.append(i)
+                    continue
         centre = transform_points(corrections[i], centres[i][None])[0]
         d = centre - cloud
         view_dirs.append(d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12))
@@ -519,6 +537,7 @@ def fuse_clouds(
         points_per_frame=counts,
         icp=icp_log,
         counts={"raw": int(n_raw), "downsampled": int(n_down), "inliers": int(len(points))},
+        dropped_frames=dropped,
     )
 
 
