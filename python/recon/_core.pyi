@@ -1,3 +1,56 @@
 """Type stubs for the compiled extension ``recon._core`` (thin bindings over the Rust cores)."""
 
 __version__: str
+
+# --- gpis ---
+import numpy as np
+import numpy.typing as npt
+
+class GpModel:
+    """A fitted exact GP (``gpis_core::Gp``). Use :class:`recon.gpis.GPIS` instead."""
+
+    @staticmethod
+    def fit(
+        points: npt.NDArray[np.float64],
+        values: npt.NDArray[np.float64],
+        kernel: str,
+        length_scale: float,
+        variance: float,
+        noise: float,
+        prior_centre: list[float] | None = None,
+        prior_rotation: list[list[float]] | None = None,
+        prior_semi_axes: list[float] | None = None,
+    ) -> GpModel: ...
+    def predict(
+        self, query: npt.NDArray[np.float64], with_variance: bool = True
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...
+    def mean_gradient(self, query: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
+    def mean_on_grid(
+        self,
+        x: npt.NDArray[np.float64],
+        y: npt.NDArray[np.float64],
+        z: npt.NDArray[np.float64],
+    ) -> npt.NDArray[np.float64]: ...
+    def posterior_covariance(
+        self, points: npt.NDArray[np.float64], add_noise: bool = True
+    ) -> npt.NDArray[np.float64]: ...
+    def log_marginal_likelihood(self) -> float: ...
+    def log_marginal_likelihood_gradient(self) -> list[float]: ...
+    def conditional_entropy(self, points_c: npt.NDArray[np.float64]) -> float: ...
+    def entropy_context(self, points_e: npt.NDArray[np.float64]) -> EntropyContext: ...
+    @property
+    def alpha(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def jitter(self) -> float: ...
+    @property
+    def n(self) -> int: ...
+
+class EntropyContext:
+    """Precomputed posterior covariance of a candidate set (``gpis_core::EntropyContext``)."""
+
+    def entropy(self, indices: npt.NDArray[np.int64]) -> float: ...
+    def entropy_many(self, subsets: list[npt.NDArray[np.int64]]) -> npt.NDArray[np.float64]: ...
+    def covariance(self) -> npt.NDArray[np.float64]: ...
+    def __len__(self) -> int: ...
+
+def cholesky(a: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], float]: ...

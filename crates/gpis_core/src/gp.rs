@@ -200,22 +200,21 @@ impl Gp {
                     let b = qb.len();
                     self.cross_block(qb, kt);
                     let mut ktb = kt.as_mut().subcols_mut(0, b);
-                    for j in 0..b {
-                        let col = ktb.rb().col(j);
-                        let mut s = 0.0;
-                        for (i, a) in self.alpha.iter().enumerate() {
-                            s += col[i] * a;
-                        }
-                        mo[j] = s + self.prior.value(&qb[j]);
+                    for (j, (o, qj)) in mo.iter_mut().zip(qb).enumerate() {
+                        let col = ktb.rb().col(j).try_as_col_major().expect("column-major");
+                        let s: f64 = col
+                            .as_slice()
+                            .iter()
+                            .zip(&self.alpha)
+                            .map(|(k, a)| k * a)
+                            .sum();
+                        *o = s + self.prior.value(qj);
                     }
                     solve_lower_in_place(self.chol.as_ref(), ktb.rb_mut(), Par::Seq);
-                    for j in 0..b {
-                        let col = ktb.rb().col(j);
-                        let mut s = 0.0;
-                        for i in 0..n {
-                            s += col[i] * col[i];
-                        }
-                        vo[j] = (kdiag - s).max(0.0);
+                    for (j, o) in vo.iter_mut().enumerate() {
+                        let col = ktb.rb().col(j).try_as_col_major().expect("column-major");
+                        let s: f64 = col.as_slice().iter().map(|v| v * v).sum();
+                        *o = (kdiag - s).max(0.0);
                     }
                 },
             );

@@ -18,6 +18,9 @@ pub mod kernel;
 pub mod linalg;
 pub mod prior;
 
+/// Re-exported so the binding crate uses the same faer types without its own dependency.
+pub use faer;
+
 pub use entropy::EntropyContext;
 pub use error::{GpisError, Result};
 pub use gp::Gp;
