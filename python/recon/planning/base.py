@@ -1,0 +1,382 @@
+"""Planner interface, result types and the kinematic helpers shared by all planners.
+
+Frames follow ``CONTRACTS.md``: ``world`` is the Baxter base frame, ``gripper`` sits at the
+centre between the jaw tips (z = approach, x = closing direction), and ``object`` is the world
+frame at the moment of grasp, rigidly carried by the gripper::
+
+    world_from_object(q) = world_from_gripper(q) @ inv(world_from_gripper_at_grasp)
+
+The planners only talk to the robot through the ``BaxterKinematics`` interface
+(``lower``, ``upper``, ``gripper_pose``, ``jacobian``, ``jaw_tips``, ``jaw_tip_jacobians``,
+``ik``, ``collision_spheres``), so any object with those members works.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "PLANNERS",
+    "GraspPlan",
+    "PlanResult",
+    "Planner",
+    "TransitionProblem",
+    "get_planner",
+]
+
+#: Names accepted by :func:`get_planner`.
+PLANNERS: tuple[str, ...] = ("recon-aware", "rotate-180", "direct")
+
+#: Length scale used to make SQP residuals well conditioned: positions enter the costs and
+#: constraints in centimetres (a 1 cm error costs 1).
+POSITION_SCALE = 0.01
+
+
+# --------------------------------------------------------------------------------------------
+# result and problem types
+# --------------------------------------------------------------------------------------------
+@dataclass
+class GraspPlan:
+    """Result of :func:`recon.planning.plan_grasp` (Algorithm 1).
+
+    Attributes
+    ----------
+    success : bool
+        Whether the returned trajectory satisfies joint limits, collision clearance, the
+        orientation constraint (Eq. 2) and ends within ``position_tolerance`` of x_c*.
+    reason : str
+        Empty on success, otherwise why the plan is not feasible.
+    trajectory : (H, 7) float64, radians
+        Joint waypoints theta_1..theta_H (theta_0 = q0 is not included).
+    cost : float
+        Value of Eq. 1 (+ the small regularisers documented in ``GraspConfig``), in squared
+        centimetres.
+    axis_free : int
+        0-based index of the column of ``world_from_object_est`` that is the jaw closing
+        direction; the rotation about it is the free orientation angle f (paper: f = 1..3).
+    q_grasp : (7,) float64, radians
+        The final configuration theta_H.
+    """
+
+    success: bool
+    reason: str
+    trajectory: np.ndarray
+    cost: float
+    axis_free: int
+    q_grasp: np.ndarray
+    attempts: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass
+class PlanResult:
+    """Result of :meth:`Planner.plan`.
+
+    Attributes
+    ----------
+    success : bool
+        False for bad input or when no feasible trajectory was found; ``reason`` says why.
+    reason : str
+        Empty on success.
+    trajectory : (M, 7) float64, radians
+        Joint waypoints (q_start excluded). Empty ``(0, 7)`` when nothing was found.
+    entropy : float
+        H(S_c | S_t) in nats (Eq. 17) of the GPIS candidate points seen along the trajectory
+        (with gripper occlusion); ``nan`` when the GPIS surface is empty.
+    visible_indices : (k,) int64
+        Sorted indices into ``surface_mesh.vertices`` seen along the trajectory.
+    history : list of dict
+        Per CEM iteration: ``iteration``, ``best`` (incumbent cost J = -H), ``mean`` (mean
+        cost of the sampled set), ``n_rejected`` (rejected GMM samples), ``n_samples``.
+    timings : dict of str to float
+        Wall time per stage in seconds (``seeding``, ``scoring``, ``sampling``, ``total``).
+    """
+
+    success: bool
+    reason: str
+    trajectory: np.ndarray
+    entropy: float = float("nan")
+    visible_indices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    history: list[dict[str, Any]] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    planner: str = ""
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+def _as_array(value: Any, name: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """Convert ``value`` to a finite float64 array of ``shape`` (None = any) or raise."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a float array of shape {shape}") from exc
+    if arr.ndim != len(shape) or any(
+        s is not None and s != d for s, d in zip(shape, arr.shape, strict=True)
+    ):
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+def check_pose(value: Any, name: str) -> np.ndarray:
+    """Validate a (4, 4) rigid transform and return it as float64."""
+    pose = _as_array(value, name, (4, 4))
+    rot = pose[:3, :3]
+    if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-5) or abs(np.linalg.det(rot) - 1) > 1e-5:
+        raise ValueError(f"{name} must be a rigid transform (orthonormal rotation, det +1)")
+    if not np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError(f"{name} must have last row [0, 0, 0, 1]")
+    return pose
+
+
+@dataclass
+class TransitionProblem:
+    """Inputs of a transition plan from the grasp to the goal (Eq. 13-16, Alg. 2).
+
+    Parameters
+    ----------
+    kin : BaxterKinematics
+        Kinematics of the right arm (see module docstring for the members used).
+    q_start : (7,) float64, radians
+        Configuration the transition starts from (after grasp and lift).
+    goal_position_in_world : (3,) float64, metres
+        Where the carried object's centroid must end (the final waypoint is constrained to
+        within ``goal_tolerance`` of it).
+    world_from_camera : (4, 4) float64
+        Camera pose (OpenCV camera frame).
+    camera : recon.raycast.Camera
+        Beam model used to predict which GPIS points are seen (Alg. 4).
+    cone : ViewCone
+        Region viewable by the camera; the object centroid must stay inside (Eq. 15).
+    table : TableBox
+        Box approximation of the table; arm spheres and the carried object stay out (Eq. 16).
+    gpis : recon.gpis.GPIS or None
+        The fitted GPIS (frame = object frame = world at grasp); gives H(S_c | S_t).
+    surface_mesh : trimesh.Trimesh or None
+        Estimated GPIS surface S_e in the object frame, ``vertex_attributes["variance"]``.
+    occluder : trimesh.Trimesh or None
+        Gripper mesh in the gripper frame (occludes the object in the ray casting).
+    world_from_gripper_at_grasp : (4, 4) float64 or None
+        Gripper pose when the object was grasped; defines the object frame. ``None`` means
+        ``q_start`` is the grasp configuration.
+    object_centroid_in_object : (3,) float64 or None
+        Centroid of the object in the object frame; ``None`` uses ``gpis.centroid_pose()``,
+        else the surface-mesh centroid, else the gripper centre at grasp.
+    """
+
+    kin: Any
+    q_start: np.ndarray
+    goal_position_in_world: np.ndarray
+    world_from_camera: np.ndarray
+    camera: Any
+    cone: Any
+    table: Any
+    gpis: Any = None
+    surface_mesh: Any = None
+    occluder: Any = None
+    world_from_gripper_at_grasp: np.ndarray | None = None
+    object_centroid_in_object: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        for attr in ("lower", "upper", "gripper_pose", "jacobian", "collision_spheres", "ik"):
+            if not hasattr(self.kin, attr):
+                raise ValueError(f"kin must implement the BaxterKinematics interface ({attr})")
+        n = int(np.asarray(self.kin.lower).shape[0])
+        self.q_start = _as_array(self.q_start, "q_start", (n,))
+        self.goal_position_in_world = _as_array(
+            self.goal_position_in_world, "goal_position_in_world", (3,)
+        )
+        self.world_from_camera = check_pose(self.world_from_camera, "world_from_camera")
+        lower, upper = np.asarray(self.kin.lower), np.asarray(self.kin.upper)
+        if np.any(self.q_start < lower - 1e-6) or np.any(self.q_start > upper + 1e-6):
+            raise ValueError("q_start violates the joint limits")
+        if self.world_from_gripper_at_grasp is None:
+            self.world_from_gripper_at_grasp = np.asarray(
+                self.kin.gripper_pose(self.q_start), dtype=np.float64
+            )
+        else:
+            self.world_from_gripper_at_grasp = check_pose(
+                self.world_from_gripper_at_grasp, "world_from_gripper_at_grasp"
+            )
+        if self.object_centroid_in_object is not None:
+            self.object_centroid_in_object = _as_array(
+                self.object_centroid_in_object, "object_centroid_in_object", (3,)
+            )
+        else:
+            self.object_centroid_in_object = self._default_centroid()
+
+    def _default_centroid(self) -> np.ndarray:
+        if self.gpis is not None:
+            try:
+                pose = np.asarray(self.gpis.centroid_pose(), dtype=np.float64)
+                if pose.shape == (4, 4) and np.all(np.isfinite(pose)):
+                    return pose[:3, 3].copy()
+            except Exception:  # noqa: BLE001 - an unfitted GPIS has no centroid; fall back
+                pass
+        if self.surface_mesh is not None and len(self.surface_mesh.vertices) > 0:
+            return np.asarray(self.surface_mesh.vertices, dtype=np.float64).mean(axis=0)
+        return np.asarray(self.world_from_gripper_at_grasp, dtype=np.float64)[:3, 3].copy()
+
+    @property
+    def gripper_from_object(self) -> np.ndarray:
+        """(4, 4) pose of the object frame in the gripper frame (constant while carried)."""
+        return np.linalg.inv(self.world_from_gripper_at_grasp)
+
+    @property
+    def centroid_in_gripper(self) -> np.ndarray:
+        """(3,) object centroid in the gripper frame, metres."""
+        g_from_o = self.gripper_from_object
+        return g_from_o[:3, :3] @ self.object_centroid_in_object + g_from_o[:3, 3]
+
+
+class Planner(abc.ABC):
+    """A transition planner: ``plan(problem, seed) -> PlanResult``, deterministic per seed."""
+
+    name: str = ""
+
+    @abc.abstractmethod
+    def plan(self, problem: TransitionProblem, seed: int = 0) -> PlanResult:
+        """Plan a joint trajectory from ``problem.q_start`` to the goal."""
+
+
+def get_planner(name: str, **overrides: Any) -> Planner:
+    """Return a planner by name with the paper's defaults, overridden by keyword.
+
+    Parameters
+    ----------
+    name : {"recon-aware", "rotate-180", "direct"}
+    **overrides
+        Fields of the planner's settings dataclass (``ReconAwareSettings``,
+        ``TransitionSettings`` ...), e.g. ``n_orientations=20``.
+
+    Raises
+    ------
+    ValueError
+        Unknown ``name`` or unknown override.
+    """
+    from .baselines import DirectPlanner, Rotate180Planner
+    from .cem import ReconAwarePlanner
+
+    table = {"recon-aware": ReconAwarePlanner, "rotate-180": Rotate180Planner,
+             "direct": DirectPlanner}
+    if name not in table:
+        raise ValueError(f"name must be one of {PLANNERS}, got {name!r}")
+    return table[name](**overrides)
+
+
+# --------------------------------------------------------------------------------------------
+# kinematic helpers
+# --------------------------------------------------------------------------------------------
+def skew(v: np.ndarray) -> np.ndarray:
+    """(3, 3) cross-product matrix of v."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def point_jacobian(jac: np.ndarray, origin: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """(3, n) Jacobian of a point rigidly attached to a frame with Jacobian ``jac`` (6, n).
+
+    ``v_point = v_origin + omega x (point - origin)``.
+    """
+    return jac[:3] - skew(point - origin) @ jac[3:]
+
+
+def rotation_cost(rot: np.ndarray, target: np.ndarray) -> float:
+    """Squared Frobenius distance ||R - R_t||^2 = 2 (3 - tr(R_t^T R)); 0..8."""
+    return float(np.sum((rot - target) ** 2))
+
+
+def rotation_cost_grad(rot: np.ndarray, target: np.ndarray, jac_ang: np.ndarray) -> np.ndarray:
+    """Gradient (n,) of :func:`rotation_cost` w.r.t. q given the angular Jacobian (3, n).
+
+    d r_i / dq_j = omega_j x r_i, so d/dq_j sum_i ||r_i - t_i||^2 = -2 omega_j . sum_i r_i x t_i.
+    """
+    axis = np.cross(rot.T, target.T).sum(axis=0)
+    return -2.0 * jac_ang.T @ axis
+
+
+class KinCache:
+    """Memoise the kinematic quantities at a configuration.
+
+    SLSQP evaluates the cost, its gradient and the constraints at the same iterate; caching
+    keeps one set of kinematics calls per waypoint and iterate.
+    """
+
+    def __init__(self, kin: Any, maxsize: int = 4096) -> None:
+        self.kin = kin
+        self.lower = np.asarray(kin.lower, dtype=np.float64)
+        self.upper = np.asarray(kin.upper, dtype=np.float64)
+        self.n = int(self.lower.shape[0])
+        self._frames: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._spheres: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = (
+            OrderedDict()
+        )
+        self._poses: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self._tips: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self.maxsize = maxsize
+
+    def _get(self, store: OrderedDict, q: np.ndarray, make):  # type: ignore[no-untyped-def]
+        key = np.ascontiguousarray(q, dtype=np.float64).tobytes()
+        hit = store.get(key)
+        if hit is None:
+            hit = make(np.array(q, dtype=np.float64))
+            store[key] = hit
+            if len(store) > self.maxsize:
+                store.popitem(last=False)
+        return hit
+
+    def frame(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(world_from_gripper (4, 4), gripper Jacobian (6, n)) at q."""
+        return self._get(
+            self._frames,
+            q,
+            lambda x: (
+                np.asarray(self.kin.gripper_pose(x), dtype=np.float64),
+                np.asarray(self.kin.jacobian(x), dtype=np.float64),
+            ),
+        )
+
+    def pose(self, q: np.ndarray) -> np.ndarray:
+        """(4, 4) world_from_gripper at q (no Jacobian computed unless already cached)."""
+        key = np.ascontiguousarray(q, dtype=np.float64).tobytes()
+        hit = self._frames.get(key)
+        if hit is not None:
+            return hit[0]
+        return self._get(
+            self._poses, q, lambda x: np.asarray(self.kin.gripper_pose(x), dtype=np.float64)
+        )
+
+    def tips(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(jaw-tip midpoint (3,), its Jacobian (3, n)) — Eq. 1's 1/2 sum_q phi_gq."""
+
+        def make(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            tips = np.asarray(self.kin.jaw_tips(x), dtype=np.float64)
+            jacs = np.asarray(self.kin.jaw_tip_jacobians(x), dtype=np.float64)
+            return tips.mean(axis=0), jacs.mean(axis=0)
+
+        return self._get(self._tips, q, make)
+
+    def spheres(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Collision spheres (centres (s, 3), radii (s,), Jacobians (s, 3, n)) at q."""
+
+        def make(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            c, r, j = self.kin.collision_spheres(x)
+            return (np.asarray(c, dtype=np.float64).reshape(-1, 3),
+                    np.asarray(r, dtype=np.float64).reshape(-1),
+                    np.asarray(j, dtype=np.float64).reshape(-1, 3, self.n))
+
+        return self._get(self._spheres, q, make)
+
+    def within_limits(self, q: np.ndarray, tol: float = 1e-6) -> bool:
+        """Whether q (…, n) lies within the joint limits (+ tol)."""
+        q = np.asarray(q)
+        return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
+
+
+def interpolate_joints(q_from: np.ndarray, q_to: np.ndarray, n: int) -> np.ndarray:
+    """(n, d) joint waypoints linearly interpolated from q_from (excluded) to q_to (included)."""
+    s = np.arange(1, n + 1, dtype=np.float64)[:, None] / n
+    return q_from[None, :] + s * (q_to - q_from)[None, :]

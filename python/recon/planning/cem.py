@@ -1,0 +1,369 @@
+"""Reconstruction-aware planner: SQP seeding + cross-entropy over a GMM (Algorithms 2-3).
+
+Algorithm 2 as implemented by :class:`ReconAwarePlanner`:
+
+1. N_o surrogate goals x_d^i = x_d with random orientation (the first keeps the start
+   orientation, i.e. the goal-directed trajectory is always a seed); each is solved by the
+   transition SQP (:mod:`recon.planning.transition`) -> the initial set T.
+2. Cross-entropy loop with J(tau) = -H(S_c | S_t) (:mod:`recon.planning.cost`): the elite set
+   is {tau in T : J(tau) <= gamma_j}, gamma_0 = inf and gamma_{j+1} = first quartile of J over
+   the new T (at least ``min_elites`` are kept); a GMM with N_c full-covariance components
+   (``reg_covar`` on the diagonal) is fitted by EM (scikit-learn ``GaussianMixture``) to the
+   flattened elite trajectories (M x 7); Algorithm 3 draws N_o new trajectories by rejection
+   sampling.
+3. Goal reaching is a **constraint**: every GMM sample's last waypoint is projected onto the
+   goal (damped least squares on the centroid position, :meth:`TransitionModel.project_goal`)
+   and the sample is rejected if the centroid is still more than ``goal_tolerance`` away, or
+   if any waypoint violates the joint limits, the view cone or the table clearance.
+4. Stop when the best cost of the sampled set changes by less than ``eps_c`` (relative to
+   max(1, |J|)), when the worst elite beats ``delta``, or after ``max_iterations``. The
+   incumbent (best trajectory seen so far, seeds included) is kept, so the returned cost
+   never gets worse. If the sampler cannot produce ``min_samples`` trajectories within
+   ``max_tries_factor * N_o`` draws the loop stops with the incumbent; if that happens in
+   the first iteration the result has ``success=False`` (the incumbent is still returned).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+from sklearn.mixture import GaussianMixture
+
+from .base import Planner, PlanResult, TransitionProblem
+from .cost import EmptySurfaceError, ReconstructionScorer
+from .transition import TransitionModel, TransitionSettings, apply_overrides
+
+__all__ = [
+    "CEMResult",
+    "ReconAwarePlanner",
+    "ReconAwareSettings",
+    "cross_entropy",
+    "fit_gmm",
+    "random_rotations",
+    "sample_gmm_constrained",
+]
+
+
+@dataclass
+class ReconAwareSettings:
+    """Parameters of Algorithm 2-3 (paper defaults: N_o = 50, N_c = 2).
+
+    Attributes
+    ----------
+    n_orientations : int
+        N_o: surrogate goals / SQP seeds, and trajectories drawn per CEM iteration.
+    n_components : int
+        N_c: GMM components.
+    reg_covar : float
+        Diagonal added to each GMM covariance, rad^2 (keeps it positive definite).
+    elite_quantile : float
+        gamma_{j+1} = this quantile of the costs of the new set (paper: first quartile).
+    min_elites : int
+        Lower bound on the elite-set size.
+    max_iterations : int
+        Iteration cap of the cross-entropy loop.
+    eps_c : float
+        Relative change of the best cost below which the loop stops.
+    delta : float
+        Stop when the worst elite cost is below this (``-inf`` disables).
+    max_tries_factor : int
+        Rejection sampling draws at most ``max_tries_factor * n_orientations`` samples.
+    min_samples : int
+        Fewer accepted samples than this ends the loop.
+    surrogate_max_angle : float
+        Largest rotation of a surrogate goal from the start orientation, radians (pi =
+        uniformly random orientation).
+    max_points : int
+        Candidate points of S_e in the entropy (see :class:`ReconstructionScorer`).
+    substeps : int
+        Poses per segment in the ray casting.
+    keep_incumbent_in_elite : bool
+        Add the incumbent to every elite set (elitism).
+    """
+
+    n_orientations: int = 50
+    n_components: int = 2
+    reg_covar: float = 1e-4
+    elite_quantile: float = 0.25
+    min_elites: int = 4
+    max_iterations: int = 10
+    eps_c: float = 1e-3
+    delta: float = -np.inf
+    max_tries_factor: int = 20
+    min_samples: int = 4
+    surrogate_max_angle: float = np.pi
+    max_points: int = 256
+    substeps: int = 2
+    keep_incumbent_in_elite: bool = True
+    transition: TransitionSettings = field(default_factory=TransitionSettings)
+
+
+def random_rotations(n: int, max_angle: float, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3, 3) random rotations; uniform on SO(3) when ``max_angle >= pi``, otherwise
+    uniform axis and angle uniform in [0, max_angle]."""
+    if max_angle >= np.pi:
+        return Rotation.random(n, random_state=rng).as_matrix().reshape(n, 3, 3)
+    axes = rng.normal(size=(n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = rng.uniform(0.0, max_angle, size=n)
+    return Rotation.from_rotvec(axes * angles[:, None]).as_matrix().reshape(n, 3, 3)
+
+
+def fit_gmm(samples: np.ndarray, n_components: int, reg_covar: float,
+            rng: np.random.Generator) -> GaussianMixture:
+    """Fit a full-covariance GMM by EM to ``samples`` (k, D); components <= k."""
+    x = np.asarray(samples, dtype=np.float64)
+    if x.ndim != 2 or len(x) == 0:
+        raise ValueError("samples must be a non-empty (k, D) array")
+    gmm = GaussianMixture(
+        n_components=max(1, min(n_components, len(x))),
+        covariance_type="full",
+        reg_covar=reg_covar,
+        random_state=int(rng.integers(2**31 - 1)),
+        max_iter=200,
+    )
+    gmm.fit(x)
+    return gmm
+
+
+def sample_gmm_constrained(
+    gmm: GaussianMixture,
+    n: int,
+    accept: Callable[[np.ndarray], np.ndarray | None],
+    rng: np.random.Generator,
+    max_tries: int,
+) -> tuple[np.ndarray, int]:
+    """Algorithm 3: rejection sampling from a GMM.
+
+    Parameters
+    ----------
+    gmm : fitted GaussianMixture (full covariance)
+    n : int
+        Wanted samples.
+    accept : callable
+        ``accept(z) -> z' or None``: may project the sample (goal reaching) and returns None
+        to reject it.
+    rng : numpy Generator
+    max_tries : int
+        Upper bound on draws (never loops forever).
+
+    Returns
+    -------
+    samples : (k, D) float64, k <= n
+    n_rejected : int
+    """
+    weights = np.asarray(gmm.weights_, dtype=np.float64)
+    weights = weights / weights.sum()
+    chol = np.linalg.cholesky(np.asarray(gmm.covariances_, dtype=np.float64))
+    means = np.asarray(gmm.means_, dtype=np.float64)
+    out: list[np.ndarray] = []
+    rejected = 0
+    tries = 0
+    while len(out) < n and tries < max_tries:
+        tries += 1
+        k = int(rng.choice(len(weights), p=weights))
+        z = means[k] + chol[k] @ rng.standard_normal(means.shape[1])
+        z2 = accept(z)
+        if z2 is None:
+            rejected += 1
+        else:
+            out.append(np.asarray(z2, dtype=np.float64))
+    d = means.shape[1]
+    return (np.stack(out) if out else np.zeros((0, d))), rejected
+
+
+@dataclass
+class CEMResult:
+    """Output of :func:`cross_entropy`: best sample (D,), its cost, per-iteration history,
+    whether the sampler ran dry in the first iteration, and the stop reason."""
+
+    best: np.ndarray
+    best_cost: float
+    history: list[dict[str, Any]]
+    sampler_failed_first: bool
+    stop_reason: str
+    timings: dict[str, float]
+
+
+def cross_entropy(
+    initial: np.ndarray,
+    cost_fn: Callable[[np.ndarray], np.ndarray],
+    accept: Callable[[np.ndarray], np.ndarray | None],
+    settings: ReconAwareSettings,
+    rng: np.random.Generator,
+    initial_costs: np.ndarray | None = None,
+) -> CEMResult:
+    """Cross-entropy minimisation of ``cost_fn`` over flattened samples (Alg. 2 lines 7-18).
+
+    Parameters
+    ----------
+    initial : (N, D) float64
+        Initial set T (e.g. SQP trajectories, flattened).
+    cost_fn : callable
+        ``(k, D) -> (k,)`` costs, lower is better.
+    accept : callable
+        Projection/rejection used by :func:`sample_gmm_constrained`.
+    settings : ReconAwareSettings
+    rng : numpy Generator
+    initial_costs : (N,) float64, optional
+        Costs of ``initial`` if already known.
+    """
+    t_score = t_sample = 0.0
+    pop = np.asarray(initial, dtype=np.float64)
+    if pop.ndim != 2 or len(pop) == 0:
+        raise ValueError("initial must be a non-empty (N, D) array")
+    n = settings.n_orientations
+    t0 = time.perf_counter()
+    costs = np.asarray(cost_fn(pop) if initial_costs is None else initial_costs, dtype=np.float64)
+    t_score += time.perf_counter() - t0
+    ib = int(np.argmin(costs))
+    best, best_cost = pop[ib].copy(), float(costs[ib])
+    history: list[dict[str, Any]] = [{
+        "iteration": 0, "best": best_cost, "mean": float(costs.mean()),
+        "set_best": best_cost, "n_rejected": 0, "n_samples": len(pop), "gamma": float("inf"),
+    }]
+    gamma = np.inf
+    prev_set_best = best_cost
+    sampler_failed_first = False
+    stop = "iteration cap"
+    for it in range(1, settings.max_iterations + 1):
+        elite_mask = costs <= gamma
+        if elite_mask.sum() < settings.min_elites:
+            order = np.argsort(costs, kind="stable")[: settings.min_elites]
+            elite_mask = np.zeros(len(costs), dtype=bool)
+            elite_mask[order] = True
+        elite = pop[elite_mask]
+        if settings.keep_incumbent_in_elite:
+            elite = np.vstack([elite, best[None]])
+        gmm = fit_gmm(elite, settings.n_components, settings.reg_covar, rng)
+        t0 = time.perf_counter()
+        new, n_rej = sample_gmm_constrained(gmm, n, accept, rng,
+                                            settings.max_tries_factor * n)
+        t_sample += time.perf_counter() - t0
+        if len(new) < settings.min_samples:
+            history.append({"iteration": it, "best": best_cost, "mean": float("nan"),
+                            "set_best": float("nan"), "n_rejected": n_rej,
+                            "n_samples": len(new), "gamma": float(gamma)})
+            sampler_failed_first = it == 1
+            stop = (f"rejection sampling produced {len(new)} < {settings.min_samples} "
+                    f"samples in {settings.max_tries_factor * n} draws")
+            break
+        t0 = time.perf_counter()
+        new_costs = np.asarray(cost_fn(new), dtype=np.float64)
+        t_score += time.perf_counter() - t0
+        pop, costs = new, new_costs
+        ib = int(np.argmin(costs))
+        if costs[ib] < best_cost:
+            best, best_cost = pop[ib].copy(), float(costs[ib])
+        gamma = float(np.quantile(costs, settings.elite_quantile))
+        set_best = float(costs[ib])
+        worst_elite = float(costs[costs <= gamma].max())
+        history.append({"iteration": it, "best": best_cost, "mean": float(costs.mean()),
+                        "set_best": set_best, "n_rejected": n_rej, "n_samples": len(pop),
+                        "gamma": gamma})
+        if abs(set_best - prev_set_best) < settings.eps_c * max(1.0, abs(prev_set_best)):
+            stop = "best cost converged"
+            break
+        if worst_elite < settings.delta:
+            stop = "worst elite below delta"
+            break
+        prev_set_best = set_best
+    return CEMResult(best, best_cost, history, sampler_failed_first, stop,
+                     {"scoring": t_score, "sampling": t_sample})
+
+
+class ReconAwarePlanner(Planner):
+    """Algorithm 2: reconstruction-aware trajectory optimisation (name ``"recon-aware"``).
+
+    Keyword overrides are fields of :class:`ReconAwareSettings` or of
+    :class:`~recon.planning.transition.TransitionSettings`.
+    """
+
+    name = "recon-aware"
+
+    def __init__(self, **overrides: Any) -> None:
+        self.settings = ReconAwareSettings()
+        own = {k: v for k, v in overrides.items() if k != "transition"
+               and k in ReconAwareSettings.__dataclass_fields__}
+        rest = {k: v for k, v in overrides.items() if k not in own}
+        if "transition" in rest:
+            self.settings.transition = rest.pop("transition")
+        apply_overrides(self.settings, own, "recon-aware")
+        apply_overrides(self.settings.transition, rest, "recon-aware/transition")
+        if self.settings.n_orientations < 1:
+            raise ValueError("n_orientations must be >= 1")
+
+    def plan(self, problem: TransitionProblem, seed: int = 0) -> PlanResult:
+        """Plan a reconstruction-aware trajectory; see the module docstring."""
+        s = self.settings
+        t_start = time.perf_counter()
+        m = s.transition.n_waypoints
+
+        def fail(reason: str, traj: np.ndarray | None = None, **kw: Any) -> PlanResult:
+            return PlanResult(False, reason, np.zeros((0, len(problem.q_start)))
+                              if traj is None else traj, planner=self.name,
+                              timings={"total": time.perf_counter() - t_start}, **kw)
+
+        try:
+            scorer = ReconstructionScorer(problem, max_points=s.max_points, substeps=s.substeps)
+        except EmptySurfaceError as exc:
+            return fail(f"empty GPIS surface: {exc}")
+        except ValueError as exc:
+            return fail(f"cannot score trajectories: {exc}")
+        model = TransitionModel(problem, s.transition)
+        goal_sd = float(np.asarray(problem.cone.signed_distance(
+            problem.goal_position_in_world[None]))[0])
+        if goal_sd > -s.transition.cone_margin + 1e-3:
+            return fail(f"infeasible goal: goal position is {goal_sd:.3g} m outside the view cone")
+        rng = np.random.default_rng(seed)
+        # ---- Alg. 2 lines 2-6: SQP seeds towards surrogate goals with random orientation
+        t0 = time.perf_counter()
+        rots = random_rotations(s.n_orientations, s.surrogate_max_angle, rng)
+        start_rot = model.start_pose[:3, :3]
+        seeds, reasons = [], []
+        for i in range(s.n_orientations):
+            goal_rot = start_rot if i == 0 else rots[i] @ start_rot
+            sol = model.solve(goal_rotation=goal_rot)
+            if sol.success:
+                seeds.append(sol.trajectory)
+            else:
+                reasons.append(sol.reason)
+        t_seed = time.perf_counter() - t0
+        if not seeds:
+            return fail("infeasible goal: no SQP seed satisfied the constraints "
+                        f"({reasons[0] if reasons else 'no seeds'})")
+        seeds_arr = np.stack(seeds)
+        n = model.n
+
+        def cost_fn(x: np.ndarray) -> np.ndarray:
+            return scorer.score(x.reshape(len(x), m, n)).cost
+
+        def accept(z: np.ndarray) -> np.ndarray | None:
+            traj = z.reshape(m, n).copy()
+            if not model.kin.within_limits(traj[:-1], s.transition.limit_tolerance):
+                return None
+            traj[-1], err = model.project_goal(traj[-1])
+            if err > s.transition.goal_tolerance:
+                return None
+            ok, _ = model.check(traj)
+            return traj.ravel() if ok else None
+
+        cem = cross_entropy(seeds_arr.reshape(len(seeds_arr), -1), cost_fn, accept, s, rng)
+        best = cem.best.reshape(m, n)
+        final = scorer.score(best[None])
+        timings = {"seeding": t_seed, "scoring": cem.timings["scoring"],
+                   "sampling": cem.timings["sampling"], "total": time.perf_counter() - t_start}
+        success = not cem.sampler_failed_first
+        reason = "" if success else f"no GMM sample passed the constraints: {cem.stop_reason}"
+        return PlanResult(
+            success, reason, best, float(final.entropy[0]), final.vertex_sets[0],
+            cem.history, timings, planner=self.name,
+            extras={"n_seeds": len(seeds), "seed_trajectories": seeds_arr,
+                    "seed_failures": reasons, "stop_reason": cem.stop_reason,
+                    "n_visible_candidates": len(final.candidate_sets[0])},
+        )

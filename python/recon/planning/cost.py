@@ -1,0 +1,191 @@
+"""Reconstruction cost of trajectories: Algorithm 4 (ray casting the GPIS surface) + Eq. 17.
+
+For a batch of joint trajectories the scorer
+
+1. turns every waypoint (and ``substeps - 1`` joint-space interpolants between consecutive
+   waypoints, starting from ``q_start``) into ``camera_from_object`` and ``camera_from_gripper``
+   poses,
+2. asks :meth:`recon.raycast.Mesh.visible` — one batched call for all trajectories — which
+   vertices of the estimated GPIS surface S_e are the first hit of a camera ray, with the
+   gripper mesh as occluder (Alg. 4; the surface vertices are the GPIS zero level set, so the
+   ``mu(x) <= eta`` test holds by construction),
+3. maps the seen vertices onto a fixed candidate subset of S_e (farthest-point sample of at
+   most ``max_points`` vertices, so the log-det stays a few ms) and evaluates
+   H(S_c | S_t) for every trajectory with ``ctx.entropy_many`` (Rust, GIL released).
+
+The cost is J = -H(S_c | S_t) (Eq. 17, the original code's 1/2 log det(2 pi e Sigma) with the
+likelihood noise on the diagonal). An empty S_c has H = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .base import KinCache, TransitionProblem
+
+__all__ = ["EmptySurfaceError", "ReconstructionScorer", "TrajectoryScores", "farthest_points"]
+
+
+class EmptySurfaceError(ValueError):
+    """The GPIS surface (S_e) has no vertices, so there is nothing to observe."""
+
+
+def farthest_points(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
+    """Indices (min(k, n),) of a farthest-point sample of ``points`` (n, 3), deterministic."""
+    pts = np.asarray(points, dtype=np.float64)
+    n = len(pts)
+    if n <= k:
+        return np.arange(n, dtype=np.int64)
+    chosen = np.empty(k, dtype=np.int64)
+    chosen[0] = start
+    dist = np.sum((pts - pts[start]) ** 2, axis=1)
+    for i in range(1, k):
+        nxt = int(np.argmax(dist))
+        chosen[i] = nxt
+        dist = np.minimum(dist, np.sum((pts - pts[nxt]) ** 2, axis=1))
+    return np.sort(chosen)
+
+
+@dataclass
+class TrajectoryScores:
+    """Scores of T trajectories.
+
+    Attributes
+    ----------
+    entropy : (T,) float64
+        H(S_c | S_t) in nats.
+    cost : (T,) float64
+        J = -entropy.
+    candidate_sets : list of (k_t,) int64
+        Seen candidate points (indices into ``ReconstructionScorer.candidates``).
+    vertex_sets : list of (v_t,) int64
+        Seen surface vertices (indices into ``surface_mesh.vertices``).
+    """
+
+    entropy: np.ndarray
+    cost: np.ndarray
+    candidate_sets: list[np.ndarray]
+    vertex_sets: list[np.ndarray]
+
+
+class ReconstructionScorer:
+    """Batched J(tau) = -H(S_c | S_t) for trajectories of one :class:`TransitionProblem`.
+
+    Parameters
+    ----------
+    problem : TransitionProblem
+        Needs ``gpis`` (fitted), ``surface_mesh`` (object frame), ``camera``; ``occluder``
+        optional (gripper mesh in the gripper frame).
+    max_points : int
+        Size of the candidate subset of S_e used in the entropy.
+    substeps : int
+        Poses per trajectory segment (1 = waypoints only; 2 adds the joint-space midpoints).
+
+    Raises
+    ------
+    EmptySurfaceError
+        ``surface_mesh`` missing or without vertices.
+    ValueError
+        ``gpis`` missing.
+    """
+
+    def __init__(self, problem: TransitionProblem, max_points: int = 256,
+                 substeps: int = 2) -> None:
+        from recon.raycast import Mesh  # compiled core, imported lazily
+
+        mesh = problem.surface_mesh
+        if mesh is None or len(mesh.vertices) == 0 or len(mesh.faces) == 0:
+            raise EmptySurfaceError("surface_mesh is empty: the GPIS surface has no vertices")
+        if problem.gpis is None:
+            raise ValueError("gpis is required to compute H(S_c | S_t)")
+        if max_points < 1 or substeps < 1:
+            raise ValueError("max_points and substeps must be >= 1")
+        self.problem = problem
+        self.kin = KinCache(problem.kin)
+        self.substeps = int(substeps)
+        self.vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        faces = np.asarray(mesh.faces, dtype=np.int64)
+        self.mesh = Mesh(self.vertices, faces)
+        occ = problem.occluder
+        self.occluder = None
+        if occ is not None and len(occ.faces) > 0:
+            self.occluder = Mesh(np.asarray(occ.vertices, dtype=np.float64),
+                                 np.asarray(occ.faces, dtype=np.int64))
+        variance = None
+        attrs = getattr(mesh, "vertex_attributes", None) or {}
+        if "variance" in attrs:
+            variance = np.asarray(attrs["variance"], dtype=np.float64).reshape(-1)
+        self.variance = variance
+        # start the farthest-point sample at the highest-variance vertex (deterministic)
+        start = int(np.argmax(variance)) if variance is not None and len(variance) == len(
+            self.vertices) else 0
+        self.candidates = farthest_points(self.vertices, max_points, start=start)
+        self.vertex_to_candidate = np.full(len(self.vertices), -1, dtype=np.int64)
+        self.vertex_to_candidate[self.candidates] = np.arange(len(self.candidates))
+        self.context = problem.gpis.entropy_context(self.vertices[self.candidates])
+        self.camera_from_world = np.linalg.inv(problem.world_from_camera)
+        self.gripper_from_object = problem.gripper_from_object
+
+    def densify(self, trajectories: np.ndarray) -> np.ndarray:
+        """(T, M * substeps, n) poses along each trajectory (q_start excluded)."""
+        trajs = np.asarray(trajectories, dtype=np.float64)
+        if trajs.ndim == 2:
+            trajs = trajs[None]
+        t, m, n = trajs.shape
+        if self.substeps == 1:
+            return trajs
+        start = np.broadcast_to(self.problem.q_start, (t, 1, n))
+        prev = np.concatenate([start, trajs[:, :-1]], axis=1)
+        s = np.arange(1, self.substeps + 1, dtype=np.float64) / self.substeps
+        dense = prev[:, :, None, :] + s[None, None, :, None] * (trajs - prev)[:, :, None, :]
+        return dense.reshape(t, m * self.substeps, n)
+
+    def camera_poses(self, trajectories: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """camera_from_object and camera_from_gripper, both (T, K, 4, 4)."""
+        dense = self.densify(trajectories)
+        t, k, _ = dense.shape
+        cam_from_gripper = np.empty((t, k, 4, 4))
+        for i in range(t):
+            for j in range(k):
+                cam_from_gripper[i, j] = self.camera_from_world @ self.kin.pose(dense[i, j])
+        cam_from_object = cam_from_gripper @ self.gripper_from_object
+        return cam_from_object, cam_from_gripper
+
+    def visible_vertices(self, trajectories: np.ndarray) -> list[np.ndarray]:
+        """Seen surface-vertex indices per trajectory (one batched ray-casting call)."""
+        cam_from_object, cam_from_gripper = self.camera_poses(trajectories)
+        occluders = None if self.occluder is None else [(self.occluder, cam_from_gripper)]
+        vis = self.mesh.visible(self.problem.camera, cam_from_object, occluders=occluders)
+        return [np.asarray(vis.indices(i), dtype=np.int64) for i in range(len(cam_from_object))]
+
+    def score(self, trajectories: np.ndarray) -> TrajectoryScores:
+        """Entropy and cost of T trajectories (T, M, n) or one (M, n)."""
+        vertex_sets = self.visible_vertices(trajectories)
+        cand_sets = []
+        for verts in vertex_sets:
+            c = self.vertex_to_candidate[verts]
+            cand_sets.append(np.sort(c[c >= 0]))
+        entropy = np.zeros(len(cand_sets))
+        nonempty = [i for i, c in enumerate(cand_sets) if len(c) > 0]
+        if nonempty:
+            vals = np.asarray(self.context.entropy_many([cand_sets[i] for i in nonempty]),
+                              dtype=np.float64)
+            entropy[nonempty] = vals
+        return TrajectoryScores(entropy, -entropy, cand_sets, vertex_sets)
+
+    def high_variance_seen(self, vertex_set: np.ndarray, quantile: float = 0.75) -> int:
+        """Number of seen vertices whose GPIS variance is above the ``quantile`` of S_e."""
+        if self.variance is None or len(self.variance) != len(self.vertices):
+            raise ValueError("surface_mesh has no per-vertex 'variance' attribute")
+        thr = np.quantile(self.variance, quantile)
+        return int(np.sum(self.variance[np.asarray(vertex_set, dtype=np.int64)] > thr))
+
+
+def summarize_scores(scores: TrajectoryScores) -> dict[str, Any]:
+    """Small dict (mean/min/max entropy, mean visible count) for logs."""
+    counts = np.array([len(v) for v in scores.vertex_sets])
+    return {"entropy_min": float(scores.entropy.min()), "entropy_max": float(scores.entropy.max()),
+            "entropy_mean": float(scores.entropy.mean()), "visible_mean": float(counts.mean())}

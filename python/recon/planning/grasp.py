@@ -1,0 +1,339 @@
+"""GPIS-based grasp trajectory optimisation (paper Algorithm 1, Eq. 1-5).
+
+For each candidate free axis f (a column a_f of the estimated object rotation, from
+``world_from_object_est``, i.e. the GPIS PCA pose x_c*) the jaws close along a_f and the
+rotation about a_f is the free orientation angle; the gripper's closing axis x is constrained
+parallel to a_f at the last waypoint (Eq. 2, two equality constraints ``x . b_1 = x . b_2 = 0``
+with b_1, b_2 spanning the plane normal to a_f). SLSQP minimises (Eq. 1, positions in cm)::
+
+    p_g |c(theta_H) - x_c*|^2 + sum_{k<H} |c(theta_k) - x_k^f|^2
+    + w_align ||R(theta_{H-1}) - R(theta_H)||_F^2 + w_smooth sum_k |theta_k - theta_{k-1}|^2
+
+with c = 1/2 (phi_g1 + phi_g2) the jaw-tip midpoint and analytic gradients from the jaw-tip and
+gripper Jacobians. The waypoints x_k^f (Eq. 5) interpolate linearly from the start gripper
+centre to a pre-grasp point ``approach_offset`` back along the approach direction; the two
+regularisers (not in the paper) keep the last segment a straight approach and the joint path
+short. Constraints: joint limits (bounds, Eq. 3) and collision (Eq. 4): every collision sphere
+of the non-gripper links keeps ``collision_margin`` from the table box and from the
+voxel-downsampled cloud (``psi - r - eps >= 0``; spheres that start closer keep their start
+clearance). Initialisation: IK of the pre-grasp and grasp poses (approach as close to top-down
+as the free plane allows, both jaw-axis signs tried). The cheapest feasible f wins.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.optimize import Bounds, minimize
+from scipy.spatial import cKDTree
+
+from .base import (
+    POSITION_SCALE,
+    GraspPlan,
+    KinCache,
+    _as_array,
+    check_pose,
+    interpolate_joints,
+    rotation_cost,
+    rotation_cost_grad,
+)
+
+__all__ = ["GraspConfig", "plan_grasp", "voxel_downsample"]
+
+
+@dataclass
+class GraspConfig:
+    """Parameters of Algorithm 1.
+
+    Attributes
+    ----------
+    n_waypoints : int
+        H, waypoints of the grasp trajectory.
+    p_g : float
+        Weight of the final-alignment term of Eq. 1 (paper: 0.5).
+    approach_offset : float
+        Distance of the pre-grasp point behind the grasp along the approach, metres.
+    collision_margin : float
+        eps of the collision constraint, metres.
+    cloud_voxel : float
+        Voxel size for downsampling the cloud used in collision checks, metres.
+    w_align, w_smooth : float
+        Weights of the approach-alignment and joint-step regularisers.
+    position_tolerance : float
+        Max final distance of the jaw-tip midpoint from x_c* for a feasible plan, metres.
+    orientation_tolerance : float
+        Max angle between the closing axis and a_f for a feasible plan, radians.
+    max_opening : float or None
+        Skip axes along which the cloud is wider than this (metres); ``None`` tries all.
+    maxiter : int
+        SLSQP iteration cap.
+    ftol : float
+        SLSQP tolerance on the scaled cost.
+    """
+
+    n_waypoints: int = 8
+    p_g: float = 0.5
+    approach_offset: float = 0.10
+    collision_margin: float = 0.02
+    cloud_voxel: float = 0.02
+    w_align: float = 5.0
+    w_smooth: float = 0.05
+    position_tolerance: float = 0.01
+    orientation_tolerance: float = 0.05
+    max_opening: float | None = None
+    maxiter: int = 100
+    ftol: float = 1e-6
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(k, 3) one point (the mean) per occupied voxel of edge ``voxel`` metres."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0 or voxel <= 0:
+        return pts
+    keys = np.floor(pts / voxel).astype(np.int64)
+    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    sums = np.zeros((inv.max() + 1, 3))
+    np.add.at(sums, inv, pts)
+    counts = np.bincount(inv).astype(np.float64)
+    return sums / counts[:, None]
+
+
+def _plane_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b1 = np.cross(axis, helper)
+    b1 /= np.linalg.norm(b1)
+    return b1, np.cross(axis, b1)
+
+
+def _approach_direction(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Approach (gripper z) normal to ``axis``: as downward as possible, else radial."""
+    down = np.array([0.0, 0.0, -1.0])
+    z = down - (down @ axis) * axis
+    if np.linalg.norm(z) < 0.3:
+        radial = np.array([centre[0], centre[1], 0.0])
+        if np.linalg.norm(radial) < 1e-6:
+            radial = np.array([1.0, 0.0, 0.0])
+        z = radial - (radial @ axis) * axis
+    return z / np.linalg.norm(z)
+
+
+class _GraspProblem:
+    """Cost and constraints of Eq. 1-4 for one free axis."""
+
+    def __init__(self, kin: KinCache, q0: np.ndarray, centre: np.ndarray, axis: np.ndarray,
+                 waypoints: np.ndarray, table: Any, tree: cKDTree | None,
+                 config: GraspConfig) -> None:
+        self.kin, self.q0, self.centre, self.axis = kin, q0, centre, axis
+        self.waypoints, self.table, self.tree, self.cfg = waypoints, table, tree, config
+        self.b1, self.b2 = _plane_basis(axis)
+        c, r, j = kin.spheres(q0)
+        self.mask = (np.abs(j).reshape(len(r), -1).max(axis=1) > 1e-9) if len(r) else np.zeros(
+            0, dtype=bool)
+        clear0, _ = self._clearance(c, r) if len(r) else (np.zeros(0), None)
+        self.threshold = np.minimum(config.collision_margin, clear0 - 0.002)
+        self._key: bytes | None = None
+        self._val: dict[str, Any] = {}
+
+    def _clearance(self, centres: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Clearance (s,) = min(table, cloud) distance minus radius, and its gradient (s, 3)."""
+        sd = np.asarray(self.table.signed_distance(centres), dtype=np.float64) - radii
+        grad = np.asarray(self.table.gradient(centres), dtype=np.float64)
+        if self.tree is not None:
+            d, idx = self.tree.query(centres)
+            dc = d - radii
+            nearest = self.tree.data[idx]
+            closer = dc < sd
+            if np.any(closer):
+                g = centres[closer] - nearest[closer]
+                g /= np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+                grad = grad.copy()
+                grad[closer] = g
+                sd = np.where(closer, dc, sd)
+        return sd, grad
+
+    def evaluate(self, x: np.ndarray) -> dict[str, Any]:
+        key = x.tobytes()
+        if key == self._key:
+            return self._val
+        cfg = self.cfg
+        h, n = cfg.n_waypoints, self.kin.n
+        traj = x.reshape(h, n)
+        inv2 = 1.0 / POSITION_SCALE**2
+        cost = 0.0
+        grad = np.zeros((h, n))
+        for k in range(h):
+            c, jc = self.kin.tips(traj[k])
+            target, w = (self.centre, cfg.p_g) if k == h - 1 else (self.waypoints[k], 1.0)
+            r = c - target
+            cost += w * inv2 * float(r @ r)
+            grad[k] += 2.0 * w * inv2 * (jc.T @ r)
+        pose_h, jac_h = self.kin.frame(traj[-1])
+        if h >= 2 and cfg.w_align > 0:
+            pose_p, jac_p = self.kin.frame(traj[-2])
+            ra, rb = pose_p[:3, :3], pose_h[:3, :3]
+            cost += cfg.w_align * rotation_cost(ra, rb)
+            grad[-2] += cfg.w_align * rotation_cost_grad(ra, rb, jac_p[3:])
+            grad[-1] += cfg.w_align * rotation_cost_grad(rb, ra, jac_h[3:])
+        if cfg.w_smooth > 0:
+            prev = np.vstack([self.q0[None], traj[:-1]])
+            d = traj - prev
+            cost += cfg.w_smooth * float(np.sum(d * d))
+            grad += 2.0 * cfg.w_smooth * d
+            grad[:-1] -= 2.0 * cfg.w_smooth * d[1:]
+        # Eq. 2: closing axis x parallel to a_f
+        xg = pose_h[:3, 0]
+        eq = np.array([xg @ self.b1, xg @ self.b2])
+        eq_jac = np.zeros((2, h, n))
+        eq_jac[0, -1] = jac_h[3:].T @ np.cross(xg, self.b1)
+        eq_jac[1, -1] = jac_h[3:].T @ np.cross(xg, self.b2)
+        # Eq. 4: collision clearance of the non-gripper spheres
+        ineq, ineq_jac = [], []
+        if self.mask.any():
+            for k in range(h):
+                c, r, js = self.kin.spheres(traj[k])
+                c, r, js = c[self.mask], r[self.mask], js[self.mask]
+                clear, g = self._clearance(c, r)
+                vals = (clear - self.threshold[self.mask]) / POSITION_SCALE
+                rows = np.zeros((len(vals), h, n))
+                rows[:, k] = np.einsum("si,sij->sj", g, js) / POSITION_SCALE
+                ineq.append(vals)
+                ineq_jac.append(rows.reshape(len(vals), h * n))
+        self._key = key
+        self._val = {
+            "cost": cost, "grad": grad.ravel(), "eq": eq, "eq_jac": eq_jac.reshape(2, h * n),
+            "ineq": np.concatenate(ineq) if ineq else np.zeros(0),
+            "ineq_jac": np.vstack(ineq_jac) if ineq_jac else np.zeros((0, h * n)),
+        }
+        return self._val
+
+    def feasibility(self, traj: np.ndarray) -> tuple[bool, str, dict[str, float]]:
+        cfg = self.cfg
+        val = self.evaluate(np.ascontiguousarray(traj).ravel())
+        lim = max(float(np.max(self.kin.lower - traj)), float(np.max(traj - self.kin.upper)), 0.)
+        coll = float(max(0.0, -val["ineq"].min() * POSITION_SCALE)) if len(val["ineq"]) else 0.
+        c, _ = self.kin.tips(traj[-1])
+        pos = float(np.linalg.norm(c - self.centre))
+        xg = self.kin.pose(traj[-1])[:3, 0]
+        ang = float(np.arccos(np.clip(abs(xg @ self.axis), -1.0, 1.0)))
+        info = {"limits": lim, "collision": coll, "position_error": pos, "angle_error": ang}
+        if lim > 1e-6:
+            return False, f"joint limits violated by {lim:.3g} rad", info
+        if coll > 1e-3:
+            return False, f"collision clearance violated by {coll:.3g} m", info
+        if pos > cfg.position_tolerance:
+            return False, f"gripper centre {pos:.3g} m from x_c*", info
+        if ang > cfg.orientation_tolerance:
+            return False, f"closing axis {ang:.3g} rad off the object axis", info
+        return True, "", info
+
+
+def plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.ndarray,
+               q0: np.ndarray, table: Any, config: GraspConfig | None = None) -> GraspPlan:
+    """Algorithm 1: grasp trajectory from q0 to the estimated object centroid x_c*.
+
+    Parameters
+    ----------
+    kin : BaxterKinematics
+        Right-arm kinematics.
+    world_from_object_est : (4, 4) float64
+        x_c*: the GPIS PCA pose (``gp.centroid_pose()``); its columns are the box axes.
+    cloud_in_world : (n, 3) float64, metres
+        Points the non-gripper links must avoid (object points; may be empty).
+    q0 : (7,) float64, radians
+        Start configuration theta_0.
+    table : TableBox
+        Table box (``signed_distance``, ``gradient``).
+    config : GraspConfig, optional
+
+    Returns
+    -------
+    GraspPlan
+        ``success=False`` with a reason when no axis gives a feasible trajectory (the
+        cheapest attempt is still returned).
+
+    Raises
+    ------
+    ValueError
+        Malformed inputs (shapes, NaN, non-rigid pose, q0 outside the limits).
+    """
+    cfg = config or GraspConfig()
+    if cfg.n_waypoints < 2:
+        raise ValueError("config.n_waypoints must be >= 2")
+    pose_obj = check_pose(world_from_object_est, "world_from_object_est")
+    cache = KinCache(kin)
+    q0 = _as_array(q0, "q0", (cache.n,))
+    if not cache.within_limits(q0, 1e-6):
+        raise ValueError("q0 violates the joint limits")
+    cloud = np.asarray(cloud_in_world, dtype=np.float64)
+    if cloud.size == 0:
+        cloud = np.zeros((0, 3))
+    cloud = _as_array(cloud, "cloud_in_world", (None, 3))
+    down = voxel_downsample(cloud, cfg.cloud_voxel)
+    tree = cKDTree(down) if len(down) else None
+    centre = pose_obj[:3, 3]
+    c0, _ = cache.tips(q0)
+    h = cfg.n_waypoints
+    attempts: list[dict[str, Any]] = []
+    best: GraspPlan | None = None
+    for f in range(3):
+        axis = pose_obj[:3, f] / np.linalg.norm(pose_obj[:3, f])
+        if cfg.max_opening is not None and len(cloud):
+            near = cloud[np.linalg.norm(cloud - centre, axis=1) < 0.3]
+            proj = (near - centre) @ axis if len(near) else np.zeros(1)
+            width = float(np.percentile(proj, 97.5) - np.percentile(proj, 2.5))
+            if width > cfg.max_opening:
+                attempts.append({"axis": f, "skipped": f"object {width:.3f} m wide along axis"})
+                continue
+        z = _approach_direction(axis, centre)
+        seeds = []
+        for sign in (1.0, -1.0):
+            xg = sign * axis
+            rot = np.column_stack([xg, np.cross(z, xg), z])
+            t_grasp = np.eye(4)
+            t_grasp[:3, :3], t_grasp[:3, 3] = rot, centre
+            t_pre = t_grasp.copy()
+            t_pre[:3, 3] = centre - cfg.approach_offset * z
+            q_pre, e_pre = kin.ik(t_pre, q_seed=q0)
+            q_pre = np.clip(np.asarray(q_pre, dtype=np.float64), cache.lower, cache.upper)
+            q_g, e_g = kin.ik(t_grasp, q_seed=q_pre)
+            q_g = np.clip(np.asarray(q_g, dtype=np.float64), cache.lower, cache.upper)
+            score = float(e_pre) + float(e_g) + 0.01 * float(np.linalg.norm(q_g - q0))
+            seeds.append((score, q_pre, q_g, t_pre[:3, 3]))
+        seeds.sort(key=lambda s: s[0])
+        _, q_pre, q_g, x_pre = seeds[0]
+        # Eq. 5: task-space waypoints from the start centre to the pre-grasp point
+        ks = np.arange(1, h, dtype=np.float64)[:, None] / (h - 1)
+        waypoints = c0[None] + ks * (x_pre - c0)[None]
+        prob = _GraspProblem(cache, q0, centre, axis, waypoints, table, tree, cfg)
+        init = np.vstack([interpolate_joints(q0, q_pre, h - 1), q_g[None]])
+        bounds = Bounds(np.tile(cache.lower, h), np.tile(cache.upper, h))
+
+        def ev(x: np.ndarray, prob: _GraspProblem = prob) -> dict[str, Any]:
+            return prob.evaluate(np.asarray(x, dtype=np.float64))
+
+        cons = [{"type": "eq", "fun": lambda x, ev=ev: ev(x)["eq"],
+                 "jac": lambda x, ev=ev: ev(x)["eq_jac"]}]
+        if prob.mask.any():
+            cons.append({"type": "ineq", "fun": lambda x, ev=ev: ev(x)["ineq"],
+                         "jac": lambda x, ev=ev: ev(x)["ineq_jac"]})
+        res = minimize(lambda x, ev=ev: ev(x)["cost"], init.ravel(),
+                       jac=lambda x, ev=ev: ev(x)["grad"], method="SLSQP", bounds=bounds,
+                       constraints=cons, options={"maxiter": cfg.maxiter, "ftol": cfg.ftol})
+        traj = np.clip(res.x.reshape(h, cache.n), cache.lower, cache.upper)
+        ok, reason, info = prob.feasibility(traj)
+        cost = float(ev(traj.ravel())["cost"])
+        attempts.append({"axis": f, "success": ok, "reason": reason, "cost": cost,
+                         "slsqp": str(res.message), **info})
+        plan = GraspPlan(ok, reason, traj, cost, f, traj[-1].copy())
+        if best is None or (ok, -cost) > (best.success, -best.cost):
+            best = plan
+    if best is None:
+        return GraspPlan(False, "no axis fits the gripper opening", np.zeros((0, cache.n)),
+                         float("inf"), -1, q0.copy(), attempts)
+    best.attempts = attempts
+    if not best.success:
+        best.reason = f"no feasible grasp for any free axis (cheapest: {best.reason})"
+    return best
