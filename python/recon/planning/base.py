@@ -380,3 +380,54 @@ def interpolate_joints(q_from: np.ndarray, q_to: np.ndarray, n: int) -> np.ndarr
     """(n, d) joint waypoints linearly interpolated from q_from (excluded) to q_to (included)."""
     s = np.arange(1, n + 1, dtype=np.float64)[:, None] / n
     return q_from[None, :] + s * (q_to - q_from)[None, :]
+
+
+def blas_single_thread() -> Any:
+    """Context manager limiting BLAS to one thread.
+
+    The SQP subproblems are tiny (~60 variables); a multi-threaded OpenBLAS spends ~30 ms per
+    call in thread hand-offs on a busy 2-core machine, 50-100x the actual work.
+    """
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def solve_slsqp(
+    evaluate: Any,
+    x0: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    maxiter: int,
+    ftol: float,
+) -> tuple[np.ndarray, Any]:
+    """SLSQP on a diagonally rescaled problem.
+
+    ``evaluate(x)`` returns a dict with ``cost``, ``grad``, ``eq``, ``eq_jac``, ``ineq``,
+    ``ineq_jac`` and ``hdiag`` (a Gauss-Newton estimate of the cost Hessian's diagonal at x).
+    SLSQP starts its BFGS approximation from the identity; the costs here have curvature
+    ~1e3-1e4 per rad^2, so without rescaling every full QP step overshoots and the line search
+    eats the iteration budget. Variables are rescaled to y = x / d with d = 1 / sqrt(hdiag(x0)).
+
+    Returns the solution x (clipped to the bounds) and scipy's ``OptimizeResult``.
+    """
+    from scipy.optimize import Bounds, minimize
+
+    x0 = np.clip(np.asarray(x0, dtype=np.float64), lower, upper)
+    d = 1.0 / np.sqrt(np.maximum(np.asarray(evaluate(x0)["hdiag"], dtype=np.float64), 1e-2))
+
+    def ev(y: np.ndarray) -> dict[str, Any]:
+        return evaluate(np.asarray(y, dtype=np.float64) * d)
+
+    cons = []
+    probe = evaluate(x0)
+    if len(probe["ineq"]):
+        cons.append({"type": "ineq", "fun": lambda y: ev(y)["ineq"],
+                     "jac": lambda y: ev(y)["ineq_jac"] * d[None, :]})
+    if len(probe["eq"]):
+        cons.append({"type": "eq", "fun": lambda y: ev(y)["eq"],
+                     "jac": lambda y: ev(y)["eq_jac"] * d[None, :]})
+    res = minimize(lambda y: ev(y)["cost"], x0 / d, jac=lambda y: ev(y)["grad"] * d,
+                   method="SLSQP", bounds=Bounds(lower / d, upper / d), constraints=cons,
+                   options={"maxiter": maxiter, "ftol": ftol})
+    return np.clip(res.x * d, lower, upper), res

@@ -22,7 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from .base import Planner, PlanResult, TransitionProblem, interpolate_joints
+from .base import (
+    Planner,
+    PlanResult,
+    TransitionProblem,
+    blas_single_thread,
+    interpolate_joints,
+)
 from .cost import EmptySurfaceError, ReconstructionScorer
 from .transition import TransitionModel, TransitionSettings, apply_overrides
 
@@ -71,6 +77,14 @@ class _Baseline(Planner):
         self.settings = BaselineSettings()
         _split_overrides(self.settings, overrides, self.name)
 
+    def plan(self, problem: TransitionProblem, seed: int = 0) -> PlanResult:
+        """Plan; deterministic (``seed`` is unused: SLSQP from IK is deterministic)."""
+        with blas_single_thread():
+            return self._plan(problem)
+
+    def _plan(self, problem: TransitionProblem) -> PlanResult:
+        raise NotImplementedError
+
     def _score(self, problem: TransitionProblem, traj: np.ndarray) -> tuple[float, np.ndarray,
                                                                              dict[str, Any]]:
         try:
@@ -108,8 +122,7 @@ class DirectPlanner(_Baseline):
 
     name = "direct"
 
-    def plan(self, problem: TransitionProblem, seed: int = 0) -> PlanResult:
-        """Plan; deterministic (``seed`` is unused: SLSQP from IK is deterministic)."""
+    def _plan(self, problem: TransitionProblem) -> PlanResult:
         t0 = time.perf_counter()
         bad = _goal_in_cone(problem, self.settings.transition.cone_margin)
         if bad:
@@ -126,8 +139,7 @@ class Rotate180Planner(_Baseline):
 
     name = "rotate-180"
 
-    def plan(self, problem: TransitionProblem, seed: int = 0) -> PlanResult:
-        """Plan; deterministic (``seed`` is unused)."""
+    def _plan(self, problem: TransitionProblem) -> PlanResult:
         t0 = time.perf_counter()
         s = self.settings
         bad = _goal_in_cone(problem, s.transition.cone_margin)

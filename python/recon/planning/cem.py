@@ -34,7 +34,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from sklearn.mixture import GaussianMixture
 
-from .base import Planner, PlanResult, TransitionProblem
+from .base import Planner, PlanResult, TransitionProblem, blas_single_thread
 from .cost import EmptySurfaceError, ReconstructionScorer
 from .transition import TransitionModel, TransitionSettings, apply_overrides
 
@@ -300,6 +300,10 @@ class ReconAwarePlanner(Planner):
 
     def plan(self, problem: TransitionProblem, seed: int = 0) -> PlanResult:
         """Plan a reconstruction-aware trajectory; see the module docstring."""
+        with blas_single_thread():
+            return self._plan(problem, seed)
+
+    def _plan(self, problem: TransitionProblem, seed: int) -> PlanResult:
         s = self.settings
         t_start = time.perf_counter()
         m = s.transition.n_waypoints

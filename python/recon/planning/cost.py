@@ -94,8 +94,6 @@ class ReconstructionScorer:
 
     def __init__(self, problem: TransitionProblem, max_points: int = 256,
                  substeps: int = 2) -> None:
-        from recon.raycast import Mesh  # compiled core, imported lazily
-
         mesh = problem.surface_mesh
         if mesh is None or len(mesh.vertices) == 0 or len(mesh.faces) == 0:
             raise EmptySurfaceError("surface_mesh is empty: the GPIS surface has no vertices")
@@ -103,6 +101,8 @@ class ReconstructionScorer:
             raise ValueError("gpis is required to compute H(S_c | S_t)")
         if max_points < 1 or substeps < 1:
             raise ValueError("max_points and substeps must be >= 1")
+        from recon.raycast import Mesh  # compiled core, imported lazily
+
         self.problem = problem
         self.kin = KinCache(problem.kin)
         self.substeps = int(substeps)

@@ -26,7 +26,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.optimize import Bounds, minimize
 from scipy.spatial import cKDTree
 
 from .base import (
@@ -34,10 +33,12 @@ from .base import (
     GraspPlan,
     KinCache,
     _as_array,
+    blas_single_thread,
     check_pose,
     interpolate_joints,
     rotation_cost,
     rotation_cost_grad,
+    solve_slsqp,
 )
 
 __all__ = ["GraspConfig", "plan_grasp", "voxel_downsample"]
@@ -84,7 +85,7 @@ class GraspConfig:
     orientation_tolerance: float = 0.05
     max_opening: float | None = None
     maxiter: int = 100
-    ftol: float = 1e-6
+    ftol: float = 1e-4
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -164,12 +165,14 @@ class _GraspProblem:
         inv2 = 1.0 / POSITION_SCALE**2
         cost = 0.0
         grad = np.zeros((h, n))
+        hdiag = np.full((h, n), 4.0 * cfg.w_smooth)
         for k in range(h):
             c, jc = self.kin.tips(traj[k])
             target, w = (self.centre, cfg.p_g) if k == h - 1 else (self.waypoints[k], 1.0)
             r = c - target
             cost += w * inv2 * float(r @ r)
             grad[k] += 2.0 * w * inv2 * (jc.T @ r)
+            hdiag[k] += 2.0 * w * inv2 * np.sum(jc * jc, axis=0)
         pose_h, jac_h = self.kin.frame(traj[-1])
         if h >= 2 and cfg.w_align > 0:
             pose_p, jac_p = self.kin.frame(traj[-2])
@@ -177,6 +180,8 @@ class _GraspProblem:
             cost += cfg.w_align * rotation_cost(ra, rb)
             grad[-2] += cfg.w_align * rotation_cost_grad(ra, rb, jac_p[3:])
             grad[-1] += cfg.w_align * rotation_cost_grad(rb, ra, jac_h[3:])
+            hdiag[-2] += 4.0 * cfg.w_align * np.sum(jac_p[3:] ** 2, axis=0)
+            hdiag[-1] += 4.0 * cfg.w_align * np.sum(jac_h[3:] ** 2, axis=0)
         if cfg.w_smooth > 0:
             prev = np.vstack([self.q0[None], traj[:-1]])
             d = traj - prev
@@ -206,6 +211,7 @@ class _GraspProblem:
             "cost": cost, "grad": grad.ravel(), "eq": eq, "eq_jac": eq_jac.reshape(2, h * n),
             "ineq": np.concatenate(ineq) if ineq else np.zeros(0),
             "ineq_jac": np.vstack(ineq_jac) if ineq_jac else np.zeros((0, h * n)),
+            "hdiag": hdiag.ravel(),
         }
         return self._val
 
@@ -259,7 +265,13 @@ def plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.n
     ValueError
         Malformed inputs (shapes, NaN, non-rigid pose, q0 outside the limits).
     """
-    cfg = config or GraspConfig()
+    with blas_single_thread():
+        return _plan_grasp(kin, world_from_object_est, cloud_in_world, q0, table,
+                           config or GraspConfig())
+
+
+def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.ndarray,
+                q0: np.ndarray, table: Any, cfg: GraspConfig) -> GraspPlan:
     if cfg.n_waypoints < 2:
         raise ValueError("config.n_waypoints must be >= 2")
     pose_obj = check_pose(world_from_object_est, "world_from_object_est")
@@ -309,22 +321,11 @@ def plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.n
         waypoints = c0[None] + ks * (x_pre - c0)[None]
         prob = _GraspProblem(cache, q0, centre, axis, waypoints, table, tree, cfg)
         init = np.vstack([interpolate_joints(q0, q_pre, h - 1), q_g[None]])
-        bounds = Bounds(np.tile(cache.lower, h), np.tile(cache.upper, h))
-
-        def ev(x: np.ndarray, prob: _GraspProblem = prob) -> dict[str, Any]:
-            return prob.evaluate(np.asarray(x, dtype=np.float64))
-
-        cons = [{"type": "eq", "fun": lambda x, ev=ev: ev(x)["eq"],
-                 "jac": lambda x, ev=ev: ev(x)["eq_jac"]}]
-        if prob.mask.any():
-            cons.append({"type": "ineq", "fun": lambda x, ev=ev: ev(x)["ineq"],
-                         "jac": lambda x, ev=ev: ev(x)["ineq_jac"]})
-        res = minimize(lambda x, ev=ev: ev(x)["cost"], init.ravel(),
-                       jac=lambda x, ev=ev: ev(x)["grad"], method="SLSQP", bounds=bounds,
-                       constraints=cons, options={"maxiter": cfg.maxiter, "ftol": cfg.ftol})
-        traj = np.clip(res.x.reshape(h, cache.n), cache.lower, cache.upper)
+        x, res = solve_slsqp(prob.evaluate, init.ravel(), np.tile(cache.lower, h),
+                             np.tile(cache.upper, h), cfg.maxiter, cfg.ftol)
+        traj = x.reshape(h, cache.n)
         ok, reason, info = prob.feasibility(traj)
-        cost = float(ev(traj.ravel())["cost"])
+        cost = float(prob.evaluate(np.ascontiguousarray(traj).ravel())["cost"])
         attempts.append({"axis": f, "success": ok, "reason": reason, "cost": cost,
                          "slsqp": str(res.message), **info})
         plan = GraspPlan(ok, reason, traj, cost, f, traj[-1].copy())

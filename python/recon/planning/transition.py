@@ -26,7 +26,6 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
-from scipy.optimize import Bounds, minimize
 from scipy.spatial.transform import Rotation, Slerp
 
 from .base import (
@@ -37,7 +36,21 @@ from .base import (
     point_jacobian,
     rotation_cost,
     rotation_cost_grad,
+    solve_slsqp,
 )
+
+
+def _points_jacobian(jacs: np.ndarray, origins: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(m, k, 3, n) Jacobians of points (m, k, 3) rigidly attached to frames with Jacobians
+    (m, 6, n) and origins (m, 3): ``J_lin + omega x (p - o)``."""
+    r = points - origins[:, None, :]                      # (m, k, 3)
+    w = jacs[:, None, 3:, :]                              # (m, 1, 3, n)
+    rr = r[..., :, None]                                  # (m, k, 3, 1)
+    cross = np.stack([w[..., 1, :] * rr[..., 2, :] - w[..., 2, :] * rr[..., 1, :],
+                      w[..., 2, :] * rr[..., 0, :] - w[..., 0, :] * rr[..., 2, :],
+                      w[..., 0, :] * rr[..., 1, :] - w[..., 1, :] * rr[..., 0, :]], axis=-2)
+    return jacs[:, None, :3, :] + cross
+
 
 __all__ = ["TransitionModel", "TransitionSettings", "TransitionSolution", "apply_overrides"]
 
@@ -64,10 +77,13 @@ class TransitionSettings:
         Max distance of the final centroid from the goal for a feasible trajectory, metres.
     limit_tolerance : float
         Slack on joint limits accepted in checks, radians.
+    activation_distance : float
+        Table constraints with more clearance than this (metres) along the initial guess are
+        left out of the QP (all are checked on the result).
     maxiter : int
-        SLSQP iteration cap.
+        SLSQP iteration cap (the seeds only need feasibility and diversity, not precision).
     ftol : float
-        SLSQP tolerance on the scaled cost.
+        SLSQP tolerance on the scaled cost (squared centimetres).
     """
 
     n_waypoints: int = 9
@@ -79,8 +95,9 @@ class TransitionSettings:
     table_margin: float = 0.02
     goal_tolerance: float = 0.01
     limit_tolerance: float = 1e-6
-    maxiter: int = 60
-    ftol: float = 1e-4
+    activation_distance: float = 0.15
+    maxiter: int = 25
+    ftol: float = 1e-3
 
 
 def apply_overrides(target: Any, overrides: dict[str, Any], owner: str) -> None:
@@ -245,9 +262,63 @@ class TransitionModel:
         return q, err
 
     # ---------------------------------------------------------------- SQP
+    def _kinematics(self, traj: np.ndarray) -> dict[str, np.ndarray]:
+        """Batched kinematics of all waypoints (M, n): poses, Jacobians, centroid Jacobians,
+        spheres and object-box corners with their Jacobians."""
+        m, n = traj.shape
+        frames = [self.kin.frame(q) for q in traj]
+        poses = np.stack([f[0] for f in frames])
+        jacs = np.stack([f[1] for f in frames])
+        origins = poses[:, :3, 3]
+        cents = np.einsum("mij,j->mi", poses[:, :3, :3], self.centroid_in_gripper) + origins
+        out: dict[str, np.ndarray] = {
+            "poses": poses, "jacs": jacs, "cents": cents,
+            "cjacs": _points_jacobian(jacs, origins, cents[:, None, :])[:, 0],
+        }
+        if self.sphere_mask.any():
+            sph = [self.kin.spheres(q) for q in traj]
+            out["sph_c"] = np.stack([c[self.sphere_mask] for c, _, _ in sph])
+            out["sph_r"] = sph[0][1][self.sphere_mask]
+            out["sph_j"] = np.stack([j[self.sphere_mask] for _, _, j in sph])
+        if len(self.corners_in_gripper):
+            corners = (np.einsum("mij,kj->mki", poses[:, :3, :3], self.corners_in_gripper)
+                       + origins[:, None, :])
+            out["corners"] = corners
+            out["corner_j"] = _points_jacobian(jacs, origins, corners)
+        return out
+
+    def _constraint_values(self, kinem: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
+        """(values (m, c), gradients (m, c, n)) of all inequality constraints per waypoint,
+        in centimetres: [cone, spheres..., corners...]."""
+        s = self.settings
+        cents, cjacs = kinem["cents"], kinem["cjacs"]
+        sd = np.asarray(self.problem.cone.signed_distance(cents), dtype=np.float64)
+        gd = np.asarray(self.problem.cone.gradient(cents), dtype=np.float64)
+        vals = [(-(sd + s.cone_margin))[:, None]]
+        grads = [-np.einsum("mi,min->mn", gd, cjacs)[:, None, :]]
+        table = self.problem.table
+        if "sph_c" in kinem:
+            c = kinem["sph_c"]
+            m, k, _ = c.shape
+            flat = c.reshape(-1, 3)
+            sdt = np.asarray(table.signed_distance(flat), dtype=np.float64).reshape(m, k)
+            gdt = np.asarray(table.gradient(flat), dtype=np.float64).reshape(m, k, 3)
+            vals.append(sdt - kinem["sph_r"][None] - self.sphere_threshold[self.sphere_mask][None])
+            grads.append(np.einsum("mki,mkin->mkn", gdt, kinem["sph_j"]))
+        if "corners" in kinem:
+            c = kinem["corners"]
+            m, k, _ = c.shape
+            flat = c.reshape(-1, 3)
+            sdc = np.asarray(table.signed_distance(flat), dtype=np.float64).reshape(m, k)
+            gdc = np.asarray(table.gradient(flat), dtype=np.float64).reshape(m, k, 3)
+            vals.append(sdc - self.corner_threshold[None])
+            grads.append(np.einsum("mki,mkin->mkn", gdc, kinem["corner_j"]))
+        return (np.concatenate(vals, axis=1) / POSITION_SCALE,
+                np.concatenate(grads, axis=1) / POSITION_SCALE)
+
     def _evaluate(self, x: np.ndarray, goal_rotation: np.ndarray | None,
-                  guide_rotations: np.ndarray | None) -> dict[str, Any]:
-        key = x.tobytes() + (b"" if goal_rotation is None else goal_rotation.tobytes())
+                  guide_rotations: np.ndarray | None, active: np.ndarray) -> dict[str, Any]:
+        key = x.tobytes()
         if key == self._last_key:
             return self._last
         s = self.settings
@@ -256,85 +327,49 @@ class TransitionModel:
         inv2 = 1.0 / POSITION_SCALE**2
         goal = self.problem.goal_position_in_world
         p0 = self.start_centroid
-        cost = 0.0
-        grad = np.zeros((m, n))
-        cents = np.zeros((m, 3))
-        cjacs = np.zeros((m, 3, n))
-        poses, jacs = [], []
-        for j in range(m):
-            pose, jac = self.kin.frame(traj[j])
-            poses.append(pose)
-            jacs.append(jac)
-            c = pose[:3, :3] @ self.centroid_in_gripper + pose[:3, 3]
-            cents[j] = c
-            cjacs[j] = point_jacobian(jac, pose[:3, 3], c)
-            if j == m - 1:
-                target, weight = goal, s.p_t
-            else:
-                target, weight = p0 + (goal - p0) * (j + 1) / m, 1.0
-            r = c - target
-            cost += weight * inv2 * float(r @ r)
-            grad[j] += 2.0 * weight * inv2 * (cjacs[j].T @ r)
-            if goal_rotation is not None and guide_rotations is not None:
-                rt = goal_rotation if j == m - 1 else guide_rotations[j]
-                w = s.w_goal_rotation if j == m - 1 else s.w_path_rotation
-                if w > 0:
-                    cost += w * rotation_cost(pose[:3, :3], rt)
-                    grad[j] += w * rotation_cost_grad(pose[:3, :3], rt, jac[3:])
+        kinem = self._kinematics(traj)
+        cents, cjacs = kinem["cents"], kinem["cjacs"]
+        frac = np.arange(1, m + 1, dtype=np.float64)[:, None] / m
+        targets = p0[None] + frac * (goal - p0)[None]
+        weights = np.ones(m)
+        weights[-1] = s.p_t
+        res = cents - targets
+        cost = float(inv2 * np.sum(weights * np.sum(res * res, axis=1)))
+        grad = 2.0 * inv2 * weights[:, None] * np.einsum("min,mi->mn", cjacs, res)
+        hdiag = 2.0 * inv2 * weights[:, None] * np.sum(cjacs * cjacs, axis=1)
+        hdiag += 4.0 * s.w_smooth
+        if goal_rotation is not None and guide_rotations is not None:
+            rts = np.concatenate([guide_rotations, goal_rotation[None]])
+            wr = np.full(m, s.w_path_rotation)
+            wr[-1] = s.w_goal_rotation
+            for j in range(m):
+                if wr[j] > 0:
+                    rot = kinem["poses"][j, :3, :3]
+                    hdiag[j] += 4.0 * wr[j] * np.sum(kinem["jacs"][j, 3:] ** 2, axis=0)
+                    cost += wr[j] * rotation_cost(rot, rts[j])
+                    grad[j] += wr[j] * rotation_cost_grad(rot, rts[j], kinem["jacs"][j, 3:])
         if s.w_smooth > 0:
             prev = np.vstack([self.problem.q_start[None], traj[:-1]])
             d = traj - prev
             cost += s.w_smooth * float(np.sum(d * d))
             grad += 2.0 * s.w_smooth * d
             grad[:-1] -= 2.0 * s.w_smooth * d[1:]
-        # inequality constraints g(x) >= 0, scaled to centimetres
-        ineq, ineq_jac = [], []
-        cone = self.problem.cone
-        sd = np.asarray(cone.signed_distance(cents), dtype=np.float64)
-        gd = np.asarray(cone.gradient(cents), dtype=np.float64)
-        for j in range(m):
-            row = np.zeros((m, n))
-            row[j] = -(gd[j] @ cjacs[j]) / POSITION_SCALE
-            ineq.append(-(sd[j] + s.cone_margin) / POSITION_SCALE)
-            ineq_jac.append(row.ravel())
-        table = self.problem.table
-        mask = self.sphere_mask
-        if mask.any():
-            sph = [self.kin.spheres(q) for q in traj]
-            centres = np.concatenate([c[mask] for c, _, _ in sph])
-            sdt = np.asarray(table.signed_distance(centres), dtype=np.float64)
-            gdt = np.asarray(table.gradient(centres), dtype=np.float64)
-            k = int(mask.sum())
-            for j, (_, r, jsph) in enumerate(sph):
-                rr = r[mask] + self.sphere_threshold[mask]
-                js = jsph[mask]
-                for i in range(k):
-                    row = np.zeros((m, n))
-                    row[j] = (gdt[j * k + i] @ js[i]) / POSITION_SCALE
-                    ineq.append((sdt[j * k + i] - rr[i]) / POSITION_SCALE)
-                    ineq_jac.append(row.ravel())
-        if len(self.corners_in_gripper):
-            for j in range(m):
-                pts = self._transform(poses[j], self.corners_in_gripper)
-                sdc = np.asarray(table.signed_distance(pts), dtype=np.float64)
-                gdc = np.asarray(table.gradient(pts), dtype=np.float64)
-                for i, pt in enumerate(pts):
-                    row = np.zeros((m, n))
-                    row[j] = (gdc[i] @ point_jacobian(jacs[j], poses[j][:3, 3], pt)) / (
-                        POSITION_SCALE)
-                    ineq.append((sdc[i] - self.corner_threshold[i]) / POSITION_SCALE)
-                    ineq_jac.append(row.ravel())
-        eq = (cents[-1] - goal) / POSITION_SCALE
+        vals, grads = self._constraint_values(kinem)
+        wj, cj = np.nonzero(active)
+        ineq_jac = np.zeros((len(wj), m, n))
+        ineq_jac[np.arange(len(wj)), wj] = grads[wj, cj]
         eq_jac = np.zeros((3, m, n))
         eq_jac[:, -1, :] = cjacs[-1] / POSITION_SCALE
         self._last_key = key
         self._last = {
             "cost": cost,
             "grad": grad.ravel(),
-            "ineq": np.asarray(ineq),
-            "ineq_jac": np.asarray(ineq_jac),
-            "eq": eq,
+            "ineq": vals[wj, cj],
+            "ineq_jac": ineq_jac.reshape(len(wj), m * n),
+            "eq": (cents[-1] - goal) / POSITION_SCALE,
             "eq_jac": eq_jac.reshape(3, m * n),
+            "all_ineq": vals,
+            "hdiag": hdiag.ravel(),
         }
         return self._last
 
@@ -371,23 +406,24 @@ class TransitionModel:
         x0 = (self.initial_guess(goal_rotation) if initial is None
               else np.asarray(initial, dtype=np.float64)).reshape(m * n)
         x0 = np.clip(x0, np.tile(self.kin.lower, m), np.tile(self.kin.upper, m))
-        bounds = Bounds(np.tile(self.kin.lower, m), np.tile(self.kin.upper, m))
+
+        # Constraints far from active along the initial guess are left out of the QP (the
+        # final check below still tests all of them).
+        vals0, _ = self._constraint_values(self._kinematics(x0.reshape(m, n)))
+        active = vals0 < s.activation_distance / POSITION_SCALE
+        active[:, 0] = True  # the view cone is always kept
+        self._last_key = None
 
         def ev(x: np.ndarray) -> dict[str, Any]:
-            return self._evaluate(np.asarray(x, dtype=np.float64), goal_rotation, guides)
+            return self._evaluate(np.asarray(x, dtype=np.float64), goal_rotation, guides, active)
 
-        constraints = [
-            {"type": "ineq", "fun": lambda x: ev(x)["ineq"], "jac": lambda x: ev(x)["ineq_jac"]},
-            {"type": "eq", "fun": lambda x: ev(x)["eq"], "jac": lambda x: ev(x)["eq_jac"]},
-        ]
-        res = minimize(lambda x: ev(x)["cost"], x0, jac=lambda x: ev(x)["grad"],
-                       method="SLSQP", bounds=bounds, constraints=constraints,
-                       options={"maxiter": s.maxiter, "ftol": s.ftol})
-        traj = np.clip(res.x.reshape(m, n), self.kin.lower, self.kin.upper)
+        x, res = solve_slsqp(ev, x0, np.tile(self.kin.lower, m), np.tile(self.kin.upper, m),
+                             s.maxiter, s.ftol)
+        traj = x.reshape(m, n)
         ok, reason = self.check(traj)
+        cost = float(ev(traj.ravel())["cost"])
         goal_err = float(np.linalg.norm(self.centroid(traj[-1])
                                         - self.problem.goal_position_in_world))
         if not ok:
             reason = f"SLSQP ({res.message}): {reason}"
-        return TransitionSolution(ok, reason, traj, float(ev(traj.ravel())["cost"]), goal_err,
-                                  int(res.get("nit", 0)))
+        return TransitionSolution(ok, reason, traj, cost, goal_err, int(res.get("nit", 0)))
