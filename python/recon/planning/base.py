@@ -14,6 +14,7 @@ The planners only talk to the robot through the ``BaxterKinematics`` interface
 from __future__ import annotations
 
 import abc
+import weakref
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
@@ -299,13 +300,23 @@ def rotation_cost_grad(rot: np.ndarray, target: np.ndarray, jac_ang: np.ndarray)
 
 
 class KinCache:
-    """Memoise the kinematic quantities at a configuration.
+    """Kinematics for the planners: batched, memoised, identified once from ``kin``.
 
-    SLSQP evaluates the cost, its gradient and the constraints at the same iterate; caching
-    keeps one set of kinematics calls per waypoint and iterate.
+    When the arm is a revolute chain (checked at random configurations against ``kin``, to
+    1e-6), every quantity comes from a :class:`~recon.planning.kinematics.PoeModel` in batched
+    numpy; otherwise ``kin`` is called per configuration. Single-configuration queries are
+    memoised (SLSQP evaluates cost, gradient and constraints at the same iterate).
+
+    Parameters
+    ----------
+    kin : BaxterKinematics-like
+    use_model : bool
+        Allow the identified model (False forces the direct calls).
     """
 
-    def __init__(self, kin: Any, maxsize: int = 4096) -> None:
+    _models: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+    def __init__(self, kin: Any, maxsize: int = 4096, use_model: bool = True) -> None:
         self.kin = kin
         self.lower = np.asarray(kin.lower, dtype=np.float64)
         self.upper = np.asarray(kin.upper, dtype=np.float64)
@@ -314,9 +325,41 @@ class KinCache:
         self._spheres: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = (
             OrderedDict()
         )
-        self._poses: OrderedDict[bytes, np.ndarray] = OrderedDict()
-        self._tips: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.maxsize = maxsize
+        self.model = self._identify(kin) if use_model else None
+        if self.model is not None:
+            self.tip_mid_in_gripper = self.model.tip_mid_in_gripper
+        else:
+            q = 0.5 * (self.lower + self.upper)
+            pose = np.asarray(kin.gripper_pose(q), dtype=np.float64)
+            mid = np.asarray(kin.jaw_tips(q), dtype=np.float64).mean(axis=0)
+            inv = np.linalg.inv(pose)
+            self.tip_mid_in_gripper = inv[:3, :3] @ mid + inv[:3, 3]
+
+    @classmethod
+    def _identify(cls, kin: Any) -> Any:
+        from .kinematics import PoeModel
+
+        try:
+            if kin in cls._models:
+                return cls._models[kin]
+        except TypeError:  # not weak-referenceable / hashable: identify every time
+            pass
+        try:
+            model = PoeModel(kin)
+            rng = np.random.default_rng(12345)
+            lower = np.asarray(kin.lower, dtype=np.float64)
+            upper = np.asarray(kin.upper, dtype=np.float64)
+            qs = rng.uniform(lower, upper, size=(3, len(lower)))
+            if model.max_error(kin, qs) > 1e-6:
+                model = None
+        except (ValueError, AttributeError, np.linalg.LinAlgError):
+            model = None
+        try:
+            cls._models[kin] = model
+        except TypeError:
+            pass
+        return model
 
     def _get(self, store: OrderedDict, q: np.ndarray, make):  # type: ignore[no-untyped-def]
         key = np.ascontiguousarray(q, dtype=np.float64).tobytes()
@@ -328,41 +371,65 @@ class KinCache:
                 store.popitem(last=False)
         return hit
 
+    # ---------------------------------------------------------------- batched
+    def frames_batch(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Poses (B, 4, 4) and gripper Jacobians (B, 6, n) for configurations (B, n)."""
+        qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.n)
+        if self.model is not None:
+            return self.model.frames(qs)
+        out = [self.frame(q) for q in qs]
+        return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
+
+    def poses_batch(self, qs: np.ndarray) -> np.ndarray:
+        """(B, 4, 4) world_from_gripper for configurations (B, n)."""
+        qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.n)
+        if self.model is not None:
+            return self.model.poses(qs)
+        return np.stack([np.asarray(self.kin.gripper_pose(q), dtype=np.float64) for q in qs])
+
+    def spheres_batch(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centres (B, s, 3), radii (s,), Jacobians (B, s, 3, n)."""
+        qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.n)
+        if self.model is not None:
+            return self.model.spheres(qs)
+        out = [self.spheres(q) for q in qs]
+        return (np.stack([o[0] for o in out]), out[0][1],
+                np.stack([o[2] for o in out]))
+
+    # ---------------------------------------------------------------- single
     def frame(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(world_from_gripper (4, 4), gripper Jacobian (6, n)) at q."""
-        return self._get(
-            self._frames,
-            q,
-            lambda x: (
-                np.asarray(self.kin.gripper_pose(x), dtype=np.float64),
-                np.asarray(self.kin.jacobian(x), dtype=np.float64),
-            ),
-        )
-
-    def pose(self, q: np.ndarray) -> np.ndarray:
-        """(4, 4) world_from_gripper at q (no Jacobian computed unless already cached)."""
-        key = np.ascontiguousarray(q, dtype=np.float64).tobytes()
-        hit = self._frames.get(key)
-        if hit is not None:
-            return hit[0]
-        return self._get(
-            self._poses, q, lambda x: np.asarray(self.kin.gripper_pose(x), dtype=np.float64)
-        )
-
-    def tips(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(jaw-tip midpoint (3,), its Jacobian (3, n)) — Eq. 1's 1/2 sum_q phi_gq."""
 
         def make(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            tips = np.asarray(self.kin.jaw_tips(x), dtype=np.float64)
-            jacs = np.asarray(self.kin.jaw_tip_jacobians(x), dtype=np.float64)
-            return tips.mean(axis=0), jacs.mean(axis=0)
+            if self.model is not None:
+                p, j = self.model.frames(x[None])
+                return p[0], j[0]
+            return (np.asarray(self.kin.gripper_pose(x), dtype=np.float64),
+                    np.asarray(self.kin.jacobian(x), dtype=np.float64))
 
-        return self._get(self._tips, q, make)
+        return self._get(self._frames, q, make)
+
+    def pose(self, q: np.ndarray) -> np.ndarray:
+        """(4, 4) world_from_gripper at q."""
+        return self.frame(q)[0]
+
+    def tips(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(jaw-tip midpoint (3,), its Jacobian (3, n)) — Eq. 1's 1/2 sum_q phi_gq.
+
+        The tips are rigid in the gripper link, so their midpoint's Jacobian is the point
+        Jacobian of the gripper frame (equal to the mean of ``kin.jaw_tip_jacobians``).
+        """
+        pose, jac = self.frame(q)
+        mid = pose[:3, :3] @ self.tip_mid_in_gripper + pose[:3, 3]
+        return mid, point_jacobian(jac, pose[:3, 3], mid)
 
     def spheres(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Collision spheres (centres (s, 3), radii (s,), Jacobians (s, 3, n)) at q."""
 
         def make(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            if self.model is not None:
+                c, r, j = self.model.spheres(x[None])
+                return c[0], r, j[0]
             c, r, j = self.kin.collision_spheres(x)
             return (np.asarray(c, dtype=np.float64).reshape(-1, 3),
                     np.asarray(r, dtype=np.float64).reshape(-1),
@@ -371,7 +438,7 @@ class KinCache:
         return self._get(self._spheres, q, make)
 
     def within_limits(self, q: np.ndarray, tol: float = 1e-6) -> bool:
-        """Whether q (…, n) lies within the joint limits (+ tol)."""
+        """Whether q (..., n) lies within the joint limits (+ tol)."""
         q = np.asarray(q)
         return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
 

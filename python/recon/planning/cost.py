@@ -147,10 +147,8 @@ class ReconstructionScorer:
         """camera_from_object and camera_from_gripper, both (T, K, 4, 4)."""
         dense = self.densify(trajectories)
         t, k, _ = dense.shape
-        cam_from_gripper = np.empty((t, k, 4, 4))
-        for i in range(t):
-            for j in range(k):
-                cam_from_gripper[i, j] = self.camera_from_world @ self.kin.pose(dense[i, j])
+        poses = self.kin.poses_batch(dense.reshape(t * k, -1)).reshape(t, k, 4, 4)
+        cam_from_gripper = self.camera_from_world[None, None] @ poses
         cam_from_object = cam_from_gripper @ self.gripper_from_object
         return cam_from_object, cam_from_gripper
 

@@ -36,6 +36,7 @@ from .base import (
     blas_single_thread,
     check_pose,
     interpolate_joints,
+    point_jacobian,
     rotation_cost,
     rotation_cost_grad,
     solve_slsqp,
@@ -166,16 +167,20 @@ class _GraspProblem:
         cost = 0.0
         grad = np.zeros((h, n))
         hdiag = np.full((h, n), 4.0 * cfg.w_smooth)
+        poses, jacs = self.kin.frames_batch(traj)
+        mids = (np.einsum("hij,j->hi", poses[:, :3, :3], self.kin.tip_mid_in_gripper)
+                + poses[:, :3, 3])
         for k in range(h):
-            c, jc = self.kin.tips(traj[k])
+            c = mids[k]
+            jc = point_jacobian(jacs[k], poses[k, :3, 3], c)
             target, w = (self.centre, cfg.p_g) if k == h - 1 else (self.waypoints[k], 1.0)
             r = c - target
             cost += w * inv2 * float(r @ r)
             grad[k] += 2.0 * w * inv2 * (jc.T @ r)
             hdiag[k] += 2.0 * w * inv2 * np.sum(jc * jc, axis=0)
-        pose_h, jac_h = self.kin.frame(traj[-1])
+        pose_h, jac_h = poses[-1], jacs[-1]
         if h >= 2 and cfg.w_align > 0:
-            pose_p, jac_p = self.kin.frame(traj[-2])
+            pose_p, jac_p = poses[-2], jacs[-2]
             ra, rb = pose_p[:3, :3], pose_h[:3, :3]
             cost += cfg.w_align * rotation_cost(ra, rb)
             grad[-2] += cfg.w_align * rotation_cost_grad(ra, rb, jac_p[3:])
@@ -197,9 +202,9 @@ class _GraspProblem:
         # Eq. 4: collision clearance of the non-gripper spheres
         ineq, ineq_jac = [], []
         if self.mask.any():
+            cs, rs, jss = self.kin.spheres_batch(traj)
             for k in range(h):
-                c, r, js = self.kin.spheres(traj[k])
-                c, r, js = c[self.mask], r[self.mask], js[self.mask]
+                c, r, js = cs[k][self.mask], rs[self.mask], jss[k][self.mask]
                 clear, g = self._clearance(c, r)
                 vals = (clear - self.threshold[self.mask]) / POSITION_SCALE
                 rows = np.zeros((len(vals), h, n))

@@ -203,21 +203,21 @@ class TransitionModel:
         """
         traj = np.asarray(trajectory, dtype=np.float64)
         lim = max(float(np.max(self.kin.lower - traj)), float(np.max(traj - self.kin.upper)), 0.0)
-        poses = [self.kin.pose(q) for q in traj]
-        cents = np.array([p[:3, :3] @ self.centroid_in_gripper + p[:3, 3] for p in poses])
+        poses = self.kin.poses_batch(traj)
+        cents = np.einsum("mij,j->mi", poses[:, :3, :3], self.centroid_in_gripper) + poses[:, :3, 3]
         cone = float(np.max(np.asarray(self.problem.cone.signed_distance(cents))
                             + self.settings.cone_margin))
         table = 0.0
         if self.sphere_mask.any():
-            allc, allr = [], []
-            for q in traj:
-                c, r, _ = self.kin.spheres(q)
-                allc.append(c[self.sphere_mask])
-                allr.append(r[self.sphere_mask] + self.sphere_threshold[self.sphere_mask])
-            sd = np.asarray(self.problem.table.signed_distance(np.concatenate(allc)))
-            table = max(table, float(np.max(np.concatenate(allr) - sd)))
+            c, r, _ = self.kin.spheres_batch(traj)
+            c = c[:, self.sphere_mask].reshape(-1, 3)
+            need = np.tile(r[self.sphere_mask] + self.sphere_threshold[self.sphere_mask],
+                           len(traj))
+            sd = np.asarray(self.problem.table.signed_distance(c))
+            table = max(table, float(np.max(need - sd)))
         if len(self.corners_in_gripper):
-            corners = np.concatenate([self._transform(p, self.corners_in_gripper) for p in poses])
+            corners = (np.einsum("mij,kj->mki", poses[:, :3, :3], self.corners_in_gripper)
+                       + poses[:, None, :3, 3]).reshape(-1, 3)
             sd = np.asarray(self.problem.table.signed_distance(corners))
             thr = np.tile(self.corner_threshold, len(poses))
             table = max(table, float(np.max(thr - sd)))
@@ -265,10 +265,7 @@ class TransitionModel:
     def _kinematics(self, traj: np.ndarray) -> dict[str, np.ndarray]:
         """Batched kinematics of all waypoints (M, n): poses, Jacobians, centroid Jacobians,
         spheres and object-box corners with their Jacobians."""
-        m, n = traj.shape
-        frames = [self.kin.frame(q) for q in traj]
-        poses = np.stack([f[0] for f in frames])
-        jacs = np.stack([f[1] for f in frames])
+        poses, jacs = self.kin.frames_batch(traj)
         origins = poses[:, :3, 3]
         cents = np.einsum("mij,j->mi", poses[:, :3, :3], self.centroid_in_gripper) + origins
         out: dict[str, np.ndarray] = {
@@ -276,10 +273,10 @@ class TransitionModel:
             "cjacs": _points_jacobian(jacs, origins, cents[:, None, :])[:, 0],
         }
         if self.sphere_mask.any():
-            sph = [self.kin.spheres(q) for q in traj]
-            out["sph_c"] = np.stack([c[self.sphere_mask] for c, _, _ in sph])
-            out["sph_r"] = sph[0][1][self.sphere_mask]
-            out["sph_j"] = np.stack([j[self.sphere_mask] for _, _, j in sph])
+            c, r, j = self.kin.spheres_batch(traj)
+            out["sph_c"] = c[:, self.sphere_mask]
+            out["sph_r"] = r[self.sphere_mask]
+            out["sph_j"] = j[:, self.sphere_mask]
         if len(self.corners_in_gripper):
             corners = (np.einsum("mij,kj->mki", poses[:, :3, :3], self.corners_in_gripper)
                        + origins[:, None, :])
