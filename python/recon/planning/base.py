@@ -396,6 +396,51 @@ class KinCache:
         return (np.stack([o[0] for o in out]), out[0][1],
                 np.stack([o[2] for o in out]))
 
+    def ik_batch(self, targets: np.ndarray, q_seed: np.ndarray, iterations: int = 60,
+                 rotation_weight: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+        """Damped least-squares IK of B gripper poses at once (position first).
+
+        Parameters
+        ----------
+        targets : (B, 4, 4) world_from_gripper targets
+        q_seed : (n,) or (B, n) radians
+        iterations : int
+        rotation_weight : float
+            Weight of the orientation error (metres per radian); unreachable orientations
+            are traded for position accuracy.
+
+        Returns
+        -------
+        qs : (B, n) within the joint limits
+        position_error : (B,) metres
+        """
+        targets = np.asarray(targets, dtype=np.float64).reshape(-1, 4, 4)
+        b = len(targets)
+        qs = np.broadcast_to(np.asarray(q_seed, dtype=np.float64), (b, self.n)).copy()
+        if self.model is None:
+            out = [self.kin.ik(t, q_seed=q) for t, q in zip(targets, qs, strict=True)]
+            qs = np.stack([np.clip(np.asarray(q, dtype=np.float64), self.lower, self.upper)
+                           for q, _ in out])
+            poses = self.poses_batch(qs)
+            return qs, np.linalg.norm(poses[:, :3, 3] - targets[:, :3, 3], axis=1)
+        w = np.array([1.0, 1.0, 1.0, rotation_weight, rotation_weight, rotation_weight])
+        eye = np.eye(6)[None]
+        for _ in range(iterations):
+            poses, jacs = self.model.frames(qs)
+            e_p = targets[:, :3, 3] - poses[:, :3, 3]
+            # orientation error: 1/2 sum_i r_i x t_i (small-angle axis-angle)
+            e_r = 0.5 * np.cross(poses[:, :3, :3].transpose(0, 2, 1),
+                                 targets[:, :3, :3].transpose(0, 2, 1)).sum(axis=1)
+            err = np.concatenate([e_p, e_r], axis=1) * w[None]
+            jw = jacs * w[None, :, None]
+            jjt = jw @ jw.transpose(0, 2, 1) + 1e-4 * eye
+            step = np.einsum("bji,bj->bi", jw, np.linalg.solve(jjt, err[..., None])[..., 0])
+            norm = np.linalg.norm(step, axis=1, keepdims=True)
+            step *= np.minimum(1.0, 0.3 / np.maximum(norm, 1e-12))
+            qs = np.clip(qs + step, self.lower, self.upper)
+        poses = self.model.poses(qs)
+        return qs, np.linalg.norm(poses[:, :3, 3] - targets[:, :3, 3], axis=1)
+
     # ---------------------------------------------------------------- single
     def frame(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(world_from_gripper (4, 4), gripper Jacobian (6, n)) at q."""

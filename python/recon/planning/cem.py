@@ -329,10 +329,12 @@ class ReconAwarePlanner(Planner):
         t0 = time.perf_counter()
         rots = random_rotations(s.n_orientations, s.surrogate_max_angle, rng)
         start_rot = model.start_pose[:3, :3]
+        goal_rots = np.einsum("bij,jk->bik", rots, start_rot)
+        goal_rots[0] = start_rot
+        inits = model.initial_guesses(goal_rots)
         seeds, reasons = [], []
         for i in range(s.n_orientations):
-            goal_rot = start_rot if i == 0 else rots[i] @ start_rot
-            sol = model.solve(goal_rotation=goal_rot)
+            sol = model.solve(goal_rotation=goal_rots[i], initial=inits[i])
             if sol.success:
                 seeds.append(sol.trajectory)
             else:

@@ -34,8 +34,6 @@ from .base import (
     TransitionProblem,
     interpolate_joints,
     point_jacobian,
-    rotation_cost,
-    rotation_cost_grad,
     solve_slsqp,
 )
 
@@ -50,6 +48,12 @@ def _points_jacobian(jacs: np.ndarray, origins: np.ndarray, points: np.ndarray) 
                       w[..., 2, :] * rr[..., 0, :] - w[..., 0, :] * rr[..., 2, :],
                       w[..., 0, :] * rr[..., 1, :] - w[..., 1, :] * rr[..., 0, :]], axis=-2)
     return jacs[:, None, :3, :] + cross
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
 __all__ = ["TransitionModel", "TransitionSettings", "TransitionSolution", "apply_overrides"]
@@ -339,12 +343,12 @@ class TransitionModel:
             rts = np.concatenate([guide_rotations, goal_rotation[None]])
             wr = np.full(m, s.w_path_rotation)
             wr[-1] = s.w_goal_rotation
-            for j in range(m):
-                if wr[j] > 0:
-                    rot = kinem["poses"][j, :3, :3]
-                    hdiag[j] += 4.0 * wr[j] * np.sum(kinem["jacs"][j, 3:] ** 2, axis=0)
-                    cost += wr[j] * rotation_cost(rot, rts[j])
-                    grad[j] += wr[j] * rotation_cost_grad(rot, rts[j], kinem["jacs"][j, 3:])
+            rot = kinem["poses"][:, :3, :3]
+            jang = kinem["jacs"][:, 3:]
+            cost += float(np.sum(wr * np.sum((rot - rts) ** 2, axis=(1, 2))))
+            axis = _cross3(rot.transpose(0, 2, 1), rts.transpose(0, 2, 1)).sum(axis=1)
+            grad -= 2.0 * wr[:, None] * np.einsum("mkn,mk->mn", jang, axis)
+            hdiag += 4.0 * wr[:, None] * np.sum(jang * jang, axis=1)
         if s.w_smooth > 0:
             prev = np.vstack([self.problem.q_start[None], traj[:-1]])
             d = traj - prev
@@ -379,11 +383,21 @@ class TransitionModel:
 
     def initial_guess(self, goal_rotation: np.ndarray | None) -> np.ndarray:
         """(M, n) joint interpolation from q_start to an IK solution of the goal pose."""
-        rot = self.start_pose[:3, :3] if goal_rotation is None else goal_rotation
-        q_goal, _ = self.problem.kin.ik(self.goal_pose_for(rot), q_seed=self.problem.q_start)
-        q_goal = np.clip(np.asarray(q_goal, dtype=np.float64), self.kin.lower, self.kin.upper)
-        q_goal, _ = self.project_goal(q_goal)
-        return interpolate_joints(self.problem.q_start, q_goal, self.settings.n_waypoints)
+        return self.initial_guesses(None if goal_rotation is None else goal_rotation[None])[0]
+
+    def initial_guesses(self, goal_rotations: np.ndarray | None) -> np.ndarray:
+        """(B, M, n) initial trajectories for B goal orientations (B, 3, 3) (batched IK,
+        then the goal position is enforced by :meth:`project_goal`). ``None``: one guess
+        keeping the start orientation."""
+        rots = (self.start_pose[:3, :3][None] if goal_rotations is None
+                else np.asarray(goal_rotations, dtype=np.float64).reshape(-1, 3, 3))
+        targets = np.stack([self.goal_pose_for(r) for r in rots])
+        qs, _ = self.kin.ik_batch(targets, self.problem.q_start)
+        out = []
+        for q in qs:
+            q, _ = self.project_goal(q)
+            out.append(interpolate_joints(self.problem.q_start, q, self.settings.n_waypoints))
+        return np.stack(out)
 
     def solve(self, goal_rotation: np.ndarray | None = None,
               initial: np.ndarray | None = None) -> TransitionSolution:
