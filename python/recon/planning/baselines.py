@@ -92,7 +92,7 @@ class _Baseline(Planner):
                                           self.settings.substeps)
         except (EmptySurfaceError, ValueError) as exc:
             return float("nan"), np.zeros(0, dtype=np.int64), {"score_error": str(exc)}
-        sc = scorer.score(traj[None])
+        sc = scorer.score(traj[None], with_vertices=True)
         return float(sc.entropy[0]), sc.vertex_sets[0], {
             "n_visible_candidates": len(sc.candidate_sets[0])}
 

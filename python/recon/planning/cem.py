@@ -361,7 +361,7 @@ class ReconAwarePlanner(Planner):
 
         cem = cross_entropy(seeds_arr.reshape(len(seeds_arr), -1), cost_fn, accept, s, rng)
         best = cem.best.reshape(m, n)
-        final = scorer.score(best[None])
+        final = scorer.score(best[None], with_vertices=True)
         timings = {"seeding": t_seed, "scoring": cem.timings["scoring"],
                    "sampling": cem.timings["sampling"], "total": time.perf_counter() - t_start}
         success = not cem.sampler_failed_first

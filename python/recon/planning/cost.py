@@ -9,9 +9,10 @@ For a batch of joint trajectories the scorer
    vertices of the estimated GPIS surface S_e are the first hit of a camera ray, with the
    gripper mesh as occluder (Alg. 4; the surface vertices are the GPIS zero level set, so the
    ``mu(x) <= eta`` test holds by construction),
-3. maps the seen vertices onto a fixed candidate subset of S_e (farthest-point sample of at
-   most ``max_points`` vertices, so the log-det stays a few ms) and evaluates
-   H(S_c | S_t) for every trajectory with ``ctx.entropy_many`` (Rust, GIL released).
+3. maps every visible hit onto the nearest point of a fixed candidate subset of S_e
+   (farthest-point sample of at most ``max_points`` vertices, so the log-det stays a few ms)
+   and evaluates H(S_c | S_t) for every trajectory with ``ctx.entropy_many`` (Rust, GIL
+   released).
 
 The cost is J = -H(S_c | S_t) (Eq. 17, the original code's 1/2 log det(2 pi e Sigma) with the
 likelihood noise on the diagonal). An empty S_c has H = 0.
@@ -62,7 +63,8 @@ class TrajectoryScores:
     candidate_sets : list of (k_t,) int64
         Seen candidate points (indices into ``ReconstructionScorer.candidates``).
     vertex_sets : list of (v_t,) int64
-        Seen surface vertices (indices into ``surface_mesh.vertices``).
+        Seen surface vertices (indices into ``surface_mesh.vertices``); empty list unless
+        requested.
     """
 
     entropy: np.ndarray
@@ -123,8 +125,6 @@ class ReconstructionScorer:
         start = int(np.argmax(variance)) if variance is not None and len(variance) == len(
             self.vertices) else 0
         self.candidates = farthest_points(self.vertices, max_points, start=start)
-        self.vertex_to_candidate = np.full(len(self.vertices), -1, dtype=np.int64)
-        self.vertex_to_candidate[self.candidates] = np.arange(len(self.candidates))
         self.context = problem.gpis.entropy_context(self.vertices[self.candidates])
         self.camera_from_world = np.linalg.inv(problem.world_from_camera)
         self.gripper_from_object = problem.gripper_from_object
@@ -152,20 +152,25 @@ class ReconstructionScorer:
         cam_from_object = cam_from_gripper @ self.gripper_from_object
         return cam_from_object, cam_from_gripper
 
-    def visible_vertices(self, trajectories: np.ndarray) -> list[np.ndarray]:
-        """Seen surface-vertex indices per trajectory (one batched ray-casting call)."""
+    def _visible(self, trajectories: np.ndarray, points: np.ndarray | None) -> list[np.ndarray]:
         cam_from_object, cam_from_gripper = self.camera_poses(trajectories)
         occluders = None if self.occluder is None else [(self.occluder, cam_from_gripper)]
-        vis = self.mesh.visible(self.problem.camera, cam_from_object, occluders=occluders)
+        vis = self.mesh.visible(self.problem.camera, cam_from_object, occluders=occluders,
+                                points=points, keep_points=False)
         return [np.asarray(vis.indices(i), dtype=np.int64) for i in range(len(cam_from_object))]
 
-    def score(self, trajectories: np.ndarray) -> TrajectoryScores:
-        """Entropy and cost of T trajectories (T, M, n) or one (M, n)."""
-        vertex_sets = self.visible_vertices(trajectories)
-        cand_sets = []
-        for verts in vertex_sets:
-            c = self.vertex_to_candidate[verts]
-            cand_sets.append(np.sort(c[c >= 0]))
+    def visible_vertices(self, trajectories: np.ndarray) -> list[np.ndarray]:
+        """Seen surface-vertex indices per trajectory (one batched ray-casting call)."""
+        return self._visible(trajectories, None)
+
+    def score(self, trajectories: np.ndarray, with_vertices: bool = False) -> TrajectoryScores:
+        """Entropy and cost of T trajectories (T, M, n) or one (M, n).
+
+        Every visible ray hit is assigned to its nearest candidate point (S_c); with
+        ``with_vertices`` the seen mesh vertices are computed too (a second casting call).
+        """
+        cand_sets = self._visible(trajectories, self.vertices[self.candidates])
+        vertex_sets = self.visible_vertices(trajectories) if with_vertices else []
         entropy = np.zeros(len(cand_sets))
         nonempty = [i for i, c in enumerate(cand_sets) if len(c) > 0]
         if nonempty:

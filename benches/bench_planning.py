@@ -1,0 +1,201 @@
+"""Benchmark of the planners (issue 5): time per stage at the paper's settings.
+
+Stages, each side by side with a peer in the same run:
+
+* SQP seeding — one transition SQP (Eq. 13-16, M = 9) with the batched product-of-exponentials
+  kinematics vs the same SQP calling the BaxterKinematics interface per configuration;
+  N_o = 50 seeds with the batched kinematics.
+* one trajectory's entropy incl. ray casting — J(tau) of Alg. 4 + Eq. 17 (Rust BVH, footprint
+  culling, gripper occluder, precomputed entropy context) vs a peer: Embree first hits
+  (trimesh/embreex) of the same rays, KD-tree to the candidate points, and
+  ``gp.conditional_entropy`` without the context.
+* the whole recon-aware plan (N_o = 50, N_c = 2) and the two baselines.
+
+Targets on the 2-core machine: one trajectory's entropy <= 5 ms, the whole plan <= 10 s.
+
+Run: ``python benches/bench_planning.py`` (needs the compiled core: ``maturin develop``).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+OBJECT_POSE = (0.66, -0.25, 0.3)
+GOAL = np.array([0.62, -0.45, 0.05])
+
+
+def build_scene(object_name: str = "003_cracker_box", stride: int = 4,
+                resolution: float = 0.01, verbose: bool = True) -> dict:
+    """Return dict(wc, cloud, gp, grasp, problem, timings)."""
+    from recon.gpis import GPIS
+    from recon.perception import segment_object
+    from recon.planning import TransitionProblem, plan_grasp
+    from recon.planning.grasp import voxel_downsample
+    from recon.raycast import Camera
+    from recon.sim import Workcell
+    from recon.sim.camera import depth_to_points, transform_points
+
+    timings = {}
+
+    def log(msg: str) -> None:
+        if verbose:
+            print(msg, flush=True)
+
+    t = time.perf_counter()
+    wc = Workcell(object_name, seed=0, object_pose=OBJECT_POSE)
+    frame = wc.capture()
+    depth = np.where(np.isfinite(frame.depth) & ~frame.robot_mask, frame.depth, np.inf)
+    points = transform_points(frame.world_from_camera, depth_to_points(depth, frame.intrinsics))
+    cloud = segment_object(points).object_points
+    timings["scene"] = time.perf_counter() - t
+    log(f"scene: {len(cloud)} object points ({timings['scene']:.1f} s)")
+    t = time.perf_counter()
+    gp = GPIS(kernel="se", length_scale=0.1, variance=2.0, noise=0.1)
+    gp.fit(voxel_downsample(cloud, 0.01))
+    mesh = gp.surface(resolution=resolution)
+    timings["gpis"] = time.perf_counter() - t
+    log(f"GPIS: surface with {len(mesh.vertices)} vertices ({timings['gpis']:.1f} s)")
+    t = time.perf_counter()
+    grasp = plan_grasp(wc.kin, gp.centroid_pose(), cloud, wc.kin.q_home, wc.table)
+    timings["grasp_plan"] = time.perf_counter() - t
+    log(f"grasp: success={grasp.success} axis={grasp.axis_free} cost={grasp.cost:.3g} "
+        f"({timings['grasp_plan']:.1f} s) {grasp.reason}")
+    if not grasp.success:
+        raise RuntimeError(f"grasp planning failed: {grasp.reason}")
+    res = wc.execute_grasp(grasp.trajectory)
+    if not res.success:
+        raise RuntimeError(f"grasp execution failed: {res.reason}")
+    intr = wc.camera_intrinsics
+    camera = Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, stride=stride,
+                    near=intr.near, far=intr.far)
+    problem = TransitionProblem(
+        wc.kin, wc.measured_q(), GOAL, wc.world_from_camera, camera, wc.view_cone, wc.table,
+        gpis=gp, surface_mesh=mesh, occluder=wc.kin.gripper_mesh(),
+        world_from_gripper_at_grasp=res.world_from_gripper_at_grasp,
+    )
+    return {"wc": wc, "cloud": cloud, "gp": gp, "grasp": grasp, "problem": problem,
+            "timings": timings}
+
+
+def _best_of(fn, repeats: int) -> float:
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def _peer_entropy(scorer, traj: np.ndarray) -> float:
+    """Embree first hit of every ray at every pose, gripper occlusion, nearest candidate,
+    then gp.conditional_entropy (no precomputed context)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    problem = scorer.problem
+    cam = problem.camera
+    dirs_cam = cam.directions().reshape(-1, 3)
+    surf = trimesh.Trimesh(scorer.vertices, np.asarray(problem.surface_mesh.faces),
+                           process=False)
+    occ = problem.occluder
+    cands = scorer.vertices[scorer.candidates]
+    tree = cKDTree(cands)
+    seen: set[int] = set()
+    cam_from_object, cam_from_gripper = scorer.camera_poses(traj[None])
+    for k in range(cam_from_object.shape[1]):
+        object_from_cam = np.linalg.inv(cam_from_object[0, k])
+        origins = np.broadcast_to(object_from_cam[:3, 3], dirs_cam.shape)
+        dirs = dirs_cam @ object_from_cam[:3, :3].T
+        hit_pts, ray_idx, _ = surf.ray.intersects_location(origins, dirs, multiple_hits=False)
+        if len(ray_idx) == 0:
+            continue
+        dist = np.linalg.norm(hit_pts - origins[ray_idx], axis=1)
+        z = (dirs_cam[ray_idx, 2] * dist)
+        keep = (z >= cam.near) & (z <= cam.far)
+        if occ is not None:
+            gripper_from_cam = np.linalg.inv(cam_from_gripper[0, k])
+            o_g = np.broadcast_to(gripper_from_cam[:3, 3], (len(ray_idx), 3))
+            d_g = dirs_cam[ray_idx] @ gripper_from_cam[:3, :3].T
+            occ_pts, occ_ray, _ = occ.ray.intersects_location(o_g, d_g, multiple_hits=False)
+            occ_d = np.full(len(ray_idx), np.inf)
+            occ_d[occ_ray] = np.linalg.norm(occ_pts - o_g[occ_ray], axis=1)
+            keep &= ~(occ_d < dist)
+        _, nearest = tree.query(hit_pts[keep])
+        seen.update(np.asarray(nearest).tolist())
+    if not seen:
+        return 0.0
+    return float(problem.gpis.conditional_entropy(cands[np.array(sorted(seen))]))
+
+
+def main() -> None:
+    from recon.planning import get_planner
+    from recon.planning.base import KinCache
+    from recon.planning.cost import ReconstructionScorer
+    from recon.planning.transition import TransitionModel, TransitionSettings
+
+    print("== building the scene (workcell, GPIS, grasp)")
+    sc = build_scene()
+    problem = sc["problem"]
+    rows = []
+
+    print("== SQP seeding")
+    settings = TransitionSettings()
+    fast = TransitionModel(problem, settings)
+    slow = TransitionModel(problem, settings)
+    slow.kin = KinCache(problem.kin, use_model=False)
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.from_rotvec([0.4, -0.6, 0.9]).as_matrix() @ fast.start_pose[:3, :3]
+    init = fast.initial_guess(rot)
+    t_fast = _best_of(lambda: fast.solve(rot, initial=init), 3)
+    t_slow = _best_of(lambda: slow.solve(rot, initial=init), 1)
+    rows.append(("one transition SQP (M=9)", t_fast, "per-call interface", t_slow))
+    planner = get_planner("recon-aware", max_iterations=0)
+    t = time.perf_counter()
+    seeded = planner.plan(problem, seed=0)
+    t_seed = time.perf_counter() - t
+    print(f"   {seeded.extras.get('n_seeds', 0)} / 50 feasible seeds")
+    rows.append(("N_o = 50 SQP seeds (+ IK)", seeded.timings.get("seeding", t_seed), "", None))
+
+    print("== one trajectory's entropy incl. ray casting")
+    scorer = ReconstructionScorer(problem)
+    traj = seeded.trajectory
+    ours = scorer.score(traj[None]).entropy[0]
+    peer = _peer_entropy(scorer, traj)
+    t_ours = _best_of(lambda: scorer.score(traj[None]), 5)
+    t_peer = _best_of(lambda: _peer_entropy(scorer, traj), 2)
+    print(f"   H ours {ours:.3f} nats, peer {peer:.3f} nats, rays/pose {problem.camera.n_rays}, "
+          f"poses {scorer.substeps * len(traj)}")
+    rows.append(("J(tau): ray cast + H(S_c|S_t), 1 traj", t_ours,
+                 "embree + KD-tree + conditional_entropy", t_peer))
+    batch = np.repeat(traj[None], 50, axis=0)
+    t_batch = _best_of(lambda: scorer.score(batch), 2)
+    rows.append(("J(tau) for 50 trajectories, batched", t_batch, "", None))
+
+    print("== whole plans")
+    for name in ("recon-aware", "rotate-180", "direct"):
+        t = time.perf_counter()
+        res = get_planner(name).plan(problem, seed=0)
+        dt = time.perf_counter() - t
+        print(f"   {name}: success={res.success} H={res.entropy:.2f} "
+              f"seen vertices={len(res.visible_indices)} iterations={len(res.history) - 1} "
+              f"timings={ {k: round(v, 2) for k, v in res.timings.items()} }")
+        rows.append((f"whole plan: {name}", dt, "", None))
+
+    print("\n| stage | ours (s) | peer | peer (s) | peer / ours |")
+    print("|---|---|---|---|---|")
+    for stage, ours_t, peer_name, peer_t in rows:
+        ratio = f"{peer_t / ours_t:.1f}x" if peer_t else ""
+        peer_s = f"{peer_t:.4f}" if peer_t else ""
+        print(f"| {stage} | {ours_t:.4f} | {peer_name} | {peer_s} | {ratio} |")
+    sc["wc"].close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,410 @@
+"""Tests of recon.planning: Algorithm 1 (grasp SQP), Eq. 13-16 (transition SQP), Algorithms 2-4
+(CEM/GMM + ray-cast entropy) and the baselines.
+
+The scene is the PyBullet workcell (cracker box, one RGB-D view): the planners run on Baxter's
+real kinematics and the workcell's view cone and table box. Analytic checks: the batched
+kinematics against the BaxterKinematics interface, all SQP gradients against finite
+differences, the GMM sampler's moments against the mixture's, the cone SDF's sign.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from recon.planning import (
+    PLANNERS,
+    GraspConfig,
+    TransitionProblem,
+    get_planner,
+    plan_grasp,
+)
+from recon.planning.base import KinCache
+from recon.planning.cem import (
+    ReconAwareSettings,
+    cross_entropy,
+    fit_gmm,
+    sample_gmm_constrained,
+)
+from recon.planning.cost import ReconstructionScorer, farthest_points
+from recon.planning.grasp import voxel_downsample
+from recon.planning.transition import TransitionModel, TransitionSettings
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+from sklearn.mixture import GaussianMixture
+
+OBJECT_POSE = (0.66, -0.25, 0.3)  # (x, y, yaw) of the cracker box on the table
+GOAL = np.array([0.62, -0.45, 0.05])  # object goal: to the side, above the table
+N_O = 50  # the paper's N_o
+
+
+# ------------------------------------------------------------------------------------------
+# fixtures: one workcell scene shared by the module
+# ------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def scene():
+    from recon.gpis import GPIS
+    from recon.perception import segment_object
+    from recon.sim import Workcell
+    from recon.sim.camera import depth_to_points, transform_points
+
+    wc = Workcell("003_cracker_box", seed=0, object_pose=OBJECT_POSE)
+    frame = wc.capture()
+    valid = np.isfinite(frame.depth) & ~frame.robot_mask
+    depth = np.where(valid, frame.depth, np.inf)
+    points = transform_points(frame.world_from_camera,
+                              depth_to_points(depth, frame.intrinsics))
+    cloud = segment_object(points).object_points
+    cloud_gp = voxel_downsample(cloud, 0.01)
+    gp = GPIS(kernel="se", length_scale=0.1, variance=2.0, noise=0.1)
+    gp.fit(cloud_gp)
+    world_from_object_est = gp.centroid_pose()
+    grasp = plan_grasp(wc.kin, world_from_object_est, cloud, wc.kin.q_home, wc.table)
+    yield {"wc": wc, "frame": frame, "cloud": cloud, "gp": gp, "pose": world_from_object_est,
+           "grasp": grasp}
+    wc.close()
+
+
+@pytest.fixture(scope="module")
+def lifted(scene):
+    wc, grasp = scene["wc"], scene["grasp"]
+    assert grasp.success, grasp.reason
+    res = wc.execute_grasp(grasp.trajectory)
+    assert res.success, res.reason
+    return {"q_lift": wc.measured_q(), "world_from_gripper_at_grasp":
+            res.world_from_gripper_at_grasp}
+
+
+@pytest.fixture(scope="module")
+def problem(scene, lifted):
+    from recon.raycast import Camera
+
+    wc, gp = scene["wc"], scene["gp"]
+    mesh = gp.surface(resolution=0.01)
+    intr = wc.camera_intrinsics
+    camera = Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, stride=4,
+                    near=intr.near, far=intr.far)
+    return TransitionProblem(
+        wc.kin, lifted["q_lift"], GOAL, wc.world_from_camera, camera, wc.view_cone, wc.table,
+        gpis=gp, surface_mesh=mesh, occluder=wc.kin.gripper_mesh(),
+        world_from_gripper_at_grasp=lifted["world_from_gripper_at_grasp"],
+    )
+
+
+@pytest.fixture(scope="module")
+def results(problem):
+    return {name: get_planner(name).plan(problem, seed=0) for name in PLANNERS}
+
+
+# ------------------------------------------------------------------------------------------
+# kinematics
+# ------------------------------------------------------------------------------------------
+def test_batched_kinematics_match_the_interface(scene):
+    kin = scene["wc"].kin
+    cache = KinCache(kin)
+    assert cache.model is not None
+    qs = np.random.default_rng(3).uniform(kin.lower, kin.upper, size=(6, 7))
+    poses, jacs = cache.frames_batch(qs)
+    centres, radii, sjacs = cache.spheres_batch(qs)
+    for b, q in enumerate(qs):
+        np.testing.assert_allclose(poses[b], kin.gripper_pose(q), atol=1e-9)
+        np.testing.assert_allclose(jacs[b], kin.jacobian(q), atol=1e-9)
+        c, r, j = kin.collision_spheres(q)
+        np.testing.assert_allclose(centres[b], c, atol=1e-9)
+        np.testing.assert_allclose(radii, r)
+        np.testing.assert_allclose(sjacs[b], j, atol=1e-9)
+        mid, jmid = cache.tips(q)
+        np.testing.assert_allclose(mid, np.mean(kin.jaw_tips(q), axis=0), atol=1e-9)
+        np.testing.assert_allclose(jmid, np.mean(kin.jaw_tip_jacobians(q), axis=0), atol=1e-9)
+
+
+def test_direct_interface_fallback_agrees(scene):
+    kin = scene["wc"].kin
+    fast, slow = KinCache(kin), KinCache(kin, use_model=False)
+    assert slow.model is None
+    qs = np.random.default_rng(5).uniform(kin.lower, kin.upper, size=(3, 7))
+    for a, b in zip(fast.frames_batch(qs), slow.frames_batch(qs), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+    for a, b in zip(fast.spheres_batch(qs), slow.spheres_batch(qs), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_batched_ik_reaches_reachable_poses(scene):
+    kin = scene["wc"].kin
+    cache = KinCache(kin)
+    rng = np.random.default_rng(4)
+    q_true = rng.uniform(kin.lower * 0.6, kin.upper * 0.6, size=(8, 7))
+    targets = cache.poses_batch(q_true)
+    qs, err = cache.ik_batch(targets, kin.q_home, iterations=150)
+    reached = cache.poses_batch(qs)
+    assert np.all(qs >= kin.lower) and np.all(qs <= kin.upper)
+    # most random targets are reached to < 1 mm (DLS may stall at a few far ones)
+    assert np.mean(err < 1e-3) >= 0.75
+    np.testing.assert_allclose(err, np.linalg.norm(reached[:, :3, 3] - targets[:, :3, 3],
+                                                   axis=1), atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------------
+# Algorithm 1
+# ------------------------------------------------------------------------------------------
+def test_grasp_ends_at_centroid_within_limits_and_clear(scene):
+    wc, grasp, cloud, pose = scene["wc"], scene["grasp"], scene["cloud"], scene["pose"]
+    kin = wc.kin
+    assert grasp.success, grasp.reason
+    traj = grasp.trajectory
+    assert traj.shape == (GraspConfig().n_waypoints, 7)
+    np.testing.assert_array_equal(grasp.q_grasp, traj[-1])
+    # Eq. 1: jaw-tip midpoint on x_c*
+    mid = np.mean(kin.jaw_tips(grasp.q_grasp), axis=0)
+    assert np.linalg.norm(mid - pose[:3, 3]) < 0.01
+    # Eq. 2: jaws close along the chosen box axis
+    closing = kin.gripper_pose(grasp.q_grasp)[:3, 0]
+    assert abs(closing @ pose[:3, grasp.axis_free]) > np.cos(0.05)
+    # Eq. 3: joint limits at every waypoint
+    assert np.all(traj >= kin.lower - 1e-9) and np.all(traj <= kin.upper + 1e-9)
+    # Eq. 4 checked independently: arm spheres vs the table box and the full cloud
+    tree = cKDTree(cloud)
+    q0_c, q0_r, _ = kin.collision_spheres(kin.q_home)
+    start_clear = np.minimum(wc.table.signed_distance(q0_c), tree.query(q0_c)[0]) - q0_r
+    need = np.minimum(GraspConfig().collision_margin, start_clear - 0.002)
+    for q in traj:
+        c, r, _ = kin.collision_spheres(q)
+        clear = np.minimum(wc.table.signed_distance(c), tree.query(c)[0]) - r
+        # downsampled cloud in the SQP: allow the voxel's half diagonal
+        assert np.all(clear >= need - 0.5 * np.sqrt(3) * GraspConfig().cloud_voxel - 1e-3)
+    # cheapest feasible axis was kept
+    feasible = [a for a in grasp.attempts if a.get("success")]
+    assert grasp.cost == pytest.approx(min(a["cost"] for a in feasible))
+
+
+def test_grasp_executes_in_simulation(scene, lifted):
+    wc = scene["wc"]
+    # the object went up with the gripper (GraspResult checked lift >= 5 cm)
+    assert wc.attached
+    assert np.allclose(lifted["world_from_gripper_at_grasp"],
+                       wc.kin.gripper_pose(scene["grasp"].q_grasp), atol=0.02)
+
+
+def test_grasp_rejects_bad_input(scene):
+    kin, table = scene["wc"].kin, scene["wc"].table
+    pose = scene["pose"]
+    with pytest.raises(ValueError, match="q0"):
+        plan_grasp(kin, pose, scene["cloud"], np.full(7, np.nan), table)
+    with pytest.raises(ValueError, match="world_from_object_est"):
+        plan_grasp(kin, np.eye(3), scene["cloud"], kin.q_home, table)
+    with pytest.raises(ValueError, match="cloud_in_world"):
+        plan_grasp(kin, pose, np.zeros((5, 2)), kin.q_home, table)
+    far = pose.copy()
+    far[:3, 3] = [3.0, 0.0, 0.0]  # out of reach -> typed failure, not an exception
+    out = plan_grasp(kin, far, np.zeros((0, 3)), kin.q_home, table,
+                     GraspConfig(maxiter=20))
+    assert not out.success and "x_c*" in out.reason
+
+
+# ------------------------------------------------------------------------------------------
+# Eq. 13-16 and the view cone
+# ------------------------------------------------------------------------------------------
+def test_view_cone_sign_and_constraint(scene, problem):
+    cone = scene["wc"].view_cone
+    apex, axis = cone.apex, cone.axis
+    radial = np.cross(axis, [0.0, 0.0, 1.0])
+    radial /= np.linalg.norm(radial)
+    z = 0.5 * (cone.near + cone.far)
+    inside = apex + z * axis
+    outside = apex + z * axis + 2.0 * z * np.tan(cone.half_angle) * radial
+    boundary = apex + z * axis + z * np.tan(cone.half_angle) * radial
+    sd = cone.signed_distance(np.stack([inside, outside, boundary]))
+    assert sd[0] < 0 < sd[1]
+    assert abs(sd[2]) < 1e-9
+    # the planner's use of it: the SQP trajectory keeps the carried centroid inside ...
+    model = TransitionModel(problem, TransitionSettings())
+    sol = model.solve()
+    assert sol.success, sol.reason
+    cents = np.array([model.centroid(q) for q in sol.trajectory])
+    assert np.all(cone.signed_distance(cents) <= 1e-3)
+    # ... and the checker rejects a trajectory whose centroid leaves the cone
+    bad = sol.trajectory.copy()
+    bad[len(bad) // 2, 0] += 1.2  # swing the shoulder: the object leaves the view
+    c_bad = model.centroid(bad[len(bad) // 2])
+    assert cone.signed_distance(c_bad[None])[0] > 0
+    ok, reason = model.check(bad)
+    assert not ok and "cone" in reason
+
+
+def test_transition_gradients_match_finite_differences(problem):
+    model = TransitionModel(problem, TransitionSettings())
+    rot = Rotation.from_rotvec([0.3, -0.5, 0.8]).as_matrix() @ model.start_pose[:3, :3]
+    x = model.initial_guess(rot).ravel() + 0.01
+    guides = model.guide_rotations(rot)
+    vals, _ = model._constraint_values(model._kinematics(x.reshape(-1, 7)))
+    active = np.ones_like(vals, dtype=bool)
+
+    def ev(y):
+        model._last_key = None
+        return model._evaluate(y, rot, guides, active)
+
+    ref = ev(x)
+    grad, ji, je = ref["grad"].copy(), ref["ineq_jac"].copy(), ref["eq_jac"].copy()
+    h = 1e-6
+    for i in range(0, len(x), 5):
+        d = np.zeros_like(x)
+        d[i] = h
+        a, b = ev(x + d), ev(x - d)
+        assert (a["cost"] - b["cost"]) / (2 * h) == pytest.approx(grad[i], rel=1e-5, abs=1e-5)
+        np.testing.assert_allclose((a["ineq"] - b["ineq"]) / (2 * h), ji[:, i], atol=1e-5)
+        np.testing.assert_allclose((a["eq"] - b["eq"]) / (2 * h), je[:, i], atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------
+# Algorithms 2-4
+# ------------------------------------------------------------------------------------------
+def test_all_planners_reach_the_goal_within_constraints(problem, results):
+    model = TransitionModel(problem, TransitionSettings())
+    for name, res in results.items():
+        assert res.success, f"{name}: {res.reason}"
+        assert res.planner == name
+        v = model.violations(res.trajectory)
+        assert v["goal"] <= TransitionSettings().goal_tolerance, name
+        assert v["limits"] <= 1e-6 and v["cone"] <= 1e-3 and v["table"] <= 1e-3, (name, v)
+
+
+def test_rotate_180_turns_the_last_wrist_joint(problem, results):
+    res = results["rotate-180"]
+    q0, kin = problem.q_start, problem.kin
+    turned = res.trajectory[3]  # last waypoint of the wrist turn (n_rotate = 4)
+    turn = turned[6] - q0[6]
+    assert turn == pytest.approx(res.extras["turn"])
+    # a full half turn, or as far as the joint limit allows
+    at_limit = min(abs(turned[6] - kin.lower[6]), abs(turned[6] - kin.upper[6])) < 1e-9
+    assert abs(abs(turn) - np.pi) < 1e-9 or at_limit
+    np.testing.assert_allclose(res.trajectory[:4, :6], np.tile(q0[:6], (4, 1)))
+
+
+def test_cem_best_cost_never_gets_worse(results):
+    hist = results["recon-aware"].history
+    assert len(hist) >= 2
+    best = np.array([h["best"] for h in hist])
+    assert np.all(np.diff(best) <= 1e-12)
+    assert all(h["n_rejected"] >= 0 for h in hist)
+    # the returned entropy is the incumbent's
+    assert results["recon-aware"].entropy == pytest.approx(-best[-1], rel=1e-9)
+
+
+def test_recon_aware_sees_more_unseen_surface_than_baselines(problem, results):
+    scorer = ReconstructionScorer(problem)
+    ra = results["recon-aware"]
+    hv = {name: scorer.high_variance_seen(r.visible_indices) for name, r in results.items()}
+    for name in ("rotate-180", "direct"):
+        assert ra.entropy > results[name].entropy, (name, ra.entropy, results[name].entropy)
+        assert hv["recon-aware"] > hv[name], hv
+
+
+def test_scores_match_an_independent_entropy(problem, results):
+    """H of the seen candidate set equals gp.conditional_entropy of those points."""
+    scorer = ReconstructionScorer(problem)
+    traj = results["direct"].trajectory
+    sc = scorer.score(traj[None])
+    pts = scorer.vertices[scorer.candidates[sc.candidate_sets[0]]]
+    assert sc.entropy[0] == pytest.approx(problem.gpis.conditional_entropy(pts), rel=1e-6)
+
+
+def test_recon_aware_is_deterministic_per_seed(problem):
+    a = get_planner("recon-aware", n_orientations=8, max_iterations=2).plan(problem, seed=7)
+    b = get_planner("recon-aware", n_orientations=8, max_iterations=2).plan(problem, seed=7)
+    assert a.success and b.success
+    np.testing.assert_array_equal(a.trajectory, b.trajectory)
+    assert a.entropy == b.entropy
+
+
+# ------------------------------------------------------------------------------------------
+# bad input -> typed failures
+# ------------------------------------------------------------------------------------------
+def test_infeasible_goal_and_empty_surface_fail_with_reason(problem):
+    import dataclasses
+
+    import trimesh
+
+    far_goal = dataclasses.replace(problem, goal_position_in_world=np.array([0.0, 0.0, 3.0]))
+    for name in PLANNERS:
+        res = get_planner(name, n_orientations=4).plan(far_goal)
+        assert not res.success and "infeasible goal" in res.reason, name
+        assert res.trajectory.shape == (0, 7)
+    empty = dataclasses.replace(problem, surface_mesh=trimesh.Trimesh())
+    res = get_planner("recon-aware", n_orientations=4).plan(empty)
+    assert not res.success and "empty GPIS surface" in res.reason
+
+
+def test_sampler_exhaustion_is_a_typed_failure(problem):
+    # a GMM so wide (10 rad std) that every draw leaves the joint limits
+    planner = get_planner("recon-aware", n_orientations=6, max_tries_factor=2,
+                          reg_covar=100.0)
+    res = planner.plan(problem)
+    assert not res.success and "no GMM sample" in res.reason
+    assert res.history[-1]["n_rejected"] == 12
+
+
+def test_problem_and_planner_validation(scene, problem):
+    import dataclasses
+
+    with pytest.raises(ValueError, match="name"):
+        get_planner("rrt")
+    with pytest.raises(ValueError, match="unknown"):
+        get_planner("recon-aware", not_a_setting=1)
+    with pytest.raises(ValueError, match="q_start"):
+        dataclasses.replace(problem, q_start=np.full(7, np.nan))
+    with pytest.raises(ValueError, match="goal_position_in_world"):
+        dataclasses.replace(problem, goal_position_in_world=np.zeros(2))
+    with pytest.raises(ValueError, match="q_start"):
+        dataclasses.replace(problem, q_start=scene["wc"].kin.upper + 0.5)
+
+
+# ------------------------------------------------------------------------------------------
+# CEM / GMM machinery on analytic cases
+# ------------------------------------------------------------------------------------------
+def test_gmm_sampler_matches_the_mixture_moments():
+    rng = np.random.default_rng(0)
+    data = np.vstack([rng.normal([0, 0, 0], 0.2, (200, 3)), rng.normal([2, 1, 0], 0.3, (200, 3))])
+    gmm = fit_gmm(data, 2, 1e-6, np.random.default_rng(1))
+    samples, rejected = sample_gmm_constrained(gmm, 4000, lambda z: z, rng, 10_000)
+    assert rejected == 0 and samples.shape == (4000, 3)
+    mean = gmm.weights_ @ gmm.means_
+    np.testing.assert_allclose(samples.mean(axis=0), mean, atol=0.05)
+    ref = GaussianMixture(2, random_state=0).fit(samples)  # EM on our samples recovers it
+    np.testing.assert_allclose(np.sort(ref.means_[:, 0]), np.sort(gmm.means_[:, 0]), atol=0.1)
+
+
+def test_rejection_sampling_is_bounded():
+    gmm = fit_gmm(np.random.default_rng(0).normal(size=(20, 4)), 2, 1e-3,
+                  np.random.default_rng(0))
+    samples, rejected = sample_gmm_constrained(gmm, 10, lambda z: None,
+                                               np.random.default_rng(0), 50)
+    assert samples.shape == (0, 4) and rejected == 50
+    half, rej = sample_gmm_constrained(gmm, 10, lambda z: z if z[0] > 0 else None,
+                                       np.random.default_rng(0), 1000)
+    assert len(half) == 10 and np.all(half[:, 0] > 0) and rej > 0
+
+
+def test_cross_entropy_minimises_a_constrained_multimodal_function():
+    # J(x) = min(|x - a|^2, |x - b|^2 + 0.5) on the half space x_0 >= -1: optimum at a
+    a, b = np.array([1.5, -0.5, 0.7]), np.array([-0.5, 1.0, 0.0])
+
+    def cost(x):
+        return np.minimum(np.sum((x - a) ** 2, axis=1), np.sum((x - b) ** 2, axis=1) + 0.5)
+
+    rng = np.random.default_rng(0)
+    init = rng.uniform(-1, 1, size=(50, 3))
+    settings = ReconAwareSettings(max_iterations=30, eps_c=1e-6, reg_covar=1e-4)
+    out = cross_entropy(init, cost, lambda z: z if z[0] >= -1 else None, settings, rng)
+    best = [h["best"] for h in out.history]
+    assert np.all(np.diff(best) <= 0)
+    assert out.best_cost < 0.01 and np.linalg.norm(out.best - a) < 0.1
+    assert out.best_cost <= cost(init).min()
+
+
+def test_farthest_points_cover_the_set():
+    pts = np.random.default_rng(0).uniform(size=(2000, 3))
+    idx = farthest_points(pts, 64)
+    assert len(np.unique(idx)) == 64
+    d_fps = cKDTree(pts[idx]).query(pts)[0].max()
+    d_rand = cKDTree(pts[np.random.default_rng(1).choice(2000, 64, replace=False)]).query(
+        pts)[0].max()
+    assert d_fps < d_rand  # farthest-point covering radius beats a random subset's
