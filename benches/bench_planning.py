@@ -30,7 +30,7 @@ OBJECT_POSE = (0.66, -0.25, 0.3)
 GOAL = np.array([0.62, -0.45, 0.05])
 
 
-def build_scene(object_name: str = "003_cracker_box", stride: int = 4,
+def build_scene(object_name: str = "003_cracker_box", stride: int = 8,
                 resolution: float = 0.01, verbose: bool = True) -> dict:
     """Return dict(wc, cloud, gp, grasp, problem, timings)."""
     from recon.gpis import GPIS

@@ -81,7 +81,7 @@ def problem(scene, lifted):
     wc, gp = scene["wc"], scene["gp"]
     mesh = gp.surface(resolution=0.01)
     intr = wc.camera_intrinsics
-    camera = Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, stride=4,
+    camera = Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, stride=8,
                     near=intr.near, far=intr.far)
     return TransitionProblem(
         wc.kin, lifted["q_lift"], GOAL, wc.world_from_camera, camera, wc.view_cone, wc.table,
@@ -364,7 +364,8 @@ def test_gmm_sampler_matches_the_mixture_moments():
     rng = np.random.default_rng(0)
     data = np.vstack([rng.normal([0, 0, 0], 0.2, (200, 3)), rng.normal([2, 1, 0], 0.3, (200, 3))])
     gmm = fit_gmm(data, 2, 1e-6, np.random.default_rng(1))
-    samples, rejected = sample_gmm_constrained(gmm, 4000, lambda z: z, rng, 10_000)
+    samples, rejected = sample_gmm_constrained(
+        gmm, 4000, lambda z: (z, np.ones(len(z), bool)), rng, 10_000)
     assert rejected == 0 and samples.shape == (4000, 3)
     mean = gmm.weights_ @ gmm.means_
     np.testing.assert_allclose(samples.mean(axis=0), mean, atol=0.05)
@@ -375,10 +376,10 @@ def test_gmm_sampler_matches_the_mixture_moments():
 def test_rejection_sampling_is_bounded():
     gmm = fit_gmm(np.random.default_rng(0).normal(size=(20, 4)), 2, 1e-3,
                   np.random.default_rng(0))
-    samples, rejected = sample_gmm_constrained(gmm, 10, lambda z: None,
-                                               np.random.default_rng(0), 50)
+    samples, rejected = sample_gmm_constrained(
+        gmm, 10, lambda z: (z, np.zeros(len(z), bool)), np.random.default_rng(0), 50)
     assert samples.shape == (0, 4) and rejected == 50
-    half, rej = sample_gmm_constrained(gmm, 10, lambda z: z if z[0] > 0 else None,
+    half, rej = sample_gmm_constrained(gmm, 10, lambda z: (z, z[:, 0] > 0),
                                        np.random.default_rng(0), 1000)
     assert len(half) == 10 and np.all(half[:, 0] > 0) and rej > 0
 
@@ -393,7 +394,7 @@ def test_cross_entropy_minimises_a_constrained_multimodal_function():
     rng = np.random.default_rng(0)
     init = rng.uniform(-1, 1, size=(50, 3))
     settings = ReconAwareSettings(max_iterations=30, eps_c=1e-6, reg_covar=1e-4)
-    out = cross_entropy(init, cost, lambda z: z if z[0] >= -1 else None, settings, rng)
+    out = cross_entropy(init, cost, lambda z: (z, z[:, 0] >= -1), settings, rng)
     best = [h["best"] for h in out.history]
     assert np.all(np.diff(best) <= 0)
     assert out.best_cost < 0.01 and np.linalg.norm(out.best - a) < 0.1

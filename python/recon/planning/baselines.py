@@ -52,7 +52,7 @@ class BaselineSettings:
     n_rotate: int = 4
     turn_angle: float = np.pi
     max_points: int = 256
-    substeps: int = 2
+    substeps: int = 1
     transition: TransitionSettings = field(default_factory=TransitionSettings)
 
 

@@ -81,7 +81,7 @@ class ReconAwareSettings:
     max_points : int
         Candidate points of S_e in the entropy (see :class:`ReconstructionScorer`).
     substeps : int
-        Poses per segment in the ray casting.
+        Poses per segment in the ray casting (1 = the waypoints, as in Alg. 4).
     keep_incumbent_in_elite : bool
         Add the incumbent to every elite set (elitism).
     """
@@ -98,7 +98,7 @@ class ReconAwareSettings:
     min_samples: int = 4
     surrogate_max_angle: float = np.pi
     max_points: int = 256
-    substeps: int = 2
+    substeps: int = 1
     keep_incumbent_in_elite: bool = True
     transition: TransitionSettings = field(default_factory=TransitionSettings)
 
@@ -134,11 +134,12 @@ def fit_gmm(samples: np.ndarray, n_components: int, reg_covar: float,
 def sample_gmm_constrained(
     gmm: GaussianMixture,
     n: int,
-    accept: Callable[[np.ndarray], np.ndarray | None],
+    accept: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
     rng: np.random.Generator,
     max_tries: int,
+    batch: int | None = None,
 ) -> tuple[np.ndarray, int]:
-    """Algorithm 3: rejection sampling from a GMM.
+    """Algorithm 3: rejection sampling from a GMM, in batches.
 
     Parameters
     ----------
@@ -146,35 +147,45 @@ def sample_gmm_constrained(
     n : int
         Wanted samples.
     accept : callable
-        ``accept(z) -> z' or None``: may project the sample (goal reaching) and returns None
-        to reject it.
+        ``accept(Z (B, D)) -> (Z' (B, D), ok (B,) bool)``: may project the samples (goal
+        reaching); ``ok`` False rejects a sample.
     rng : numpy Generator
     max_tries : int
         Upper bound on draws (never loops forever).
+    batch : int, optional
+        Draws per round (default ``n``).
 
     Returns
     -------
-    samples : (k, D) float64, k <= n
+    samples : (k, D) float64, k <= n, in draw order
     n_rejected : int
+        Rejected draws among those examined until ``n`` were accepted.
     """
     weights = np.asarray(gmm.weights_, dtype=np.float64)
     weights = weights / weights.sum()
     chol = np.linalg.cholesky(np.asarray(gmm.covariances_, dtype=np.float64))
     means = np.asarray(gmm.means_, dtype=np.float64)
-    out: list[np.ndarray] = []
-    rejected = 0
-    tries = 0
-    while len(out) < n and tries < max_tries:
-        tries += 1
-        k = int(rng.choice(len(weights), p=weights))
-        z = means[k] + chol[k] @ rng.standard_normal(means.shape[1])
-        z2 = accept(z)
-        if z2 is None:
-            rejected += 1
-        else:
-            out.append(np.asarray(z2, dtype=np.float64))
     d = means.shape[1]
-    return (np.stack(out) if out else np.zeros((0, d))), rejected
+    out: list[np.ndarray] = []
+    have = rejected = tries = 0
+    size = max(1, int(batch or n))
+    while have < n and tries < max_tries:
+        b = min(size, max_tries - tries)
+        tries += b
+        comp = rng.choice(len(weights), size=b, p=weights)
+        z = means[comp] + np.einsum("bij,bj->bi", chol[comp], rng.standard_normal((b, d)))
+        z2, ok = accept(z)
+        ok = np.asarray(ok, dtype=bool)
+        idx = np.nonzero(ok)[0]
+        need = n - have
+        if len(idx) > need:  # examined only up to the n-th acceptance
+            rejected += int(idx[need - 1] + 1 - need)
+            idx = idx[:need]
+        else:
+            rejected += int(b - len(idx))
+        out.append(np.asarray(z2, dtype=np.float64)[idx])
+        have += len(idx)
+    return (np.concatenate(out) if out else np.zeros((0, d))), rejected
 
 
 @dataclass
@@ -193,7 +204,7 @@ class CEMResult:
 def cross_entropy(
     initial: np.ndarray,
     cost_fn: Callable[[np.ndarray], np.ndarray],
-    accept: Callable[[np.ndarray], np.ndarray | None],
+    accept: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
     settings: ReconAwareSettings,
     rng: np.random.Generator,
     initial_costs: np.ndarray | None = None,
@@ -349,15 +360,15 @@ class ReconAwarePlanner(Planner):
         def cost_fn(x: np.ndarray) -> np.ndarray:
             return scorer.score(x.reshape(len(x), m, n)).cost
 
-        def accept(z: np.ndarray) -> np.ndarray | None:
-            traj = z.reshape(m, n).copy()
-            if not model.kin.within_limits(traj[:-1], s.transition.limit_tolerance):
-                return None
-            traj[-1], err = model.project_goal(traj[-1])
-            if err > s.transition.goal_tolerance:
-                return None
-            ok, _ = model.check(traj)
-            return traj.ravel() if ok else None
+        def accept(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            trajs = z.reshape(len(z), m, n).copy()
+            ok = np.all((trajs[:, :-1] >= model.kin.lower - s.transition.limit_tolerance)
+                        & (trajs[:, :-1] <= model.kin.upper + s.transition.limit_tolerance),
+                        axis=(1, 2))
+            if ok.any():
+                trajs[ok, -1], _ = model.project_goal_batch(trajs[ok, -1])
+                ok[ok] = model.feasible_batch(trajs[ok])
+            return trajs.reshape(len(z), -1), ok
 
         cem = cross_entropy(seeds_arr.reshape(len(seeds_arr), -1), cost_fn, accept, s, rng)
         best = cem.best.reshape(m, n)

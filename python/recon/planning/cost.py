@@ -95,7 +95,7 @@ class ReconstructionScorer:
     """
 
     def __init__(self, problem: TransitionProblem, max_points: int = 256,
-                 substeps: int = 2) -> None:
+                 substeps: int = 1) -> None:
         mesh = problem.surface_mesh
         if mesh is None or len(mesh.vertices) == 0 or len(mesh.faces) == 0:
             raise EmptySurfaceError("surface_mesh is empty: the GPIS surface has no vertices")

@@ -76,13 +76,20 @@ class PoeModel:
         self.sphere_radii = np.asarray(r, dtype=np.float64).reshape(-1)
         jj = np.asarray(j, dtype=np.float64).reshape(-1, 3, self.n)
         moving = np.abs(jj).max(axis=1) > 1e-12  # (s, n)
+        self._memo_key: bytes | None = None
+        self._memo: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
         self.sphere_count = np.array([int(np.nonzero(m)[0].max()) + 1 if m.any() else 0
                                       for m in moving], dtype=np.int64)
 
     # ------------------------------------------------------------------ core
     def _chain(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rotations (B, n+1, 3, 3) and translations (B, n+1, 3) of G_0 = I .. G_n."""
-        qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.n)
+        """Rotations (B, n+1, 3, 3) and translations (B, n+1, 3) of G_0 = I .. G_n.
+
+        The last call is memoised (frames and spheres of the same batch share one chain)."""
+        qs = np.ascontiguousarray(qs, dtype=np.float64).reshape(-1, self.n)
+        key = qs.tobytes()
+        if key == self._memo_key:
+            return self._memo
         b = len(qs)
         rot = np.empty((b, self.n + 1, 3, 3))
         tr = np.empty((b, self.n + 1, 3))
@@ -94,6 +101,7 @@ class PoeModel:
             ti = self.points[i][None] - ri @ self.points[i]        # (B, 3)
             rot[:, i + 1] = rot[:, i] @ ri
             tr[:, i + 1] = np.einsum("bij,bj->bi", rot[:, i], ti) + tr[:, i]
+        self._memo_key, self._memo = key, (rot, tr)
         return rot, tr
 
     def _current_axes(self, rot: np.ndarray, tr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

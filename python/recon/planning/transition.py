@@ -33,7 +33,6 @@ from .base import (
     KinCache,
     TransitionProblem,
     interpolate_joints,
-    point_jacobian,
     solve_slsqp,
 )
 
@@ -99,8 +98,8 @@ class TransitionSettings:
     table_margin: float = 0.02
     goal_tolerance: float = 0.01
     limit_tolerance: float = 1e-6
-    activation_distance: float = 0.15
-    maxiter: int = 25
+    activation_distance: float = 0.10
+    maxiter: int = 15
     ftol: float = 1e-3
 
 
@@ -205,28 +204,45 @@ class TransitionModel:
         ----------
         trajectory : (M, n) float64, radians
         """
-        traj = np.asarray(trajectory, dtype=np.float64)
-        lim = max(float(np.max(self.kin.lower - traj)), float(np.max(traj - self.kin.upper)), 0.0)
-        poses = self.kin.poses_batch(traj)
+        v = self.violations_batch(np.asarray(trajectory, dtype=np.float64)[None])
+        return {k: float(a[0]) for k, a in v.items()}
+
+    def violations_batch(self, trajectories: np.ndarray) -> dict[str, np.ndarray]:
+        """:meth:`violations` of B trajectories (B, M, n) at once; values (B,)."""
+        trajs = np.asarray(trajectories, dtype=np.float64)
+        b, m, n = trajs.shape
+        flat = trajs.reshape(b * m, n)
+        lim = np.maximum(np.max(self.kin.lower - trajs, axis=(1, 2)),
+                         np.max(trajs - self.kin.upper, axis=(1, 2)))
+        poses = self.kin.poses_batch(flat)
         cents = np.einsum("mij,j->mi", poses[:, :3, :3], self.centroid_in_gripper) + poses[:, :3, 3]
-        cone = float(np.max(np.asarray(self.problem.cone.signed_distance(cents))
-                            + self.settings.cone_margin))
-        table = 0.0
+        cone = (np.asarray(self.problem.cone.signed_distance(cents)).reshape(b, m)
+                + self.settings.cone_margin).max(axis=1)
+        table = np.zeros(b)
         if self.sphere_mask.any():
-            c, r, _ = self.kin.spheres_batch(traj)
-            c = c[:, self.sphere_mask].reshape(-1, 3)
-            need = np.tile(r[self.sphere_mask] + self.sphere_threshold[self.sphere_mask],
-                           len(traj))
-            sd = np.asarray(self.problem.table.signed_distance(c))
-            table = max(table, float(np.max(need - sd)))
+            c, r, _ = self.kin.spheres_batch(flat)
+            c = c[:, self.sphere_mask]
+            k = c.shape[1]
+            need = (r[self.sphere_mask] + self.sphere_threshold[self.sphere_mask])[None]
+            sd = np.asarray(self.problem.table.signed_distance(c.reshape(-1, 3))).reshape(-1, k)
+            table = np.maximum(table, (need - sd).reshape(b, -1).max(axis=1))
         if len(self.corners_in_gripper):
             corners = (np.einsum("mij,kj->mki", poses[:, :3, :3], self.corners_in_gripper)
-                       + poses[:, None, :3, 3]).reshape(-1, 3)
-            sd = np.asarray(self.problem.table.signed_distance(corners))
-            thr = np.tile(self.corner_threshold, len(poses))
-            table = max(table, float(np.max(thr - sd)))
-        goal = float(np.linalg.norm(cents[-1] - self.problem.goal_position_in_world))
-        return {"limits": lim, "cone": max(cone, 0.0), "table": max(table, 0.0), "goal": goal}
+                       + poses[:, None, :3, 3])
+            k = corners.shape[1]
+            sd = np.asarray(self.problem.table.signed_distance(corners.reshape(-1, 3)))
+            table = np.maximum(table, (self.corner_threshold[None] - sd.reshape(-1, k))
+                               .reshape(b, -1).max(axis=1))
+        goal = np.linalg.norm(cents.reshape(b, m, 3)[:, -1] - self.problem.goal_position_in_world,
+                              axis=1)
+        return {"limits": np.maximum(lim, 0.0), "cone": np.maximum(cone, 0.0),
+                "table": np.maximum(table, 0.0), "goal": goal}
+
+    def feasible_batch(self, trajectories: np.ndarray) -> np.ndarray:
+        """(B,) bool: :meth:`check` (with the goal) for B trajectories at once."""
+        v = self.violations_batch(trajectories)
+        return ((v["limits"] <= self.settings.limit_tolerance) & (v["cone"] <= 1e-3)
+                & (v["table"] <= 1e-3) & (v["goal"] <= self.settings.goal_tolerance))
 
     def check(self, trajectory: np.ndarray, check_goal: bool = True) -> tuple[bool, str]:
         """Whether a trajectory satisfies Eq. 14-16 (+ goal tolerance); reason if not."""
@@ -248,22 +264,27 @@ class TransitionModel:
         Returns the projected configuration (clipped to the limits) and the remaining error
         in metres.
         """
-        q = np.clip(np.array(q, dtype=np.float64), self.kin.lower, self.kin.upper)
+        qs, err = self.project_goal_batch(np.asarray(q, dtype=np.float64)[None], iterations)
+        return qs[0], float(err[0])
+
+    def project_goal_batch(self, qs: np.ndarray, iterations: int = 8
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`project_goal` for B configurations (B, n); returns (B, n) and errors (B,)."""
+        qs = np.clip(np.array(qs, dtype=np.float64), self.kin.lower, self.kin.upper)
         goal = self.problem.goal_position_in_world
-        err = np.inf
+        eye = np.eye(3)[None]
         for _ in range(iterations):
-            pose, jac = self.kin.frame(q)
-            p = pose[:3, :3] @ self.centroid_in_gripper + pose[:3, 3]
-            e = goal - p
-            err = float(np.linalg.norm(e))
-            if err < 0.2 * self.settings.goal_tolerance:
+            poses, jacs = self.kin.frames_batch(qs)
+            p = np.einsum("bij,j->bi", poses[:, :3, :3], self.centroid_in_gripper) + poses[:, :3, 3]
+            e = goal[None] - p
+            if np.all(np.linalg.norm(e, axis=1) < 0.2 * self.settings.goal_tolerance):
                 break
-            jp = point_jacobian(jac, pose[:3, 3], p)
-            dq = jp.T @ np.linalg.solve(jp @ jp.T + 1e-4 * np.eye(3), e)
-            q = np.clip(q + dq, self.kin.lower, self.kin.upper)
-        else:
-            err = float(np.linalg.norm(goal - self.centroid(q)))
-        return q, err
+            jp = _points_jacobian(jacs, poses[:, :3, 3], p[:, None])[:, 0]     # (B, 3, n)
+            x = np.linalg.solve(jp @ jp.transpose(0, 2, 1) + 1e-4 * eye, e[..., None])[..., 0]
+            qs = np.clip(qs + np.einsum("bkn,bk->bn", jp, x), self.kin.lower, self.kin.upper)
+        poses = self.kin.poses_batch(qs)
+        p = np.einsum("bij,j->bi", poses[:, :3, :3], self.centroid_in_gripper) + poses[:, :3, 3]
+        return qs, np.linalg.norm(goal[None] - p, axis=1)
 
     # ---------------------------------------------------------------- SQP
     def _kinematics(self, traj: np.ndarray) -> dict[str, np.ndarray]:
