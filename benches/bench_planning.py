@@ -62,7 +62,7 @@ def build_scene(object_name: str = "003_cracker_box", stride: int = 8,
     timings["gpis"] = time.perf_counter() - t
     log(f"GPIS: surface with {len(mesh.vertices)} vertices ({timings['gpis']:.1f} s)")
     t = time.perf_counter()
-    grasp = plan_grasp(wc.kin, gp.centroid_pose(), cloud, wc.kin.q_home, wc.table)
+    grasp = plan_grasp(wc.kin, gp.centroid_pose(mesh), cloud, wc.kin.q_home, wc.table)
     timings["grasp_plan"] = time.perf_counter() - t
     log(f"grasp: success={grasp.success} axis={grasp.axis_free} cost={grasp.cost:.3g} "
         f"({timings['grasp_plan']:.1f} s) {grasp.reason}")

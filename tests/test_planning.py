@@ -57,10 +57,11 @@ def scene():
     cloud_gp = voxel_downsample(cloud, 0.01)
     gp = GPIS(kernel="se", length_scale=0.1, variance=2.0, noise=0.1)
     gp.fit(cloud_gp)
-    world_from_object_est = gp.centroid_pose()
+    mesh = gp.surface(resolution=0.01)
+    world_from_object_est = gp.centroid_pose(mesh)
     grasp = plan_grasp(wc.kin, world_from_object_est, cloud, wc.kin.q_home, wc.table)
-    yield {"wc": wc, "frame": frame, "cloud": cloud, "gp": gp, "pose": world_from_object_est,
-           "grasp": grasp}
+    yield {"wc": wc, "frame": frame, "cloud": cloud, "gp": gp, "mesh": mesh,
+           "pose": world_from_object_est, "grasp": grasp}
     wc.close()
 
 
@@ -78,8 +79,7 @@ def lifted(scene):
 def problem(scene, lifted):
     from recon.raycast import Camera
 
-    wc, gp = scene["wc"], scene["gp"]
-    mesh = gp.surface(resolution=0.01)
+    wc, gp, mesh = scene["wc"], scene["gp"], scene["mesh"]
     intr = wc.camera_intrinsics
     camera = Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, stride=8,
                     near=intr.near, far=intr.far)
