@@ -134,11 +134,14 @@ def test_batched_ik_reaches_reachable_poses(scene):
     rng = np.random.default_rng(4)
     q_true = rng.uniform(kin.lower * 0.6, kin.upper * 0.6, size=(8, 7))
     targets = cache.poses_batch(q_true)
-    qs, err = cache.ik_batch(targets, kin.q_home, iterations=150)
+    seeds = q_true + rng.normal(0.0, 0.2, size=q_true.shape)  # local IK from nearby seeds
+    qs, err = cache.ik_batch(targets, seeds, iterations=100)
     reached = cache.poses_batch(qs)
     assert np.all(qs >= kin.lower) and np.all(qs <= kin.upper)
-    # most random targets are reached to < 1 mm (DLS may stall at a few far ones)
-    assert np.mean(err < 1e-3) >= 0.75
+    assert np.all(err < 1e-3), err
+    rot_err = Rotation.from_matrix(np.einsum("bij,bkj->bik", reached[:, :3, :3],
+                                             targets[:, :3, :3])).magnitude()
+    assert np.all(rot_err < 1e-2), rot_err
     np.testing.assert_allclose(err, np.linalg.norm(reached[:, :3, 3] - targets[:, :3, 3],
                                                    axis=1), atol=1e-12)
 
