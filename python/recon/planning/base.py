@@ -37,6 +37,9 @@ PLANNERS: tuple[str, ...] = ("recon-aware", "rotate-180", "direct")
 #: constraints in centimetres (a 1 cm error costs 1).
 POSITION_SCALE = 0.01
 
+#: Radians a measured start configuration may lie outside the joint limits (it is clipped).
+LIMIT_SLACK = 0.02
+
 
 # --------------------------------------------------------------------------------------------
 # result and problem types
@@ -193,8 +196,10 @@ class TransitionProblem:
         )
         self.world_from_camera = check_pose(self.world_from_camera, "world_from_camera")
         lower, upper = np.asarray(self.kin.lower), np.asarray(self.kin.upper)
-        if np.any(self.q_start < lower - 1e-6) or np.any(self.q_start > upper + 1e-6):
+        # measured joints can sit a hair outside the limits: clip up to LIMIT_SLACK
+        if np.any(self.q_start < lower - LIMIT_SLACK) or np.any(self.q_start > upper + LIMIT_SLACK):
             raise ValueError("q_start violates the joint limits")
+        self.q_start = np.clip(self.q_start, lower, upper)
         if self.world_from_gripper_at_grasp is None:
             self.world_from_gripper_at_grasp = np.asarray(
                 self.kin.gripper_pose(self.q_start), dtype=np.float64
