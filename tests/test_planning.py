@@ -226,8 +226,11 @@ def test_view_cone_sign_and_constraint(scene, problem):
     assert np.all(cone.signed_distance(cents) <= 1e-3)
     # ... and the checker rejects a trajectory whose centroid leaves the cone
     bad = sol.trajectory.copy()
-    bad[len(bad) // 2, 0] += 1.2  # swing the shoulder: the object leaves the view
-    c_bad = model.centroid(bad[len(bad) // 2])
+    k = len(bad) // 2
+    kin = problem.kin
+    # swing the shoulder towards its farther limit: the object leaves the view
+    bad[k, 0] = kin.lower[0] if bad[k, 0] - kin.lower[0] > kin.upper[0] - bad[k, 0] else kin.upper[0]
+    c_bad = model.centroid(bad[k])
     assert cone.signed_distance(c_bad[None])[0] > 0
     ok, reason = model.check(bad)
     assert not ok and "cone" in reason
