@@ -229,7 +229,8 @@ def test_view_cone_sign_and_constraint(scene, problem):
     k = len(bad) // 2
     kin = problem.kin
     # swing the shoulder towards its farther limit: the object leaves the view
-    bad[k, 0] = kin.lower[0] if bad[k, 0] - kin.lower[0] > kin.upper[0] - bad[k, 0] else kin.upper[0]
+    far_low = bad[k, 0] - kin.lower[0] > kin.upper[0] - bad[k, 0]
+    bad[k, 0] = kin.lower[0] if far_low else kin.upper[0]
     c_bad = model.centroid(bad[k])
     assert cone.signed_distance(c_bad[None])[0] > 0
     ok, reason = model.check(bad)
