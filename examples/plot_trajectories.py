@@ -36,6 +36,25 @@ def centroid_path(model, q_start: np.ndarray, trajectory: np.ndarray) -> np.ndar
     return np.array([model.centroid(q) for q in qs])
 
 
+def wrist_path(model, q_start: np.ndarray, trajectory: np.ndarray,
+               offset: float = 0.15) -> np.ndarray:
+    """(M + 1, 3) a point ``offset`` metres back along the approach axis (the wrist): unlike
+    the centroid it shows how the object is turned along the trajectory."""
+    qs = np.vstack([q_start[None], trajectory])
+    poses = model.kin.poses_batch(qs)
+    return poses[:, :3, 3] - offset * poses[:, :3, 2]
+
+
+def draw_triads(ax, model, trajectory: np.ndarray, length: float = 0.05) -> None:
+    """Object-frame axes (x red, y green, z blue) at every waypoint."""
+    for q in trajectory:
+        pose = model.world_from_object(q)
+        c = model.centroid(q)
+        for k, colour in enumerate(("r", "g", "b")):
+            e = c + length * pose[:3, k]
+            ax.plot([c[0], e[0]], [c[1], e[1]], [c[2], e[2]], color=colour, lw=1)
+
+
 def draw_cone(ax, cone, n: int = 24) -> None:
     """Wireframe of the truncated view cone (cyan, as in the paper)."""
     t = np.tan(cone.half_angle)
@@ -75,32 +94,35 @@ def main(out: str = "fig3_trajectories.png") -> None:
     if not ra.success:
         raise SystemExit(f"recon-aware planning failed: {ra.reason}")
     fig = plt.figure(figsize=(13, 6))
-    panels = [("initial SQP trajectories (N_o surrogate goals)", "seeds"),
-              ("final trajectories", "final")]
+    panels = [("initial SQP trajectories (wrist grey, centroid black)", "seeds"),
+              ("final: wrist paths, recon-aware object axes", "final")]
     for k, (title, what) in enumerate(panels):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
         draw_cone(ax, problem.cone)
         draw_box(ax, problem.table)
         if what == "seeds":
             for traj in ra.extras["seed_trajectories"]:
-                p = centroid_path(model, problem.q_start, traj)
+                p = wrist_path(model, problem.q_start, traj)
                 ax.plot(p[:, 0], p[:, 1], p[:, 2], color="tab:gray", lw=0.8, alpha=0.7)
+                c = centroid_path(model, problem.q_start, traj)
+                ax.plot(c[:, 0], c[:, 1], c[:, 2], color="k", lw=0.5, alpha=0.5)
         else:
             colours = {"recon-aware": "tab:red", "rotate-180": "tab:blue", "direct": "tab:green"}
             for name, res in results.items():
                 if res.success:
-                    p = centroid_path(model, problem.q_start, res.trajectory)
+                    p = wrist_path(model, problem.q_start, res.trajectory)
                     ax.plot(p[:, 0], p[:, 1], p[:, 2], color=colours[name], lw=2,
-                            label=f"{name} (H = {res.entropy:.1f})")
+                            label=f"{name} (H = {res.entropy:.1f} nats)")
+            draw_triads(ax, model, ra.trajectory)
             ax.legend(loc="upper left", fontsize=8)
         ax.scatter(*problem.goal_position_in_world, color="k", marker="x", s=40)
         ax.set_title(title)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_zlabel("z (m)")
-        ax.set_xlim(0.2, 1.6)
-        ax.set_ylim(-0.9, 0.4)
-        ax.set_zlim(-0.3, 0.7)
+        ax.set_xlim(0.3, 1.1)
+        ax.set_ylim(-0.8, 0.0)
+        ax.set_zlim(-0.2, 0.6)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     print(f"wrote {out}")
