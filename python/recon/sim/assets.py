@@ -12,8 +12,9 @@ Changes made to the Baxter URDF (in the generated copy only; the installed file 
 * The right electric gripper's finger travel is widened from 0.020833 m to
   :data:`FINGER_TRAVEL` per finger (``r_gripper_l_finger_joint`` upper limit,
   ``r_gripper_r_finger_joint`` lower limit). Stock travel opens the jaws to ~4.8 cm between the
-  pads, too narrow for e.g. the cracker box or the pudding box; the real gripper accepts fingers
-  in wider slots, so a wider range is a fair stand-in.
+  pads, too narrow for e.g. the cracker box or the pudding box; with 0.06 m per finger they open
+  to ~12.7 cm (the widest of the paper's objects across its narrowest chord is the pudding box,
+  ~9 cm). The real gripper accepts fingers in wider slots, so a wider range is a fair stand-in.
 * A kinematics-only variant drops every ``<visual>`` and ``<collision>`` element so a private
   kinematics client loads in milliseconds instead of seconds.
 """
@@ -196,8 +197,14 @@ def object_mesh(object_name: str) -> trimesh.Trimesh:
 
 
 @contextlib.contextmanager
-def _silence_stdout():
-    """Silence C-level stdout (V-HACD prints its progress there)."""
+def silence_stdout():
+    """Silence C-level stdout (V-HACD and the URDF importer print there)."""
+    import sys
+
+    try:
+        sys.stdout.flush()
+    except (AttributeError, ValueError):
+        pass
     try:
         fd = os.dup(1)
     except OSError:
@@ -238,7 +245,7 @@ def object_collision_path(object_name: str) -> Path:
     if not path.is_file():
         tmp = path.with_name(f"{path.stem}.tmp{os.getpid()}.obj")
         log = path.with_suffix(".log")
-        with _silence_stdout():
+        with silence_stdout():
             p.vhacd(
                 str(visual),
                 str(tmp),
