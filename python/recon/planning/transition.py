@@ -81,8 +81,10 @@ class TransitionSettings:
     limit_tolerance : float
         Slack on joint limits accepted in checks, radians.
     activation_distance : float
-        Table constraints with more clearance than this (metres) along the initial guess are
-        left out of the QP (all are checked on the result).
+        Table constraints with more clearance than this (metres) along the whole trajectory
+        are left out of the QP (all are checked on the result).
+    max_rounds : int
+        SLSQP solves of the active-set loop (constraints that came close are added).
     maxiter : int
         SLSQP iteration cap (the seeds only need feasibility and diversity, not precision).
     ftol : float
@@ -99,6 +101,7 @@ class TransitionSettings:
     goal_tolerance: float = 0.01
     limit_tolerance: float = 1e-6
     activation_distance: float = 0.10
+    max_rounds: int = 3
     maxiter: int = 15
     ftol: float = 1e-3
 
@@ -439,18 +442,32 @@ class TransitionModel:
               else np.asarray(initial, dtype=np.float64)).reshape(m * n)
         x0 = np.clip(x0, np.tile(self.kin.lower, m), np.tile(self.kin.upper, m))
 
-        # Constraints far from active along the initial guess are left out of the QP (the
-        # final check below still tests all of them).
+        # Active-set pruning: a table constraint (one sphere or box corner, at all waypoints)
+        # enters the QP once it comes within activation_distance anywhere along the current
+        # trajectory; after a solve, newly close constraints are added and SLSQP restarts
+        # from the result (at most ``max_rounds`` solves). The cone is always in.
+        thr = s.activation_distance / POSITION_SCALE
         vals0, _ = self._constraint_values(self._kinematics(x0.reshape(m, n)))
-        active = vals0 < s.activation_distance / POSITION_SCALE
-        active[:, 0] = True  # the view cone is always kept
-        self._last_key = None
+        active = np.broadcast_to((vals0 < thr).any(axis=0), vals0.shape).copy()
+        active[:, 0] = True
+        x = x0
+        res: Any = None
+        nit = 0
+        for _ in range(s.max_rounds):
+            self._last_key = None
 
-        def ev(x: np.ndarray) -> dict[str, Any]:
-            return self._evaluate(np.asarray(x, dtype=np.float64), goal_rotation, guides, active)
+            def ev(y: np.ndarray, active: np.ndarray = active) -> dict[str, Any]:
+                return self._evaluate(np.asarray(y, dtype=np.float64), goal_rotation, guides,
+                                      active)
 
-        x, res = solve_slsqp(ev, x0, np.tile(self.kin.lower, m), np.tile(self.kin.upper, m),
-                             s.maxiter, s.ftol)
+            x, res = solve_slsqp(ev, x, np.tile(self.kin.lower, m), np.tile(self.kin.upper, m),
+                                 s.maxiter, s.ftol)
+            nit += int(res.get("nit", 0))
+            vals, _ = self._constraint_values(self._kinematics(x.reshape(m, n)))
+            close = (vals < thr).any(axis=0) & ~active[0]
+            if not close.any():
+                break
+            active[:, close] = True
         traj = x.reshape(m, n)
         ok, reason = self.check(traj)
         cost = float(ev(traj.ravel())["cost"])
@@ -458,4 +475,4 @@ class TransitionModel:
                                         - self.problem.goal_position_in_world))
         if not ok:
             reason = f"SLSQP ({res.message}): {reason}"
-        return TransitionSolution(ok, reason, traj, cost, goal_err, int(res.get("nit", 0)))
+        return TransitionSolution(ok, reason, traj, cost, goal_err, nit)
