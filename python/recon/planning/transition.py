@@ -101,8 +101,8 @@ class TransitionSettings:
     goal_tolerance: float = 0.01
     limit_tolerance: float = 1e-6
     activation_distance: float = 0.10
-    max_rounds: int = 3
-    maxiter: int = 15
+    max_rounds: int = 2
+    maxiter: int = 12
     ftol: float = 1e-3
 
 
