@@ -444,8 +444,8 @@ class TransitionModel:
 
         # Active-set pruning: a table constraint (one sphere or box corner, at all waypoints)
         # enters the QP once it comes within activation_distance anywhere along the current
-        # trajectory; after a solve, newly close constraints are added and SLSQP restarts
-        # from the result (at most ``max_rounds`` solves). The cone is always in.
+        # trajectory; if a solve violates a left-out constraint, the close ones are added and
+        # SLSQP restarts from the result (at most ``max_rounds`` solves). The cone is always in.
         thr = s.activation_distance / POSITION_SCALE
         vals0, _ = self._constraint_values(self._kinematics(x0.reshape(m, n)))
         active = np.broadcast_to((vals0 < thr).any(axis=0), vals0.shape).copy()
@@ -464,10 +464,10 @@ class TransitionModel:
                                  s.maxiter, s.ftol)
             nit += int(res.get("nit", 0))
             vals, _ = self._constraint_values(self._kinematics(x.reshape(m, n)))
-            close = (vals < thr).any(axis=0) & ~active[0]
-            if not close.any():
+            violated = (vals < -1e-3 / POSITION_SCALE).any(axis=0) & ~active[0]
+            if not violated.any():
                 break
-            active[:, close] = True
+            active[:, violated | ((vals < thr).any(axis=0))] = True
         traj = x.reshape(m, n)
         ok, reason = self.check(traj)
         cost = float(ev(traj.ravel())["cost"])
