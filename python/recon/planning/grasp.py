@@ -64,11 +64,17 @@ class GraspConfig:
     w_align, w_smooth : float
         Weights of the approach-alignment and joint-step regularisers.
     position_tolerance : float
-        Max final distance of the jaw-tip midpoint from x_c* for a feasible plan, metres.
+        Max final distance of the jaw-tip midpoint from x_c* for a feasible plan, metres
+        (normal to the approach; see ``approach_slack``).
+    approach_slack : float
+        The midpoint may stop up to this far short of x_c* along the approach (metres): on a
+        tall object the wrist's collision clearance keeps the jaws above the centroid, and
+        the jaws still straddle the object there.
     orientation_tolerance : float
         Max angle between the closing axis and a_f for a feasible plan, radians.
     max_opening : float or None
-        Skip axes along which the cloud is wider than this (metres); ``None`` tries all.
+        Skip axes along which the cloud is wider than this (metres); ``None`` uses the open
+        jaw gap ``2 kin.jaw_half_gap() - 5 mm`` when ``kin`` has it, else tries all axes.
     maxiter : int
         SLSQP iteration cap.
     ftol : float
@@ -83,6 +89,7 @@ class GraspConfig:
     w_align: float = 5.0
     w_smooth: float = 0.05
     position_tolerance: float = 0.01
+    approach_slack: float = 0.05
     orientation_tolerance: float = 0.05
     max_opening: float | None = None
     maxiter: int = 100
@@ -226,15 +233,22 @@ class _GraspProblem:
         lim = max(float(np.max(self.kin.lower - traj)), float(np.max(traj - self.kin.upper)), 0.)
         coll = float(max(0.0, -val["ineq"].min() * POSITION_SCALE)) if len(val["ineq"]) else 0.
         c, _ = self.kin.tips(traj[-1])
-        pos = float(np.linalg.norm(c - self.centre))
-        xg = self.kin.pose(traj[-1])[:3, 0]
+        pose = self.kin.pose(traj[-1])
+        err = self.centre - c
+        along = float(err @ pose[:3, 2])   # > 0: the midpoint stopped short of x_c*
+        lateral = float(np.linalg.norm(err - along * pose[:3, 2]))
+        pos = float(np.linalg.norm(err))
+        xg = pose[:3, 0]
         ang = float(np.arccos(np.clip(abs(xg @ self.axis), -1.0, 1.0)))
-        info = {"limits": lim, "collision": coll, "position_error": pos, "angle_error": ang}
+        info = {"limits": lim, "collision": coll, "position_error": pos,
+                "lateral_error": lateral, "approach_shortfall": along, "angle_error": ang}
         if lim > 1e-6:
             return False, f"joint limits violated by {lim:.3g} rad", info
         if coll > 1e-3:
             return False, f"collision clearance violated by {coll:.3g} m", info
-        if pos > cfg.position_tolerance:
+        if lateral > cfg.position_tolerance or not (
+                -cfg.position_tolerance <= along <= max(cfg.position_tolerance,
+                                                        cfg.approach_slack)):
             return False, f"gripper centre {pos:.3g} m from x_c*", info
         if ang > cfg.orientation_tolerance:
             return False, f"closing axis {ang:.3g} rad off the object axis", info
@@ -295,13 +309,16 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
     h = cfg.n_waypoints
     attempts: list[dict[str, Any]] = []
     best: GraspPlan | None = None
+    max_opening = cfg.max_opening
+    if max_opening is None and hasattr(kin, "jaw_half_gap"):
+        max_opening = 2.0 * float(kin.jaw_half_gap()) - 0.005
     for f in range(3):
         axis = pose_obj[:3, f] / np.linalg.norm(pose_obj[:3, f])
-        if cfg.max_opening is not None and len(cloud):
+        if max_opening is not None and len(cloud):
             near = cloud[np.linalg.norm(cloud - centre, axis=1) < 0.3]
             proj = (near - centre) @ axis if len(near) else np.zeros(1)
             width = float(np.percentile(proj, 97.5) - np.percentile(proj, 2.5))
-            if width > cfg.max_opening:
+            if width > max_opening:
                 attempts.append({"axis": f, "skipped": f"object {width:.3f} m wide along axis"})
                 continue
         z = _approach_direction(axis, centre)
