@@ -1,7 +1,7 @@
 """Tests of recon.planning: Algorithm 1 (grasp SQP), Eq. 13-16 (transition SQP), Algorithms 2-4
 (CEM/GMM + ray-cast entropy) and the baselines.
 
-The scene is the PyBullet workcell (cracker box, one RGB-D view): the planners run on Baxter's
+The scene is the PyBullet workcell (potted meat can, one RGB-D view): the planners run on Baxter's
 real kinematics and the workcell's view cone and table box. Analytic checks: the batched
 kinematics against the BaxterKinematics interface, all SQP gradients against finite
 differences, the GMM sampler's moments against the mixture's, the cone SDF's sign.
@@ -32,7 +32,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from sklearn.mixture import GaussianMixture
 
-OBJECT_POSE = (0.66, -0.25, 0.3)  # (x, y, yaw) of the cracker box on the table
+OBJECT = "010_potted_meat_can"  # short enough for the jaw centre to reach its centroid
+OBJECT_POSE = (0.66, -0.25, 0.3)  # (x, y, yaw) on the table
 GOAL = np.array([0.62, -0.45, 0.05])  # object goal: to the side, above the table
 N_O = 50  # the paper's N_o
 
@@ -47,7 +48,7 @@ def scene():
     from recon.sim import Workcell
     from recon.sim.camera import depth_to_points, transform_points
 
-    wc = Workcell("003_cracker_box", seed=0, object_pose=OBJECT_POSE)
+    wc = Workcell(OBJECT, seed=0, object_pose=OBJECT_POSE)
     frame = wc.capture()
     valid = np.isfinite(frame.depth) & ~frame.robot_mask
     depth = np.where(valid, frame.depth, np.inf)
