@@ -184,7 +184,7 @@ def main() -> None:
         res = get_planner(name).plan(problem, seed=0)
         dt = time.perf_counter() - t
         print(f"   {name}: success={res.success} H={res.entropy:.2f} "
-              f"seen vertices={len(res.visible_indices)} iterations={len(res.history) - 1} "
+              f"seen vertices={len(res.visible_indices)} iterations={max(len(res.history) - 1, 0)} "
               f"timings={ {k: round(v, 2) for k, v in res.timings.items()} }")
         rows.append((f"whole plan: {name}", dt, "", None))
 

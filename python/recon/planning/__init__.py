@@ -10,15 +10,19 @@ only imported when a trajectory is scored.
 """
 
 from .base import PLANNERS, GraspPlan, Planner, PlanResult, TransitionProblem, get_planner
+from .baselines import BaselineSettings
+from .cem import ReconAwareSettings
 from .grasp import GraspConfig, plan_grasp
 from .transition import TransitionSettings
 
 __all__ = [
     "PLANNERS",
+    "BaselineSettings",
     "GraspConfig",
     "GraspPlan",
     "PlanResult",
     "Planner",
+    "ReconAwareSettings",
     "TransitionProblem",
     "TransitionSettings",
     "get_planner",
