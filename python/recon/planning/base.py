@@ -146,14 +146,17 @@ class TransitionProblem:
     kin : BaxterKinematics
         Kinematics of the right arm (see module docstring for the members used).
     q_start : (7,) float64, radians
-        Configuration the transition starts from (after grasp and lift).
+        Configuration the transition starts from (after grasp and lift); a measured value up
+        to ``LIMIT_SLACK`` outside the joint limits is clipped.
     goal_position_in_world : (3,) float64, metres
         Where the carried object's centroid must end (the final waypoint is constrained to
         within ``goal_tolerance`` of it).
     world_from_camera : (4, 4) float64
         Camera pose (OpenCV camera frame).
     camera : recon.raycast.Camera
-        Beam model used to predict which GPIS points are seen (Alg. 4).
+        Beam model used to predict which GPIS points are seen (Alg. 4). A pixel stride of 8
+        on 640x480 (~0.8 degree spacing, the original code's 0.7 degree grid) keeps one
+        trajectory's cost at a few ms.
     cone : ViewCone
         Region viewable by the camera; the object centroid must stay inside (Eq. 15).
     table : TableBox

@@ -17,7 +17,11 @@ short. Constraints: joint limits (bounds, Eq. 3) and collision (Eq. 4): every co
 of the non-gripper links keeps ``collision_margin`` from the table box and from the
 voxel-downsampled cloud (``psi - r - eps >= 0``; spheres that start closer keep their start
 clearance). Initialisation: IK of the pre-grasp and grasp poses (approach as close to top-down
-as the free plane allows, both jaw-axis signs tried). The cheapest feasible f wins.
+as the free plane allows, both jaw-axis signs tried). Axes along which the cloud is wider than
+the open jaws are skipped. The cheapest feasible f wins; feasible means limits, clearance and
+Eq. 2 hold and the jaw-tip midpoint is within ``position_tolerance`` of x_c* normal to the
+approach and at most ``approach_slack`` short of it along the approach (a tall object's top
+keeps the wrist spheres above its centroid).
 """
 
 from __future__ import annotations
