@@ -87,7 +87,9 @@ class PlanResult:
     reason : str
         Empty on success.
     trajectory : (M, 7) float64, radians
-        Joint waypoints (q_start excluded). Empty ``(0, 7)`` when nothing was found.
+        Joint waypoints (q_start excluded); ``rotate-180`` prepends its ``n_rotate`` wrist-turn
+        waypoints. Empty ``(0, 7)`` when nothing was found (recon-aware returns its best seed
+        with ``success=False`` when the sampler ran dry in the first CEM iteration).
     entropy : float
         H(S_c | S_t) in nats (Eq. 17) of the GPIS candidate points seen along the trajectory
         (with gripper occlusion); ``nan`` when the GPIS surface is empty.
