@@ -1,10 +1,14 @@
 """Type stubs for the compiled extension ``recon._core`` (thin bindings over the Rust cores)."""
 
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from numpy.typing import NDArray
+
 __version__: str
 
 # --- gpis ---
-import numpy as np
-import numpy.typing as npt
 
 class GpModel:
     """A fitted exact GP (``gpis_core::Gp``). Use :class:`recon.gpis.GPIS` instead."""
@@ -57,10 +61,7 @@ def cholesky(a: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], float
 
 # --- raycast ---
 # Bindings of crates/raycast (src/raycast.rs). Public API: recon.raycast, which validates inputs.
-from typing import Any
 
-import numpy as np
-from numpy.typing import NDArray
 
 class RayMesh:
     def __init__(self, vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> None: ...
