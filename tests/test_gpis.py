@@ -50,6 +50,35 @@ def test_matches_sklearn_mean_variance_lml(length_scale, variance, noise):
     assert _rel(vol.ravel(), sk.predict(grid)) < RTOL
 
 
+def test_matern52_matches_sklearn_and_thin_plate_matches_numpy():
+    from sklearn.gaussian_process.kernels import Matern
+
+    x, y, q = _regression_data(8)
+    gp = GPIS("matern52", 0.09, 1.4, 0.02).fit(x, values=y)
+    sk = GaussianProcessRegressor(
+        ConstantKernel(1.4, "fixed") * Matern(0.09, "fixed", nu=2.5), alpha=0.02, optimizer=None
+    ).fit(x, y)
+    mean, var = gp.predict(q)
+    sk_mean, sk_std = sk.predict(q, return_std=True)
+    assert _rel(mean, sk_mean) < 1e-7 and _rel(var, sk_std**2) < 1e-7
+    assert abs(gp.log_marginal_likelihood() - sk.log_marginal_likelihood_value_) < 1e-7 * abs(
+        sk.log_marginal_likelihood_value_
+    )
+    # thin-plate (Williams & Fitzgibbon), normalised: v (2 r^3 - 3 R r^2 + R^3) / R^3
+    radius, v = 0.6, 1.2
+
+    def k(a, b):
+        r = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
+        return v * (2 * r**3 - 3 * radius * r**2 + radius**3) / radius**3
+
+    gp = GPIS("thin_plate", radius, v, 0.05).fit(x, values=y)
+    kxx = k(x, x) + 0.05 * np.eye(len(x))
+    ref_mean = k(q, x) @ np.linalg.solve(kxx, y)
+    ref_var = v - np.einsum("ij,ji->i", k(q, x), np.linalg.solve(kxx, k(x, q)))
+    mean, var = gp.predict(q)
+    assert _rel(mean, ref_mean) < 1e-8 and np.allclose(var, ref_var, rtol=1e-7, atol=1e-12)
+
+
 def test_posterior_covariance_matches_sklearn():
     x, y, q = _regression_data(1)
     gp = GPIS("se", 0.08, 1.3, 0.02).fit(x, values=y)

@@ -157,10 +157,7 @@ impl Gp {
                 .col_mut(j)
                 .try_as_col_major_mut()
                 .expect("owned Mat is column-major");
-            let col = col.as_slice_mut();
-            for (c, xp) in col.iter_mut().zip(&self.x) {
-                *c = self.kernel.eval(qj, xp);
-            }
+            self.kernel.column(&self.x, qj, col.as_slice_mut());
         }
     }
 
@@ -179,15 +176,16 @@ impl Gp {
         if !with_variance {
             mean.par_chunks_mut(BLOCK)
                 .zip(q.par_chunks(BLOCK))
-                .for_each(|(mo, qb)| {
-                    for (o, qi) in mo.iter_mut().zip(qb) {
-                        let mut s = 0.0;
-                        for (xp, a) in self.x.iter().zip(&self.alpha) {
-                            s += self.kernel.eval(qi, xp) * a;
+                .for_each_init(
+                    || vec![0.0; n],
+                    |buf, (mo, qb)| {
+                        for (o, qi) in mo.iter_mut().zip(qb) {
+                            self.kernel.column(&self.x, qi, buf);
+                            let s: f64 = buf.iter().zip(&self.alpha).map(|(k, a)| k * a).sum();
+                            *o = s + self.prior.value(qi);
                         }
-                        *o = s + self.prior.value(qi);
-                    }
-                });
+                    },
+                );
             return Ok((mean, var));
         }
         let kdiag = self.kernel.diag();
@@ -265,13 +263,15 @@ impl Gp {
                         .col_mut(j)
                         .try_as_col_major_mut()
                         .expect("column-major");
-                    for (cv, xp) in col.as_slice_mut().iter_mut().zip(&self.x) {
-                        *cv = self.kernel.eval(qj, xp);
-                    }
+                    self.kernel.column(&self.x, qj, col.as_slice_mut());
                 }
             });
         solve_lower_in_place(self.chol.as_ref(), v.as_mut(), par);
-        let mut cov = Mat::from_fn(m, m, |i, j| self.kernel.eval(&q[i], &q[j]));
+        let mut cov = Mat::<f64>::zeros(m, m);
+        cov.par_col_iter_mut().enumerate().for_each(|(j, col)| {
+            let col = col.try_as_col_major_mut().expect("column-major");
+            self.kernel.column(q, &q[j], col.as_slice_mut());
+        });
         tri_matmul(
             cov.as_mut(),
             BlockStructure::TriangularLower,
@@ -385,7 +385,7 @@ impl Gp {
                 let e = |ax: &[f64], d: usize| {
                     Mat::from_fn(n, ax.len(), |p, i| {
                         let t = ax[i] - self.x[p][d];
-                        (c * t * t).exp()
+                        crate::kernel::fast_exp(c * t * t)
                     })
                 };
                 let ex = e(axes[0], 0);
@@ -393,7 +393,7 @@ impl Gp {
                 // ez^T: (nz x n)
                 let ez_t = Mat::from_fn(nz, n, |k, p| {
                     let t = axes[2][k] - self.x[p][2];
-                    (c * t * t).exp()
+                    crate::kernel::fast_exp(c * t * t)
                 });
                 let va: Vec<f64> = self
                     .alpha
@@ -452,10 +452,12 @@ pub fn kernel_matrix(kernel: &Kernel, x: &[[f64; 3]], noise: f64) -> Mat<f64> {
     let n = x.len();
     let mut k = Mat::<f64>::zeros(n, n);
     k.par_col_iter_mut().enumerate().for_each(|(j, col)| {
-        let col = col.try_as_col_major_mut().expect("column-major");
-        for (i, c) in col.as_slice_mut().iter_mut().enumerate() {
-            *c = kernel.eval(&x[i], &x[j]) + if i == j { noise } else { 0.0 };
-        }
+        let col = col
+            .try_as_col_major_mut()
+            .expect("column-major")
+            .as_slice_mut();
+        kernel.column(x, &x[j], col);
+        col[j] += noise;
     });
     k
 }

@@ -67,10 +67,10 @@ impl Kernel {
     pub fn eval_r2(&self, r2: f64) -> f64 {
         let l = self.length_scale;
         match self.kind {
-            KernelKind::SquaredExponential => self.variance * (-0.5 * r2 / (l * l)).exp(),
+            KernelKind::SquaredExponential => self.variance * fast_exp(-0.5 * r2 / (l * l)),
             KernelKind::Matern52 => {
                 let s = SQRT5 * r2.sqrt() / l;
-                self.variance * (1.0 + s + s * s / 3.0) * (-s).exp()
+                self.variance * (1.0 + s + s * s / 3.0) * fast_exp(-s)
             }
             KernelKind::ThinPlate => {
                 let r = r2.sqrt();
@@ -94,7 +94,7 @@ impl Kernel {
             KernelKind::SquaredExponential => -self.eval_r2(r2) / (l * l),
             KernelKind::Matern52 => {
                 let s = SQRT5 * r2.sqrt() / l;
-                -self.variance * 5.0 / (3.0 * l * l) * (1.0 + s) * (-s).exp()
+                -self.variance * 5.0 / (3.0 * l * l) * (1.0 + s) * fast_exp(-s)
             }
             KernelKind::ThinPlate => {
                 // d/dr [v (2 r^3/R^3 - 3 r^2/R^2 + 1)] / r = v (6 r / R^3 - 6 / R^2)
@@ -121,7 +121,7 @@ impl Kernel {
             KernelKind::SquaredExponential => k * r2 / (l * l),
             KernelKind::Matern52 => {
                 let s = SQRT5 * r2.sqrt() / l;
-                self.variance * s * s / 3.0 * (1.0 + s) * (-s).exp()
+                self.variance * s * s / 3.0 * (1.0 + s) * fast_exp(-s)
             }
             KernelKind::ThinPlate => {
                 let u = r2.sqrt() / l;
@@ -131,11 +131,98 @@ impl Kernel {
         [dl, k]
     }
 
+    /// Turn squared distances into kernel values in place (`v[i] <- k(r2 = v[i])`). The SE case
+    /// runs a vectorised exponential (AVX2+FMA when the CPU has it).
+    #[inline]
+    pub fn values_from_r2_in_place(&self, v: &mut [f64]) {
+        match self.kind {
+            KernelKind::SquaredExponential => {
+                let c = -0.5 / (self.length_scale * self.length_scale);
+                scaled_exp_in_place(v, c, self.variance);
+            }
+            _ => v.iter_mut().for_each(|r2| *r2 = self.eval_r2(*r2)),
+        }
+    }
+
+    /// `out[p] = k(q, x[p])` for all `p`.
+    #[inline]
+    pub fn column(&self, x: &[[f64; 3]], q: &[f64; 3], out: &mut [f64]) {
+        for (o, xp) in out.iter_mut().zip(x) {
+            *o = dist2(q, xp);
+        }
+        self.values_from_r2_in_place(out);
+    }
+
     /// `k(x, x)`, the prior variance of the latent function.
     #[inline(always)]
     pub fn diag(&self) -> f64 {
         self.variance
     }
+}
+
+/// `exp(x)` without a libm call: Cody-Waite reduction `x = k ln 2 + r`, `|r| <= ln 2 / 2`, a
+/// degree-13 Taylor polynomial in `r` (truncation error below 1e-17 relative) and `2^k` from
+/// the exponent bits. Branch-free, so loops over it vectorise; about 2 ulp. Returns 0 below
+/// -708 (where `exp` is subnormal) and saturates above 709.
+#[inline(always)]
+pub fn fast_exp(x: f64) -> f64 {
+    const LOG2E: f64 = std::f64::consts::LOG2_E;
+    const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52: adding it rounds to an integer
+    let xc = x.max(-708.0).min(709.0);
+    let t = xc * LOG2E + MAGIC;
+    let k = t - MAGIC;
+    let ki = (t.to_bits() as i64).wrapping_sub(MAGIC.to_bits() as i64);
+    let r = (xc - k * LN2_HI) - k * LN2_LO;
+    // Horner with 1/j! coefficients, j = 0..13
+    let mut p = 1.0 / 6_227_020_800.0;
+    p = p * r + 1.0 / 479_001_600.0;
+    p = p * r + 1.0 / 39_916_800.0;
+    p = p * r + 1.0 / 3_628_800.0;
+    p = p * r + 1.0 / 362_880.0;
+    p = p * r + 1.0 / 40_320.0;
+    p = p * r + 1.0 / 5_040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    let scale = f64::from_bits(((ki + 1023) as u64) << 52);
+    if x < -708.0 {
+        0.0
+    } else {
+        p * scale
+    }
+}
+
+/// In place `v[i] <- scale * exp(c * v[i])`, dispatching at run time to an AVX2+FMA build of the
+/// same branch-free code (identical results: no operation is fused).
+pub fn scaled_exp_in_place(v: &mut [f64], c: f64, scale: f64) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, the only feature the function is compiled for.
+            unsafe { scaled_exp_avx2(v, c, scale) };
+            return;
+        }
+    }
+    scaled_exp_generic(v, c, scale);
+}
+
+#[inline(always)]
+fn scaled_exp_generic(v: &mut [f64], c: f64, scale: f64) {
+    for x in v.iter_mut() {
+        *x = scale * fast_exp(c * *x);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn scaled_exp_avx2(v: &mut [f64], c: f64, scale: f64) {
+    scaled_exp_generic(v, c, scale);
 }
 
 /// Squared Euclidean distance.
@@ -201,6 +288,26 @@ mod tests {
             let fd = (kp.eval_r2(r2) - km.eval_r2(r2)) / (2.0 * h);
             assert!((fd - g[1]).abs() < 1e-7);
         }
+    }
+
+    #[test]
+    fn fast_exp_matches_std_exp() {
+        let mut worst: f64 = 0.0;
+        for i in 0..=200_000 {
+            let x = -708.0 + 1417.0 * i as f64 / 200_000.0;
+            let (a, b) = (fast_exp(x), x.exp());
+            worst = worst.max((a - b).abs() / b);
+        }
+        for x in [0.0, -1e-300, 1e-12, -0.5 * f64::EPSILON, -0.3466, 0.3466] {
+            worst = worst.max((fast_exp(x) - x.exp()).abs() / x.exp());
+        }
+        assert!(worst < 1e-15, "max relative error {worst:e}");
+        assert_eq!(fast_exp(-800.0), 0.0);
+        let mut v: Vec<f64> = (0..1000).map(|i| i as f64 * 0.37).collect();
+        let want: Vec<f64> = v.iter().map(|r| 1.7 * fast_exp(-0.2 * r)).collect();
+        scaled_exp_in_place(&mut v, -0.2, 1.7);
+        assert_eq!(v, want);
+        assert_eq!(fast_exp(0.0), 1.0);
     }
 
     #[test]
