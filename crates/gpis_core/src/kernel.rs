@@ -167,9 +167,12 @@ impl Kernel {
 #[inline(always)]
 pub fn fast_exp(x: f64) -> f64 {
     const LOG2E: f64 = std::f64::consts::LOG2_E;
-    const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    // ln 2 split into a head with trailing zero bits (k * LN2_HI is exact) and a tail (fdlibm).
+    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
     const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52: adding it rounds to an integer
+                                                // max/min rather than clamp: same result for non-NaN input, and it vectorises
+    #[allow(clippy::manual_clamp)]
     let xc = x.max(-708.0).min(709.0);
     let t = xc * LOG2E + MAGIC;
     let k = t - MAGIC;
