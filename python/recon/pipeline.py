@@ -29,6 +29,7 @@ Any stage failure ends the run with ``success=false`` and ``failure_reason`` nam
 
 from __future__ import annotations
 
+import importlib
 import inspect
 import json
 import re
@@ -307,7 +308,8 @@ def run_pipeline(
             metrics["gpis_surface_vertices"] = int(len(surface_in_object.vertices))
 
         with _stage("grasp_plan", timings, state):
-            import recon.planning as planning
+            # import_module returns sys.modules' entry (also when it is a stand-in)
+            planning = importlib.import_module("recon.planning")
 
             grasp_plan = planning.plan_grasp(
                 wc.kin, world_from_object_est, object_points_world,
