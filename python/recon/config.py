@@ -125,8 +125,8 @@ class GraspConfig:
 
     #: weight of the jaw alignment term in Eq. 1
     p_g: float = 0.5
-    #: number of grasp waypoints H
-    n_waypoints: int = 10
+    #: number of grasp waypoints H (recon.planning.GraspConfig's tested default)
+    n_waypoints: int = 8
     #: lift height after grasping, metres
     lift_height: float = 0.10
 
