@@ -187,6 +187,15 @@ def ensure_writable_dir(path: str | Path) -> Path:
     return p
 
 
+def _make_tmp_dir(runs_dir: Path, spec: RunSpec) -> Path:
+    """A fresh in-flight folder for ``spec`` (mode as for mkdir under the umask)."""
+    tmp = Path(tempfile.mkdtemp(dir=runs_dir, prefix=f".tmp-{spec.run_id}-"))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)
+    return tmp
+
+
 def _default_run_fn() -> RunFunction:
     from recon.pipeline import run_pipeline
 
@@ -210,7 +219,7 @@ def execute_run(
     """
     runs_dir = Path(runs_dir)
     final = runs_dir / spec.run_id
-    tmp = Path(tempfile.mkdtemp(dir=runs_dir, prefix=f".tmp-{spec.run_id}-"))
+    tmp = _make_tmp_dir(runs_dir, spec)
     fn = run_fn if run_fn is not None else _default_run_fn()
     start = time.perf_counter()
     try:
@@ -419,7 +428,7 @@ def _record_lost(runs_dir: Path, spec: RunSpec, exc: BaseException) -> None:
     final = runs_dir / spec.run_id
     if (final / "metrics.json").exists():
         return
-    tmp = Path(tempfile.mkdtemp(dir=runs_dir, prefix=f".tmp-{spec.run_id}-"))
+    tmp = _make_tmp_dir(runs_dir, spec)
     write_json_atomic(
         tmp / "metrics.json",
         failure_metrics(spec, f"worker process failed: {type(exc).__name__}: {exc}"),
