@@ -333,8 +333,12 @@ def run_pipeline(
             intr = wc.camera_intrinsics
             camera = Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height,
                             stride=config.planner.camera_stride, near=intr.near, far=intr.far)
-            occluder = _call(wc.kin.gripper_mesh, ignored=ignored,
-                             finger_position=getattr(grasp, "finger_position", None))
+            try:  # the jaws as closed on the object, when the kinematics can model that
+                occluder = _call(wc.kin.gripper_mesh, ignored=ignored,
+                                 finger_position=getattr(grasp, "finger_position", None))
+            except ValueError as exc:
+                metrics["occluder_warning"] = f"default gripper mesh used: {exc}"
+                occluder = wc.kin.gripper_mesh()
             problem = _call(
                 planning.TransitionProblem,
                 ignored=ignored,
