@@ -196,9 +196,13 @@ def plot_bars(
                 dots_x.append(x[i] + (j - (len(planners) - 1) / 2) * width)
                 dots_y.append(v)
         pos = x + (j - (len(planners) - 1) / 2) * width
-        ax.bar(pos, heights, width, yerr=errors, capsize=2, label=plan,
+        h = np.nan_to_num(np.asarray(heights, dtype=float))
+        e = np.asarray(errors, dtype=float)
+        # distances are >= 0: the lower error bar stops at zero
+        ax.bar(pos, heights, width, yerr=[np.minimum(e, h), e], capsize=2, label=plan,
                color=PLANNER_COLOURS.get(plan), alpha=0.85, error_kw={"linewidth": 0.8})
         ax.scatter(dots_x, dots_y, s=6, color="k", zorder=3)
+    ax.set_ylim(bottom=0.0)
     ax.set_xticks(x)
     ax.set_xticklabels([o.split("_", 1)[-1].replace("_", " ") for o in objects], rotation=35,
                        ha="right", fontsize=8)
