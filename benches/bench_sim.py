@@ -21,9 +21,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 import pybullet as p  # noqa: E402
+from sklearn.cluster import DBSCAN  # noqa: E402
+
 from recon.perception import euclidean_clusters, fit_plane_ransac  # noqa: E402
 from recon.sim import Workcell, depth_to_points, transform_points  # noqa: E402
-from sklearn.cluster import DBSCAN  # noqa: E402
 
 
 def _best(fn, repeats: int) -> float:

@@ -19,6 +19,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
 from recon.perception import segment_object  # noqa: E402
 from recon.sim import Workcell, depth_to_points, project_points, transform_points  # noqa: E402
 

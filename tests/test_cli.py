@@ -9,6 +9,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from test_experiment import fake_run
+
 from recon.cli import available_objects, build_parser, main
 from recon.config import (
     PAPER_OBJECTS,
@@ -19,7 +21,6 @@ from recon.config import (
     config_to_toml,
     load_config,
 )
-from test_experiment import fake_run
 
 DEFAULT_TOML = Path(__file__).parent.parent / "python" / "recon" / "default_config.toml"
 

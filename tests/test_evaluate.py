@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+
 from recon.evaluate import directional_distances, evaluate_reconstruction
 
 

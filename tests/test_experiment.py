@@ -18,10 +18,11 @@ import matplotlib.image
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial.transform import Rotation
+
 from recon.config import Config, apply_overrides
 from recon.experiment import REQUIRED_METRIC_KEYS, RunSpec, collect_results, run_sweep
 from recon.report import render_mesh, summarise
-from scipy.spatial.transform import Rotation
 
 OBJECTS = ["003_cracker_box", "055_baseball"]
 PLANNERS = ["recon-aware", "rotate-180", "direct"]

@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
-from recon.gpis import GPIS
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
+
+from recon.gpis import GPIS
 
 RTOL = 1e-8
 

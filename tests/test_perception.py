@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sklearn.cluster import DBSCAN
+
 from recon.perception import Plane, euclidean_clusters, fit_plane_ransac, segment_object
 from recon.sim import PAPER_OBJECTS, Workcell, depth_to_points, transform_points
 from recon.sim.camera import valid_depth_mask
-from sklearn.cluster import DBSCAN
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+from sklearn.mixture import GaussianMixture
+
 from recon.planning import (
     PLANNERS,
     GraspConfig,
@@ -28,9 +32,6 @@ from recon.planning.cem import (
 from recon.planning.cost import ReconstructionScorer, farthest_points
 from recon.planning.grasp import voxel_downsample
 from recon.planning.transition import TransitionModel, TransitionSettings
-from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
-from sklearn.mixture import GaussianMixture
 
 OBJECT = "010_potted_meat_can"  # short enough for the jaw centre to reach its centroid
 OBJECT_POSE = (0.66, -0.25, 0.3)  # (x, y, yaw) on the table

@@ -5,6 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+from sklearn.neighbors import NearestNeighbors
+
 from recon.evaluate import evaluate_reconstruction
 from recon.reconstruct import (
     backproject,
@@ -18,9 +22,6 @@ from recon.reconstruct import (
     transform_points,
     voxel_downsample,
 )
-from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
-from sklearn.neighbors import NearestNeighbors
 
 K = np.array([[300.0, 0.0, 80.0], [0.0, 300.0, 60.0], [0.0, 0.0, 1.0]])
 W, H = 160, 120

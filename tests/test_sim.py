@@ -11,6 +11,7 @@ import numpy as np
 import pybullet as p
 import pytest
 import trimesh
+
 from recon.sim import (
     PAPER_OBJECTS,
     BaxterKinematics,
