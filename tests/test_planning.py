@@ -417,3 +417,47 @@ def test_farthest_points_cover_the_set():
     d_rand = cKDTree(pts[np.random.default_rng(1).choice(2000, 64, replace=False)]).query(
         pts)[0].max()
     assert d_fps < d_rand  # farthest-point covering radius beats a random subset's
+
+
+def test_tall_object_grasp_from_the_perception_cloud_lifts_it():
+    """Alg. 1 on the bleach cleanser (25 cm tall), one noisy view, as the pipeline runs it.
+
+    A top-down grasp at its centroid would put the palm 6 cm inside the object and the
+    fingers swept through its top on the way in (it toppled); the planner must take it from
+    the side or stop short, keep the finger path clear and give a liftable configuration.
+    """
+    from recon.gpis import GPIS
+    from recon.perception import segment_object
+    from recon.sim import Workcell
+    from recon.sim.camera import depth_to_points, transform_points
+
+    with Workcell("021_bleach_cleanser", seed=0, depth_noise=True) as wc:
+        frame = wc.capture()
+        depth = np.where(np.isfinite(frame.depth) & ~frame.robot_mask, frame.depth, np.inf)
+        cloud = segment_object(transform_points(
+            frame.world_from_camera, depth_to_points(depth, frame.intrinsics))).object_points
+        gp = GPIS(kernel="se", length_scale=0.1, variance=2.0, noise=0.1)
+        gp.fit(voxel_downsample(cloud, 0.01))
+        pose = gp.centroid_pose(gp.surface(resolution=0.01))
+        grasp = plan_grasp(wc.kin, pose, cloud, frame.q, wc.table, GraspConfig(n_waypoints=10))
+        assert grasp.success, grasp.reason
+        # the palm (8 cm behind the pads) stays outside the true object at the grasp
+        true = wc.object_mesh_ycb.copy()
+        true.apply_transform(wc.world_from_object_true())
+        g = wc.kin.gripper_pose(grasp.q_grasp)
+        palm = g[:3, :3] @ np.array([[x, 0.0, -0.085] for x in (-0.04, 0.0, 0.04)]).T
+        assert np.all(trimesh_signed_distance(true, palm.T + g[:3, 3]) < 0.0)
+        z_before = wc.world_from_object_true()[2, 3]
+        res = wc.execute_grasp(grasp.trajectory)
+        assert res.success, res.reason
+        assert res.lift_m >= 0.05
+        assert wc.world_from_object_true()[2, 3] - z_before >= 0.05
+        # the object was not knocked over on the way in: still upright in the gripper
+        assert wc.world_from_object_true()[:3, 2] @ np.array([0.0, 0.0, 1.0]) > np.cos(0.35)
+
+
+def trimesh_signed_distance(mesh, points):
+    """trimesh's signed distance (> 0 inside) of (n, 3) points."""
+    import trimesh
+
+    return trimesh.proximity.signed_distance(mesh, np.asarray(points))

@@ -466,3 +466,22 @@ def test_link_clearance_against_brute_force(kin):
         np.testing.assert_allclose(jac[:, k], num, atol=1e-5)
     with pytest.raises(ValueError, match="table"):
         kin.link_clearance(q)
+
+
+def test_lift_follows_a_straight_vertical_line_from_a_near_singular_grasp(wc):
+    # a grasp configuration the planner produced for the bleach cleanser (wrist near its
+    # limit, Jacobian nearly singular) from which global IK of the lifted pose failed by 19 cm
+    q = np.array([1.134, 0.151, 1.327, 0.213, -1.753, 1.904, -0.579])
+    kin = wc.kin
+    start = kin.gripper_pose(q)
+    path, err = wc._cartesian_lift(q, 0.10)
+    assert err < 0.005
+    assert np.all(path >= kin.lower - 1e-9) and np.all(path <= kin.upper + 1e-9)
+    poses = np.array([kin.gripper_pose(x) for x in path])
+    rise = poses[:, 2, 3] - start[2, 3]
+    assert rise[-1] == pytest.approx(0.10, abs=0.005)
+    assert np.all(np.diff(rise) > 0.0)  # monotone ascent
+    # straight up: no sideways drift, orientation kept
+    assert np.max(np.linalg.norm(poses[:, :2, 3] - start[:2, 3], axis=1)) < 0.005
+    cos = (np.einsum("nij,ij->n", poses[:, :3, :3], start[:3, :3]) - 1.0) / 2.0
+    assert np.max(np.arccos(np.clip(cos, -1.0, 1.0))) < 0.02

@@ -79,6 +79,14 @@ class GraspConfig:
     max_opening : float or None
         Skip axes along which the cloud is wider than this (metres); ``None`` uses the open
         jaw gap ``2 kin.jaw_half_gap() - 5 mm`` when ``kin`` has it, else tries all axes.
+    palm_reach : float
+        How deep (metres, along the approach) the object may reach between the fingers before
+        it meets the palm, measured from the jaw-pad centre (Baxter's slide blocks sit 8 cm
+        behind the pads). On an object deeper than this along the approach the grasp point
+        moves back from x_c* by the difference, at most ``approach_slack``.
+    pregrasp_clearance : float
+        The pre-grasp point lies at least this far (metres) outside the object's estimated
+        box along the approach, so that the jaws come in from free space.
     maxiter : int
         SLSQP iteration cap.
     ftol : float
@@ -96,6 +104,8 @@ class GraspConfig:
     approach_slack: float = 0.05
     orientation_tolerance: float = 0.05
     max_opening: float | None = None
+    palm_reach: float = 0.075
+    pregrasp_clearance: float = 0.04
     maxiter: int = 100
     ftol: float = 1e-4
 
@@ -131,6 +141,65 @@ def _approach_direction(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
             radial = np.array([1.0, 0.0, 0.0])
         z = radial - (radial @ axis) * axis
     return z / np.linalg.norm(z)
+
+
+def _approach_candidates(axis: np.ndarray, centre: np.ndarray) -> list[np.ndarray]:
+    """Approach directions (gripper z) normal to ``axis`` to try: top-down, then horizontal.
+
+    The top-down one is the downward vertical projected on the plane normal to ``axis``; the
+    horizontal one points radially away from the robot base (a side grasp, for objects too
+    tall to take from above). Either is dropped when ``axis`` leaves it too short.
+    """
+    out = []
+    for d in (np.array([0.0, 0.0, -1.0]), np.array([centre[0], centre[1], 0.0])):
+        z = d - (d @ axis) * axis
+        norm = np.linalg.norm(z)
+        if np.linalg.norm(d) > 1e-6 and norm > 0.3 * np.linalg.norm(d):
+            out.append(z / norm)
+    return out or [_approach_direction(axis, centre)]
+
+
+def _box_half_extents(cloud: np.ndarray, centre: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """(3,) half extents (m) of the object box along the columns of ``rotation``.
+
+    A single view sees one side only: the box is taken symmetric about x_c* (97.5th
+    percentile of the absolute offsets of the points within 0.3 m).
+    """
+    if len(cloud) == 0:
+        return np.zeros(3)
+    near = cloud[np.linalg.norm(cloud - centre, axis=1) < 0.3]
+    if len(near) == 0:
+        return np.zeros(3)
+    return np.percentile(np.abs((near - centre) @ rotation), 97.5, axis=0)
+
+
+#: Reach (m) of the finger tips beyond the pad centre along the approach (half the URDF tip
+#: cylinder, 18.5 mm) plus a margin; the pads keep this height above the table on a top grasp.
+_TIP_TABLE_CLEARANCE = 0.025
+
+
+def _lift_reachable(kin: KinCache, q_grasp: np.ndarray, height: float = 0.10,
+                    step: float = 0.01, tolerance: float = 0.005) -> bool:
+    """Whether the gripper can rise ``height`` m straight up from ``q_grasp``, orientation kept.
+
+    Damped least squares along the vertical line (as the workcell lifts), within the joint
+    limits; a grasp the arm cannot lift from is no grasp.
+    """
+    start = kin.pose(q_grasp)
+    q = np.asarray(q_grasp, dtype=np.float64).copy()
+    n = max(1, int(np.ceil(height / step)))
+    err = np.zeros(6)
+    for i in range(1, n + 1):
+        target = start[:3, 3] + np.array([0.0, 0.0, height * i / n])
+        for _ in range(20):
+            pose, jac = kin.frame(q)
+            e_r = 0.5 * np.cross(pose[:3, :3].T, start[:3, :3].T).sum(axis=0)
+            err = np.concatenate([target - pose[:3, 3], e_r])
+            if np.linalg.norm(err[:3]) < 1e-4 and np.linalg.norm(e_r) < 1e-3:
+                break
+            q = np.clip(q + jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err),
+                        kin.lower, kin.upper)
+    return bool(np.linalg.norm(err[:3]) < tolerance and np.linalg.norm(err[3:]) < 0.05)
 
 
 class _GraspProblem:
@@ -309,6 +378,8 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
     down = voxel_downsample(cloud, cfg.cloud_voxel)
     tree = cKDTree(down) if len(down) else None
     centre = pose_obj[:3, 3]
+    rot_obj = pose_obj[:3, :3] / np.linalg.norm(pose_obj[:3, :3], axis=0)
+    half = _box_half_extents(cloud, centre, rot_obj)
     c0, _ = cache.tips(q0)
     h = cfg.n_waypoints
     attempts: list[dict[str, Any]] = []
@@ -325,41 +396,61 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
             if width > max_opening:
                 attempts.append({"axis": f, "skipped": f"object {width:.3f} m wide along axis"})
                 continue
-        z = _approach_direction(axis, centre)
-        seeds = []
-        for sign in (1.0, -1.0):
-            xg = sign * axis
-            rot = np.column_stack([xg, np.cross(z, xg), z])
-            t_grasp = np.eye(4)
-            t_grasp[:3, :3], t_grasp[:3, 3] = rot, centre
-            t_pre = t_grasp.copy()
-            t_pre[:3, 3] = centre - cfg.approach_offset * z
-            q_pre, e_pre = kin.ik(t_pre, q_seed=q0)
-            q_pre = np.clip(np.asarray(q_pre, dtype=np.float64), cache.lower, cache.upper)
-            q_g, e_g = kin.ik(t_grasp, q_seed=q_pre)
-            q_g = np.clip(np.asarray(q_g, dtype=np.float64), cache.lower, cache.upper)
-            score = float(e_pre) + float(e_g) + 0.01 * float(np.linalg.norm(q_g - q0))
-            seeds.append((score, q_pre, q_g, t_pre[:3, 3]))
-        seeds.sort(key=lambda s: s[0])
-        _, q_pre, q_g, x_pre = seeds[0]
-        # Eq. 5: task-space waypoints from the start centre to the pre-grasp point
-        ks = np.arange(1, h, dtype=np.float64)[:, None] / (h - 1)
-        waypoints = c0[None] + ks * (x_pre - c0)[None]
-        prob = _GraspProblem(cache, q0, centre, axis, waypoints, table, tree, cfg)
-        init = np.vstack([interpolate_joints(q0, q_pre, h - 1), q_g[None]])
-        x, res = solve_slsqp(prob.evaluate, init.ravel(), np.tile(cache.lower, h),
-                             np.tile(cache.upper, h), cfg.maxiter, cfg.ftol)
-        traj = x.reshape(h, cache.n)
-        ok, reason, info = prob.feasibility(traj)
-        cost = float(prob.evaluate(np.ascontiguousarray(traj).ravel())["cost"])
-        attempts.append({"axis": f, "success": ok, "reason": reason, "cost": cost,
-                         "slsqp": str(res.message), **info})
-        plan = GraspPlan(ok, reason, traj, cost, f, traj[-1].copy())
-        if best is None or (ok, -cost) > (best.success, -best.cost):
-            best = plan
+        for z in _approach_candidates(axis, centre):
+            # Eq. 5 targets, adapted to the estimated object box: on an object deeper than the
+            # palm reach along z the grasp point moves back from x_c* (the jaws still straddle
+            # it), a top grasp keeps the finger tips off the table, and the pre-grasp point
+            # lies outside the box so the fingers do not sweep through the object.
+            support = float(np.sum(np.abs(rot_obj.T @ z) * half))
+            shift = max(0.0, support - cfg.palm_reach)
+            top_z = getattr(table, "top_z", None)
+            if top_z is not None and z[2] < -0.3:
+                low = float(top_z) + _TIP_TABLE_CLEARANCE - (centre[2] - shift * z[2])
+                shift = max(shift, low / -z[2])
+            if shift > cfg.approach_slack:
+                attempts.append({"axis": f, "approach": z.tolist(),
+                                 "skipped": f"grasp point {shift:.3f} m short of x_c*"})
+                continue
+            target = centre - shift * z
+            offset = max(cfg.approach_offset, support - shift + cfg.pregrasp_clearance)
+            seeds = []
+            for sign in (1.0, -1.0):
+                xg = sign * axis
+                rot = np.column_stack([xg, np.cross(z, xg), z])
+                t_grasp = np.eye(4)
+                t_grasp[:3, :3], t_grasp[:3, 3] = rot, target
+                t_pre = t_grasp.copy()
+                t_pre[:3, 3] = target - offset * z
+                q_pre, e_pre = kin.ik(t_pre, q_seed=q0)
+                q_pre = np.clip(np.asarray(q_pre, dtype=np.float64), cache.lower, cache.upper)
+                q_g, e_g = kin.ik(t_grasp, q_seed=q_pre)
+                q_g = np.clip(np.asarray(q_g, dtype=np.float64), cache.lower, cache.upper)
+                score = float(e_pre) + float(e_g) + 0.01 * float(np.linalg.norm(q_g - q0))
+                seeds.append((score, q_pre, q_g, t_pre[:3, 3]))
+            seeds.sort(key=lambda s: s[0])
+            _, q_pre, q_g, x_pre = seeds[0]
+            # Eq. 5: task-space waypoints from the start centre to the pre-grasp point
+            ks = np.arange(1, h, dtype=np.float64)[:, None] / (h - 1)
+            waypoints = c0[None] + ks * (x_pre - c0)[None]
+            prob = _GraspProblem(cache, q0, target, axis, waypoints, table, tree, cfg)
+            init = np.vstack([interpolate_joints(q0, q_pre, h - 1), q_g[None]])
+            x, res = solve_slsqp(prob.evaluate, init.ravel(), np.tile(cache.lower, h),
+                                 np.tile(cache.upper, h), cfg.maxiter, cfg.ftol)
+            traj = x.reshape(h, cache.n)
+            ok, reason, info = prob.feasibility(traj)
+            if ok and not _lift_reachable(cache, traj[-1]):
+                ok, reason = False, "no straight lift from the grasp configuration"
+            cost = float(prob.evaluate(np.ascontiguousarray(traj).ravel())["cost"])
+            attempts.append({"axis": f, "approach": z.tolist(), "grasp_shift": shift,
+                             "success": ok, "reason": reason, "cost": cost,
+                             "slsqp": str(res.message), **info})
+            plan = GraspPlan(ok, reason, traj, cost, f, traj[-1].copy())
+            if best is None or (ok, -cost) > (best.success, -best.cost):
+                best = plan
     if best is None:
-        return GraspPlan(False, "no axis fits the gripper opening", np.zeros((0, cache.n)),
-                         float("inf"), -1, q0.copy(), attempts)
+        skipped = "; ".join(f"axis {a['axis']}: {a['skipped']}" for a in attempts)
+        return GraspPlan(False, f"no axis/approach fits the gripper ({skipped})",
+                         np.zeros((0, cache.n)), float("inf"), -1, q0.copy(), attempts)
     best.attempts = attempts
     if not best.success:
         best.reason = f"no feasible grasp for any free axis (cheapest: {best.reason})"

@@ -598,9 +598,7 @@ class Workcell:
             )
         self._attach()
         gripper_from_ycb = self._gripper_from_ycb.copy()
-        target = world_from_gripper.copy()
-        target[2, 3] += float(lift_height)
-        q_lift, err = self.kin.ik(target, q_seed=q_grasp)
+        lift_path, err = self._cartesian_lift(q_grasp, float(lift_height))
         if err > 0.01:
             return GraspResult(
                 False,
@@ -610,7 +608,7 @@ class Workcell:
                 gripper_from_ycb,
                 finger,
             )
-        self._follow(q_lift[None])
+        self._follow(lift_path)
         self._step(10)
         lift = float(self._object_centre()[2] - z_before)
         # from here on the object is carried rigidly at the pose it settled to in the gripper
@@ -629,6 +627,49 @@ class Workcell:
                 lift,
             )
         return GraspResult(True, "ok", q_grasp, world_from_gripper, gripper_from_ycb, finger, lift)
+
+    def _cartesian_lift(
+        self, q_start: np.ndarray, height: float, step: float = 0.01, iterations: int = 20
+    ) -> tuple[np.ndarray, float]:
+        """Joint path (k, 7) raising the gripper ``height`` m straight up, orientation kept.
+
+        Damped least squares on :meth:`BaxterKinematics.jacobian`, tracking the vertical line
+        in ``step``-metre increments from ``q_start``; falls back to :meth:`BaxterKinematics.ik`
+        if the line leaves the joint limits. Global IK of the lifted pose alone can land on a
+        distant branch (or fail) near a singular grasp configuration, while the straight
+        line stays on the grasp's branch and does not swing the object. Returns the path and
+        the final position error (m).
+        """
+        from scipy.spatial.transform import Rotation
+
+        kin = self.kin
+        start = kin.gripper_pose(q_start)
+        n = max(1, int(np.ceil(abs(height) / step)))
+        q = np.asarray(q_start, dtype=np.float64).copy()
+        path, pos_err = [], 0.0
+        for i in range(1, n + 1):
+            target = start.copy()
+            target[2, 3] += height * i / n
+            for _ in range(iterations):
+                pose = kin.gripper_pose(q)
+                dp = target[:3, 3] - pose[:3, 3]
+                dw = Rotation.from_matrix(target[:3, :3] @ pose[:3, :3].T).as_rotvec()
+                pos_err = float(np.linalg.norm(dp))
+                if pos_err < 1e-4 and np.linalg.norm(dw) < 1e-3:
+                    break
+                jac = kin.jacobian(q)
+                delta = jac.T @ np.linalg.solve(
+                    jac @ jac.T + 1e-4 * np.eye(6), np.concatenate([dp, dw])
+                )
+                q = np.clip(q + delta, kin.lower, kin.upper)
+            path.append(q.copy())
+        if pos_err > 0.005:
+            target = start.copy()
+            target[2, 3] += height
+            q_ik, err = kin.ik(target, q_seed=q_start)
+            if err < pos_err:
+                return np.asarray(q_ik, dtype=np.float64)[None], float(err)
+        return np.array(path), pos_err
 
     def _attach(self) -> None:
         cid = self.client_id
