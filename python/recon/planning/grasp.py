@@ -87,6 +87,12 @@ class GraspConfig:
     pregrasp_clearance : float
         The pre-grasp point lies at least this far (metres) outside the object's estimated
         box along the approach, so that the jaws come in from free space.
+    pad_table_clearance : float
+        On a top grasp the jaw-pad centres stay at least this high (metres) above the table
+        top (the finger tips reach 18.5 mm beyond them); the grasp point moves up if needed.
+    level_angle : float
+        A box axis within this angle (radians) of vertical is snapped to vertical before
+        planning: the object rests on the table (see ``_level_axes``).
     maxiter : int
         SLSQP iteration cap.
     ftol : float
@@ -106,6 +112,8 @@ class GraspConfig:
     max_opening: float | None = None
     palm_reach: float = 0.075
     pregrasp_clearance: float = 0.04
+    pad_table_clearance: float = 0.022
+    level_angle: float = 0.26
     maxiter: int = 100
     ftol: float = 1e-4
 
@@ -159,6 +167,27 @@ def _approach_candidates(axis: np.ndarray, centre: np.ndarray) -> list[np.ndarra
     return out or [_approach_direction(axis, centre)]
 
 
+def _level_axes(rotation: np.ndarray, max_angle: float) -> np.ndarray:
+    """(3, 3) box axes with the one nearest vertical snapped to vertical, if within max_angle.
+
+    The object rests on the table, whose normal is vertical; a single view's PCA frame tilts
+    a few degrees on flat objects, and a tilted closing axis on a flat object drives one
+    finger tip into the table. The other two axes are re-orthogonalised (Gram-Schmidt), the
+    handedness is kept.
+    """
+    rot = rotation / np.linalg.norm(rotation, axis=0)
+    f = int(np.argmax(np.abs(rot[2])))
+    if np.arccos(min(1.0, abs(rot[2, f]))) > max_angle:
+        return rot
+    out = rot.copy()
+    out[:, f] = np.array([0.0, 0.0, np.sign(rot[2, f])])
+    g, h = (f + 1) % 3, (f + 2) % 3
+    v = rot[:, g] - (rot[:, g] @ out[:, f]) * out[:, f]
+    out[:, g] = v / np.linalg.norm(v)
+    out[:, h] = np.cross(out[:, f], out[:, g])
+    return out
+
+
 def _box_half_extents(cloud: np.ndarray, centre: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """(3,) half extents (m) of the object box along the columns of ``rotation``.
 
@@ -171,11 +200,6 @@ def _box_half_extents(cloud: np.ndarray, centre: np.ndarray, rotation: np.ndarra
     if len(near) == 0:
         return np.zeros(3)
     return np.percentile(np.abs((near - centre) @ rotation), 97.5, axis=0)
-
-
-#: Reach (m) of the finger tips beyond the pad centre along the approach (half the URDF tip
-#: cylinder, 18.5 mm) plus a margin; the pads keep this height above the table on a top grasp.
-_TIP_TABLE_CLEARANCE = 0.025
 
 
 def _lift_reachable(kin: KinCache, q_grasp: np.ndarray, height: float = 0.10,
@@ -378,7 +402,9 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
     down = voxel_downsample(cloud, cfg.cloud_voxel)
     tree = cKDTree(down) if len(down) else None
     centre = pose_obj[:3, 3]
-    rot_obj = pose_obj[:3, :3] / np.linalg.norm(pose_obj[:3, :3], axis=0)
+    rot_obj = _level_axes(pose_obj[:3, :3], cfg.level_angle)
+    pose_obj = pose_obj.copy()
+    pose_obj[:3, :3] = rot_obj
     half = _box_half_extents(cloud, centre, rot_obj)
     c0, _ = cache.tips(q0)
     h = cfg.n_waypoints
@@ -405,7 +431,7 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
             shift = max(0.0, support - cfg.palm_reach)
             top_z = getattr(table, "top_z", None)
             if top_z is not None and z[2] < -0.3:
-                low = float(top_z) + _TIP_TABLE_CLEARANCE - (centre[2] - shift * z[2])
+                low = float(top_z) + cfg.pad_table_clearance - (centre[2] - shift * z[2])
                 shift = max(shift, low / -z[2])
             if shift > cfg.approach_slack:
                 attempts.append({"axis": f, "approach": z.tolist(),
