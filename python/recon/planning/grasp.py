@@ -16,12 +16,22 @@ regularisers (not in the paper) keep the last segment a straight approach and th
 short. Constraints: joint limits (bounds, Eq. 3) and collision (Eq. 4): every collision sphere
 of the non-gripper links keeps ``collision_margin`` from the table box and from the
 voxel-downsampled cloud (``psi - r - eps >= 0``; spheres that start closer keep their start
-clearance). Initialisation: IK of the pre-grasp and grasp poses (approach as close to top-down
-as the free plane allows, both jaw-axis signs tried). Axes along which the cloud is wider than
-the open jaws are skipped. The cheapest feasible f wins; feasible means limits, clearance and
-Eq. 2 hold and the jaw-tip midpoint is within ``position_tolerance`` of x_c* normal to the
-approach and at most ``approach_slack`` short of it along the approach (a tall object's top
-keeps the wrist spheres above its centroid).
+clearance). Initialisation: IK of the pre-grasp and grasp poses (both jaw-axis signs tried).
+Axes along which the cloud is wider than the open jaws are skipped.
+
+The single view gives an object box: the axes of x_c* (the one nearest vertical levelled, as
+the object rests on the table) with half extents symmetric about x_c* from the cloud. Per axis
+two approach directions are tried, top-down and horizontal (away from the robot base), each
+adapted to the box: when the box reaches deeper than ``palm_reach`` from x_c* along the
+approach the grasp point moves back by the difference (at most ``approach_slack``, else that
+approach is skipped: a tall bottle is taken from the side, not with the palm in its top), a
+top grasp keeps the pads ``pad_table_clearance`` above the table, and the pre-grasp point lies
+``pregrasp_clearance`` outside the box so the fingers do not sweep through the object (which
+toppled tall objects). The cheapest feasible (axis, approach) wins; feasible means limits,
+clearance and Eq. 2 hold, the jaw-tip midpoint is within ``position_tolerance`` of the grasp
+point normal to the approach and at most ``approach_slack`` short of it along the approach (the
+wrist spheres may stop it early), and the arm can lift the object 10 cm straight up from the
+grasp configuration (near-singular wrist configurations cannot).
 """
 
 from __future__ import annotations
@@ -226,14 +236,53 @@ def _lift_reachable(kin: KinCache, q_grasp: np.ndarray, height: float = 0.10,
     return bool(np.linalg.norm(err[:3]) < tolerance and np.linalg.norm(err[3:]) < 0.05)
 
 
+#: Spheres (centre in the gripper frame, m; radius, m) bounding the open gripper: palm housing,
+#: slide blocks, finger plates and tips (the x offsets scale with the open jaw half gap).
+def _gripper_spheres(half_gap: float) -> tuple[np.ndarray, np.ndarray]:
+    g = half_gap + 0.008
+    centres = [(0.0, 0.0, -0.115), (0.035, 0.0, -0.115), (-0.035, 0.0, -0.115)]
+    radii = [0.035, 0.03, 0.03]
+    for sx in (1.0, -1.0):
+        centres += [(sx * g, 0.0, 0.0), (sx * g, 0.0, -0.03), (sx * g, 0.0, -0.06)]
+        radii += [0.012, 0.012, 0.012]
+    return np.array(centres), np.array(radii)
+
+
+def _box_sdf(points: np.ndarray, centre: np.ndarray, rotation: np.ndarray,
+             half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance (n,) of points (n, 3) to an oriented box, and its gradient (n, 3)."""
+    q = (points - centre) @ rotation
+    d = np.abs(q) - half
+    out = np.maximum(d, 0.0)
+    norm = np.linalg.norm(out, axis=1)
+    inside = norm <= 1e-12
+    grad_local = np.where(inside[:, None], 0.0, out / np.maximum(norm, 1e-12)[:, None])
+    if np.any(inside):
+        k = np.argmax(d[inside], axis=1)
+        g = np.zeros((int(inside.sum()), 3))
+        g[np.arange(len(k)), k] = 1.0
+        grad_local[inside] = g
+    grad_local *= np.where(q >= 0.0, 1.0, -1.0)
+    sdf = np.where(inside, np.max(d, axis=1), norm)
+    return sdf, grad_local @ rotation.T
+
+
 class _GraspProblem:
     """Cost and constraints of Eq. 1-4 for one free axis."""
 
     def __init__(self, kin: KinCache, q0: np.ndarray, centre: np.ndarray, axis: np.ndarray,
                  waypoints: np.ndarray, table: Any, tree: cKDTree | None,
-                 config: GraspConfig) -> None:
+                 config: GraspConfig, box: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 gripper_spheres: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.kin, self.q0, self.centre, self.axis = kin, q0, centre, axis
         self.waypoints, self.table, self.tree, self.cfg = waypoints, table, tree, config
+        self.box, self.gripper_spheres = box, gripper_spheres
+        if box is not None and gripper_spheres is not None:
+            # the gripper keeps its start clearance from the box if it starts closer
+            pose0 = kin.pose(q0)
+            pts = gripper_spheres[0] @ pose0[:3, :3].T + pose0[:3, 3]
+            sd0 = _box_sdf(pts, *box)[0] - gripper_spheres[1]
+            self.box_threshold = np.minimum(config.collision_margin, sd0 - 0.002)
         self.b1, self.b2 = _plane_basis(axis)
         c, r, j = kin.spheres(q0)
         self.mask = (np.abs(j).reshape(len(r), -1).max(axis=1) > 1e-9) if len(r) else np.zeros(
@@ -313,6 +362,18 @@ class _GraspProblem:
                 vals = (clear - self.threshold[self.mask]) / POSITION_SCALE
                 rows = np.zeros((len(vals), h, n))
                 rows[:, k] = np.einsum("si,sij->sj", g, js) / POSITION_SCALE
+                ineq.append(vals)
+                ineq_jac.append(rows.reshape(len(vals), h * n))
+        if self.box is not None and self.gripper_spheres is not None and h >= 2:
+            local, radii = self.gripper_spheres
+            for k in range(h - 1):
+                rot_k, org_k = poses[k, :3, :3], poses[k, :3, 3]
+                pts = local @ rot_k.T + org_k
+                sd, g = _box_sdf(pts, *self.box)
+                vals = (sd - radii - self.box_threshold) / POSITION_SCALE
+                rows = np.zeros((len(vals), h, n))
+                for i in range(len(vals)):
+                    rows[i, k] = (g[i] @ point_jacobian(jacs[k], org_k, pts[i])) / POSITION_SCALE
                 ineq.append(vals)
                 ineq_jac.append(rows.reshape(len(vals), h * n))
         self._key = key
@@ -406,6 +467,9 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
     pose_obj = pose_obj.copy()
     pose_obj[:3, :3] = rot_obj
     half = _box_half_extents(cloud, centre, rot_obj)
+    # transit waypoints keep the open gripper out of the estimated object box (Eq. 4)
+    box = (centre, rot_obj, half) if len(cloud) else None
+    grip = _gripper_spheres(float(kin.jaw_half_gap())) if hasattr(kin, "jaw_half_gap") else None
     c0, _ = cache.tips(q0)
     h = cfg.n_waypoints
     attempts: list[dict[str, Any]] = []
@@ -458,7 +522,8 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
             # Eq. 5: task-space waypoints from the start centre to the pre-grasp point
             ks = np.arange(1, h, dtype=np.float64)[:, None] / (h - 1)
             waypoints = c0[None] + ks * (x_pre - c0)[None]
-            prob = _GraspProblem(cache, q0, target, axis, waypoints, table, tree, cfg)
+            prob = _GraspProblem(cache, q0, target, axis, waypoints, table, tree, cfg,
+                                 box, grip)
             init = np.vstack([interpolate_joints(q0, q_pre, h - 1), q_g[None]])
             x, res = solve_slsqp(prob.evaluate, init.ravel(), np.tile(cache.lower, h),
                                  np.tile(cache.upper, h), cfg.maxiter, cfg.ftol)
