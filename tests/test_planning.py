@@ -461,3 +461,24 @@ def trimesh_signed_distance(mesh, points):
     import trimesh
 
     return trimesh.proximity.signed_distance(mesh, np.asarray(points))
+
+
+def test_box_sdf_matches_trimesh_and_its_gradient_finite_differences():
+    import trimesh
+    from recon.planning.grasp import _box_sdf
+
+    rng = np.random.default_rng(3)
+    rot = Rotation.random(random_state=4).as_matrix()
+    centre, half = np.array([0.6, -0.2, 0.0]), np.array([0.05, 0.03, 0.12])
+    pts = centre + rng.uniform(-0.25, 0.25, (300, 3))
+    sd, grad = _box_sdf(pts, centre, rot, half)
+    box = trimesh.creation.box(extents=2 * half)
+    transform = np.eye(4)
+    transform[:3, :3], transform[:3, 3] = rot, centre
+    box.apply_transform(transform)
+    np.testing.assert_allclose(sd, -trimesh.proximity.signed_distance(box, pts), atol=1e-6)
+    eps = 1e-6
+    fd = np.stack([(_box_sdf(pts + eps * e, centre, rot, half)[0]
+                    - _box_sdf(pts - eps * e, centre, rot, half)[0]) / (2 * eps)
+                   for e in np.eye(3)], axis=1)
+    np.testing.assert_allclose(grad, fd, atol=1e-4)

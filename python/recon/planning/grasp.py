@@ -16,7 +16,9 @@ regularisers (not in the paper) keep the last segment a straight approach and th
 short. Constraints: joint limits (bounds, Eq. 3) and collision (Eq. 4): every collision sphere
 of the non-gripper links keeps ``collision_margin`` from the table box and from the
 voxel-downsampled cloud (``psi - r - eps >= 0``; spheres that start closer keep their start
-clearance). Initialisation: IK of the pre-grasp and grasp poses (both jaw-axis signs tried).
+clearance); at the transit waypoints (k < H) spheres bounding the open gripper (palm, fingers)
+also keep ``collision_margin`` from the estimated object box below, which covers the object's
+unseen side too. Initialisation: IK of the pre-grasp and grasp poses (both jaw-axis signs tried).
 Axes along which the cloud is wider than the open jaws are skipped.
 
 The single view gives an object box: the axes of x_c* (the one nearest vertical levelled, as
@@ -236,9 +238,12 @@ def _lift_reachable(kin: KinCache, q_grasp: np.ndarray, height: float = 0.10,
     return bool(np.linalg.norm(err[:3]) < tolerance and np.linalg.norm(err[3:]) < 0.05)
 
 
-#: Spheres (centre in the gripper frame, m; radius, m) bounding the open gripper: palm housing,
-#: slide blocks, finger plates and tips (the x offsets scale with the open jaw half gap).
 def _gripper_spheres(half_gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Spheres bounding the open gripper: centres (s, 3) in the gripper frame, radii (s,), m.
+
+    Palm housing and the finger plates down to the tips (after ``gripper_mesh``); the finger
+    spheres sit just outside the pads, ``half_gap`` (m) from the gripper's z axis.
+    """
     g = half_gap + 0.008
     centres = [(0.0, 0.0, -0.115), (0.035, 0.0, -0.115), (-0.035, 0.0, -0.115)]
     radii = [0.035, 0.03, 0.03]
@@ -492,11 +497,11 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
             # it), a top grasp keeps the finger tips off the table, and the pre-grasp point
             # lies outside the box so the fingers do not sweep through the object.
             support = float(np.sum(np.abs(rot_obj.T @ z) * half))
-            shift = max(0.0, support - cfg.palm_reach)
+            shift = float(max(0.0, support - cfg.palm_reach))
             top_z = getattr(table, "top_z", None)
             if top_z is not None and z[2] < -0.3:
                 low = float(top_z) + cfg.pad_table_clearance - (centre[2] - shift * z[2])
-                shift = max(shift, low / -z[2])
+                shift = float(max(shift, low / -z[2]))
             if shift > cfg.approach_slack:
                 attempts.append({"axis": f, "approach": z.tolist(),
                                  "skipped": f"grasp point {shift:.3f} m short of x_c*"})
