@@ -16,12 +16,24 @@ regularisers (not in the paper) keep the last segment a straight approach and th
 short. Constraints: joint limits (bounds, Eq. 3) and collision (Eq. 4): every collision sphere
 of the non-gripper links keeps ``collision_margin`` from the table box and from the
 voxel-downsampled cloud (``psi - r - eps >= 0``; spheres that start closer keep their start
-clearance). Initialisation: IK of the pre-grasp and grasp poses (approach as close to top-down
-as the free plane allows, both jaw-axis signs tried). Axes along which the cloud is wider than
-the open jaws are skipped. The cheapest feasible f wins; feasible means limits, clearance and
-Eq. 2 hold and the jaw-tip midpoint is within ``position_tolerance`` of x_c* normal to the
-approach and at most ``approach_slack`` short of it along the approach (a tall object's top
-keeps the wrist spheres above its centroid).
+clearance); at the transit waypoints (k < H) spheres bounding the open gripper (palm, fingers)
+also keep ``collision_margin`` from the estimated object box below, which covers the object's
+unseen side too. Initialisation: IK of the pre-grasp and grasp poses (both jaw-axis signs tried).
+Axes along which the cloud is wider than the open jaws are skipped.
+
+The single view gives an object box: the axes of x_c* (the one nearest vertical levelled, as
+the object rests on the table) with half extents symmetric about x_c* from the cloud. Per axis
+two approach directions are tried, top-down and horizontal (away from the robot base), each
+adapted to the box: when the box reaches deeper than ``palm_reach`` from x_c* along the
+approach the grasp point moves back by the difference (at most ``approach_slack``, else that
+approach is skipped: a tall bottle is taken from the side, not with the palm in its top), a
+top grasp keeps the pads ``pad_table_clearance`` above the table, and the pre-grasp point lies
+``pregrasp_clearance`` outside the box so the fingers do not sweep through the object (which
+toppled tall objects). The cheapest feasible (axis, approach) wins; feasible means limits,
+clearance and Eq. 2 hold, the jaw-tip midpoint is within ``position_tolerance`` of the grasp
+point normal to the approach and at most ``approach_slack`` short of it along the approach (the
+wrist spheres may stop it early), and the arm can lift the object 10 cm straight up from the
+grasp configuration (near-singular wrist configurations cannot).
 """
 
 from __future__ import annotations
@@ -79,6 +91,20 @@ class GraspConfig:
     max_opening : float or None
         Skip axes along which the cloud is wider than this (metres); ``None`` uses the open
         jaw gap ``2 kin.jaw_half_gap() - 5 mm`` when ``kin`` has it, else tries all axes.
+    palm_reach : float
+        How deep (metres, along the approach) the object may reach between the fingers before
+        it meets the palm, measured from the jaw-pad centre (Baxter's slide blocks sit 8 cm
+        behind the pads). On an object deeper than this along the approach the grasp point
+        moves back from x_c* by the difference, at most ``approach_slack``.
+    pregrasp_clearance : float
+        The pre-grasp point lies at least this far (metres) outside the object's estimated
+        box along the approach, so that the jaws come in from free space.
+    pad_table_clearance : float
+        On a top grasp the jaw-pad centres stay at least this high (metres) above the table
+        top (the finger tips reach 18.5 mm beyond them); the grasp point moves up if needed.
+    level_angle : float
+        A box axis within this angle (radians) of vertical is snapped to vertical before
+        planning: the object rests on the table (see ``_level_axes``).
     maxiter : int
         SLSQP iteration cap.
     ftol : float
@@ -96,6 +122,10 @@ class GraspConfig:
     approach_slack: float = 0.05
     orientation_tolerance: float = 0.05
     max_opening: float | None = None
+    palm_reach: float = 0.075
+    pregrasp_clearance: float = 0.04
+    pad_table_clearance: float = 0.022
+    level_angle: float = 0.26
     maxiter: int = 100
     ftol: float = 1e-4
 
@@ -133,14 +163,131 @@ def _approach_direction(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return z / np.linalg.norm(z)
 
 
+def _approach_candidates(axis: np.ndarray, centre: np.ndarray) -> list[np.ndarray]:
+    """Approach directions (gripper z) normal to ``axis`` to try: top-down, then horizontal.
+
+    The top-down one is the downward vertical projected on the plane normal to ``axis``; the
+    horizontal one points radially away from the robot base (a side grasp, for objects too
+    tall to take from above). Either is dropped when ``axis`` leaves it too short.
+    """
+    out = []
+    for d in (np.array([0.0, 0.0, -1.0]), np.array([centre[0], centre[1], 0.0])):
+        z = d - (d @ axis) * axis
+        norm = np.linalg.norm(z)
+        if np.linalg.norm(d) > 1e-6 and norm > 0.3 * np.linalg.norm(d):
+            out.append(z / norm)
+    return out or [_approach_direction(axis, centre)]
+
+
+def _level_axes(rotation: np.ndarray, max_angle: float) -> np.ndarray:
+    """(3, 3) box axes with the one nearest vertical snapped to vertical, if within max_angle.
+
+    The object rests on the table, whose normal is vertical; a single view's PCA frame tilts
+    a few degrees on flat objects, and a tilted closing axis on a flat object drives one
+    finger tip into the table. The other two axes are re-orthogonalised (Gram-Schmidt), the
+    handedness is kept.
+    """
+    rot = rotation / np.linalg.norm(rotation, axis=0)
+    f = int(np.argmax(np.abs(rot[2])))
+    if np.arccos(min(1.0, abs(rot[2, f]))) > max_angle:
+        return rot
+    out = rot.copy()
+    out[:, f] = np.array([0.0, 0.0, np.sign(rot[2, f])])
+    g, h = (f + 1) % 3, (f + 2) % 3
+    v = rot[:, g] - (rot[:, g] @ out[:, f]) * out[:, f]
+    out[:, g] = v / np.linalg.norm(v)
+    out[:, h] = np.cross(out[:, f], out[:, g])
+    return out
+
+
+def _box_half_extents(cloud: np.ndarray, centre: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """(3,) half extents (m) of the object box along the columns of ``rotation``.
+
+    A single view sees one side only: the box is taken symmetric about x_c* (97.5th
+    percentile of the absolute offsets of the points within 0.3 m).
+    """
+    if len(cloud) == 0:
+        return np.zeros(3)
+    near = cloud[np.linalg.norm(cloud - centre, axis=1) < 0.3]
+    if len(near) == 0:
+        return np.zeros(3)
+    return np.percentile(np.abs((near - centre) @ rotation), 97.5, axis=0)
+
+
+def _lift_reachable(kin: KinCache, q_grasp: np.ndarray, height: float = 0.10,
+                    step: float = 0.01, tolerance: float = 0.005) -> bool:
+    """Whether the gripper can rise ``height`` m straight up from ``q_grasp``, orientation kept.
+
+    Damped least squares along the vertical line (as the workcell lifts), within the joint
+    limits; a grasp the arm cannot lift from is no grasp.
+    """
+    start = kin.pose(q_grasp)
+    q = np.asarray(q_grasp, dtype=np.float64).copy()
+    n = max(1, int(np.ceil(height / step)))
+    err = np.zeros(6)
+    for i in range(1, n + 1):
+        target = start[:3, 3] + np.array([0.0, 0.0, height * i / n])
+        for _ in range(20):
+            pose, jac = kin.frame(q)
+            e_r = 0.5 * np.cross(pose[:3, :3].T, start[:3, :3].T).sum(axis=0)
+            err = np.concatenate([target - pose[:3, 3], e_r])
+            if np.linalg.norm(err[:3]) < 1e-4 and np.linalg.norm(e_r) < 1e-3:
+                break
+            q = np.clip(q + jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err),
+                        kin.lower, kin.upper)
+    return bool(np.linalg.norm(err[:3]) < tolerance and np.linalg.norm(err[3:]) < 0.05)
+
+
+def _gripper_spheres(half_gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Spheres bounding the open gripper: centres (s, 3) in the gripper frame, radii (s,), m.
+
+    Palm housing and the finger plates down to the tips (after ``gripper_mesh``); the finger
+    spheres sit just outside the pads, ``half_gap`` (m) from the gripper's z axis.
+    """
+    g = half_gap + 0.008
+    centres = [(0.0, 0.0, -0.115), (0.035, 0.0, -0.115), (-0.035, 0.0, -0.115)]
+    radii = [0.035, 0.03, 0.03]
+    for sx in (1.0, -1.0):
+        centres += [(sx * g, 0.0, 0.0), (sx * g, 0.0, -0.03), (sx * g, 0.0, -0.06)]
+        radii += [0.012, 0.012, 0.012]
+    return np.array(centres), np.array(radii)
+
+
+def _box_sdf(points: np.ndarray, centre: np.ndarray, rotation: np.ndarray,
+             half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance (n,) of points (n, 3) to an oriented box, and its gradient (n, 3)."""
+    q = (points - centre) @ rotation
+    d = np.abs(q) - half
+    out = np.maximum(d, 0.0)
+    norm = np.linalg.norm(out, axis=1)
+    inside = norm <= 1e-12
+    grad_local = np.where(inside[:, None], 0.0, out / np.maximum(norm, 1e-12)[:, None])
+    if np.any(inside):
+        k = np.argmax(d[inside], axis=1)
+        g = np.zeros((int(inside.sum()), 3))
+        g[np.arange(len(k)), k] = 1.0
+        grad_local[inside] = g
+    grad_local *= np.where(q >= 0.0, 1.0, -1.0)
+    sdf = np.where(inside, np.max(d, axis=1), norm)
+    return sdf, grad_local @ rotation.T
+
+
 class _GraspProblem:
     """Cost and constraints of Eq. 1-4 for one free axis."""
 
     def __init__(self, kin: KinCache, q0: np.ndarray, centre: np.ndarray, axis: np.ndarray,
                  waypoints: np.ndarray, table: Any, tree: cKDTree | None,
-                 config: GraspConfig) -> None:
+                 config: GraspConfig, box: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 gripper_spheres: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.kin, self.q0, self.centre, self.axis = kin, q0, centre, axis
         self.waypoints, self.table, self.tree, self.cfg = waypoints, table, tree, config
+        self.box, self.gripper_spheres = box, gripper_spheres
+        if box is not None and gripper_spheres is not None:
+            # the gripper keeps its start clearance from the box if it starts closer
+            pose0 = kin.pose(q0)
+            pts = gripper_spheres[0] @ pose0[:3, :3].T + pose0[:3, 3]
+            sd0 = _box_sdf(pts, *box)[0] - gripper_spheres[1]
+            self.box_threshold = np.minimum(config.collision_margin, sd0 - 0.002)
         self.b1, self.b2 = _plane_basis(axis)
         c, r, j = kin.spheres(q0)
         self.mask = (np.abs(j).reshape(len(r), -1).max(axis=1) > 1e-9) if len(r) else np.zeros(
@@ -220,6 +367,18 @@ class _GraspProblem:
                 vals = (clear - self.threshold[self.mask]) / POSITION_SCALE
                 rows = np.zeros((len(vals), h, n))
                 rows[:, k] = np.einsum("si,sij->sj", g, js) / POSITION_SCALE
+                ineq.append(vals)
+                ineq_jac.append(rows.reshape(len(vals), h * n))
+        if self.box is not None and self.gripper_spheres is not None and h >= 2:
+            local, radii = self.gripper_spheres
+            for k in range(h - 1):
+                rot_k, org_k = poses[k, :3, :3], poses[k, :3, 3]
+                pts = local @ rot_k.T + org_k
+                sd, g = _box_sdf(pts, *self.box)
+                vals = (sd - radii - self.box_threshold) / POSITION_SCALE
+                rows = np.zeros((len(vals), h, n))
+                for i in range(len(vals)):
+                    rows[i, k] = (g[i] @ point_jacobian(jacs[k], org_k, pts[i])) / POSITION_SCALE
                 ineq.append(vals)
                 ineq_jac.append(rows.reshape(len(vals), h * n))
         self._key = key
@@ -309,6 +468,13 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
     down = voxel_downsample(cloud, cfg.cloud_voxel)
     tree = cKDTree(down) if len(down) else None
     centre = pose_obj[:3, 3]
+    rot_obj = _level_axes(pose_obj[:3, :3], cfg.level_angle)
+    pose_obj = pose_obj.copy()
+    pose_obj[:3, :3] = rot_obj
+    half = _box_half_extents(cloud, centre, rot_obj)
+    # transit waypoints keep the open gripper out of the estimated object box (Eq. 4)
+    box = (centre, rot_obj, half) if len(cloud) else None
+    grip = _gripper_spheres(float(kin.jaw_half_gap())) if hasattr(kin, "jaw_half_gap") else None
     c0, _ = cache.tips(q0)
     h = cfg.n_waypoints
     attempts: list[dict[str, Any]] = []
@@ -325,41 +491,62 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
             if width > max_opening:
                 attempts.append({"axis": f, "skipped": f"object {width:.3f} m wide along axis"})
                 continue
-        z = _approach_direction(axis, centre)
-        seeds = []
-        for sign in (1.0, -1.0):
-            xg = sign * axis
-            rot = np.column_stack([xg, np.cross(z, xg), z])
-            t_grasp = np.eye(4)
-            t_grasp[:3, :3], t_grasp[:3, 3] = rot, centre
-            t_pre = t_grasp.copy()
-            t_pre[:3, 3] = centre - cfg.approach_offset * z
-            q_pre, e_pre = kin.ik(t_pre, q_seed=q0)
-            q_pre = np.clip(np.asarray(q_pre, dtype=np.float64), cache.lower, cache.upper)
-            q_g, e_g = kin.ik(t_grasp, q_seed=q_pre)
-            q_g = np.clip(np.asarray(q_g, dtype=np.float64), cache.lower, cache.upper)
-            score = float(e_pre) + float(e_g) + 0.01 * float(np.linalg.norm(q_g - q0))
-            seeds.append((score, q_pre, q_g, t_pre[:3, 3]))
-        seeds.sort(key=lambda s: s[0])
-        _, q_pre, q_g, x_pre = seeds[0]
-        # Eq. 5: task-space waypoints from the start centre to the pre-grasp point
-        ks = np.arange(1, h, dtype=np.float64)[:, None] / (h - 1)
-        waypoints = c0[None] + ks * (x_pre - c0)[None]
-        prob = _GraspProblem(cache, q0, centre, axis, waypoints, table, tree, cfg)
-        init = np.vstack([interpolate_joints(q0, q_pre, h - 1), q_g[None]])
-        x, res = solve_slsqp(prob.evaluate, init.ravel(), np.tile(cache.lower, h),
-                             np.tile(cache.upper, h), cfg.maxiter, cfg.ftol)
-        traj = x.reshape(h, cache.n)
-        ok, reason, info = prob.feasibility(traj)
-        cost = float(prob.evaluate(np.ascontiguousarray(traj).ravel())["cost"])
-        attempts.append({"axis": f, "success": ok, "reason": reason, "cost": cost,
-                         "slsqp": str(res.message), **info})
-        plan = GraspPlan(ok, reason, traj, cost, f, traj[-1].copy())
-        if best is None or (ok, -cost) > (best.success, -best.cost):
-            best = plan
+        for z in _approach_candidates(axis, centre):
+            # Eq. 5 targets, adapted to the estimated object box: on an object deeper than the
+            # palm reach along z the grasp point moves back from x_c* (the jaws still straddle
+            # it), a top grasp keeps the finger tips off the table, and the pre-grasp point
+            # lies outside the box so the fingers do not sweep through the object.
+            support = float(np.sum(np.abs(rot_obj.T @ z) * half))
+            shift = float(max(0.0, support - cfg.palm_reach))
+            top_z = getattr(table, "top_z", None)
+            if top_z is not None and z[2] < -0.3:
+                low = float(top_z) + cfg.pad_table_clearance - (centre[2] - shift * z[2])
+                shift = float(max(shift, low / -z[2]))
+            if shift > cfg.approach_slack:
+                attempts.append({"axis": f, "approach": z.tolist(),
+                                 "skipped": f"grasp point {shift:.3f} m short of x_c*"})
+                continue
+            target = centre - shift * z
+            offset = max(cfg.approach_offset, support - shift + cfg.pregrasp_clearance)
+            seeds = []
+            for sign in (1.0, -1.0):
+                xg = sign * axis
+                rot = np.column_stack([xg, np.cross(z, xg), z])
+                t_grasp = np.eye(4)
+                t_grasp[:3, :3], t_grasp[:3, 3] = rot, target
+                t_pre = t_grasp.copy()
+                t_pre[:3, 3] = target - offset * z
+                q_pre, e_pre = kin.ik(t_pre, q_seed=q0)
+                q_pre = np.clip(np.asarray(q_pre, dtype=np.float64), cache.lower, cache.upper)
+                q_g, e_g = kin.ik(t_grasp, q_seed=q_pre)
+                q_g = np.clip(np.asarray(q_g, dtype=np.float64), cache.lower, cache.upper)
+                score = float(e_pre) + float(e_g) + 0.01 * float(np.linalg.norm(q_g - q0))
+                seeds.append((score, q_pre, q_g, t_pre[:3, 3]))
+            seeds.sort(key=lambda s: s[0])
+            _, q_pre, q_g, x_pre = seeds[0]
+            # Eq. 5: task-space waypoints from the start centre to the pre-grasp point
+            ks = np.arange(1, h, dtype=np.float64)[:, None] / (h - 1)
+            waypoints = c0[None] + ks * (x_pre - c0)[None]
+            prob = _GraspProblem(cache, q0, target, axis, waypoints, table, tree, cfg,
+                                 box, grip)
+            init = np.vstack([interpolate_joints(q0, q_pre, h - 1), q_g[None]])
+            x, res = solve_slsqp(prob.evaluate, init.ravel(), np.tile(cache.lower, h),
+                                 np.tile(cache.upper, h), cfg.maxiter, cfg.ftol)
+            traj = x.reshape(h, cache.n)
+            ok, reason, info = prob.feasibility(traj)
+            if ok and not _lift_reachable(cache, traj[-1]):
+                ok, reason = False, "no straight lift from the grasp configuration"
+            cost = float(prob.evaluate(np.ascontiguousarray(traj).ravel())["cost"])
+            attempts.append({"axis": f, "approach": z.tolist(), "grasp_shift": shift,
+                             "success": ok, "reason": reason, "cost": cost,
+                             "slsqp": str(res.message), **info})
+            plan = GraspPlan(ok, reason, traj, cost, f, traj[-1].copy())
+            if best is None or (ok, -cost) > (best.success, -best.cost):
+                best = plan
     if best is None:
-        return GraspPlan(False, "no axis fits the gripper opening", np.zeros((0, cache.n)),
-                         float("inf"), -1, q0.copy(), attempts)
+        skipped = "; ".join(f"axis {a['axis']}: {a['skipped']}" for a in attempts)
+        return GraspPlan(False, f"no axis/approach fits the gripper ({skipped})",
+                         np.zeros((0, cache.n)), float("inf"), -1, q0.copy(), attempts)
     best.attempts = attempts
     if not best.success:
         best.reason = f"no feasible grasp for any free axis (cheapest: {best.reason})"
