@@ -466,6 +466,7 @@ def trimesh_signed_distance(mesh, points):
 
 def test_box_sdf_matches_trimesh_and_its_gradient_finite_differences():
     import trimesh
+
     from recon.planning.grasp import _box_sdf
 
     rng = np.random.default_rng(3)
