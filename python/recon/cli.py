@@ -23,22 +23,14 @@ from pathlib import Path
 from typing import Any
 
 from recon.config import PAPER_OBJECTS, PLANNER_NAMES, PRESETS, Config, load_config
+from recon.report import SUMMARY_METRICS
 
 __all__ = ["available_objects", "build_parser", "main"]
 
 DEMO_OBJECT = "003_cracker_box"
 DEMO_PLANNER = "recon-aware"
 
-HEADLINE_METRICS = (
-    "hausdorff_mean_mm",
-    "hausdorff_std_mm",
-    "hausdorff_max_mm",
-    "reverse_hausdorff_mean_mm",
-    "chamfer_mm",
-    "completeness_5mm",
-    "entropy_planned",
-    "n_frames",
-)
+HEADLINE_METRICS = SUMMARY_METRICS
 
 
 class CLIError(Exception):
