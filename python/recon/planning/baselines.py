@@ -15,6 +15,7 @@ and report ``entropy = nan``.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import time
 from dataclasses import dataclass, field
@@ -82,8 +83,9 @@ class _Baseline(Planner):
         with blas_single_thread():
             return self._plan(problem)
 
+    @abc.abstractmethod
     def _plan(self, problem: TransitionProblem) -> PlanResult:
-        raise NotImplementedError
+        """The baseline's trajectory for ``problem`` (each baseline defines it)."""
 
     def _score(self, problem: TransitionProblem, traj: np.ndarray) -> tuple[float, np.ndarray,
                                                                              dict[str, Any]]:
