@@ -36,10 +36,10 @@ def build_scene(object_name: str = "003_cracker_box", stride: int = 8,
     from recon.gpis import GPIS
     from recon.perception import segment_object
     from recon.planning import TransitionProblem, plan_grasp
-    from recon.planning.grasp import voxel_downsample
     from recon.raycast import Camera
     from recon.sim import Workcell
     from recon.sim.camera import depth_to_points, transform_points
+    from recon.spatial import voxel_downsample
 
     timings = {}
 
@@ -57,7 +57,7 @@ def build_scene(object_name: str = "003_cracker_box", stride: int = 8,
     log(f"scene: {len(cloud)} object points ({timings['scene']:.1f} s)")
     t = time.perf_counter()
     gp = GPIS(kernel="se", length_scale=0.1, variance=2.0, noise=0.1)
-    gp.fit(voxel_downsample(cloud, 0.01))
+    gp.fit(voxel_downsample(cloud, 0.01)[0])
     mesh = gp.surface(resolution=resolution)
     timings["gpis"] = time.perf_counter() - t
     log(f"GPIS: surface with {len(mesh.vertices)} vertices ({timings['gpis']:.1f} s)")
@@ -134,7 +134,7 @@ def _peer_entropy(scorer, traj: np.ndarray) -> float:
 
 
 def main() -> None:
-    from recon.planning import get_planner
+    from recon.planning import PlanningSettings, SearchSettings, get_planner
     from recon.planning.base import KinCache
     from recon.planning.cost import ReconstructionScorer
     from recon.planning.transition import TransitionModel, TransitionSettings
@@ -156,7 +156,7 @@ def main() -> None:
     t_fast = _best_of(lambda: fast.solve(rot, initial=init), 3)
     t_slow = _best_of(lambda: slow.solve(rot, initial=init), 1)
     rows.append(("one transition SQP (M=9)", t_fast, "per-call interface", t_slow))
-    planner = get_planner("recon-aware", max_iterations=0)
+    planner = get_planner("recon-aware", PlanningSettings(search=SearchSettings(max_iterations=0)))
     t = time.perf_counter()
     seeded = planner.plan(problem, seed=0)
     t_seed = time.perf_counter() - t

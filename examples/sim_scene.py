@@ -20,8 +20,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from recon.perception import segment_object  # noqa: E402
+from recon.perception import PerceptionSettings, segment_object  # noqa: E402
 from recon.sim import Workcell, depth_to_points, project_points, transform_points  # noqa: E402
+from recon.sim.testing import scripted_top_grasp  # noqa: E402
 
 
 def main() -> None:
@@ -38,7 +39,8 @@ def main() -> None:
     frame = wc.capture()
     points_in_camera = depth_to_points(frame.depth, frame.intrinsics)
     points_in_world = transform_points(frame.world_from_camera, points_in_camera)
-    seg = segment_object(points_in_world, plane_threshold=0.01 if args.noise else 0.005)
+    seg = segment_object(points_in_world,
+                         PerceptionSettings(plane_threshold=0.01 if args.noise else 0.005))
     n = len(seg.object_points)
     normal = seg.table_plane.normal
     print(
@@ -46,7 +48,7 @@ def main() -> None:
         f"{len(seg.clusters)} clusters, object cluster {n} points"
     )
 
-    traj, reason = wc.scripted_top_grasp()
+    traj, reason = scripted_top_grasp(wc)
     if traj is None:
         raise SystemExit(f"no scripted grasp: {reason}")
     grasp = wc.execute_grasp(traj)

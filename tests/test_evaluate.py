@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from recon.evaluate import directional_distances, evaluate_reconstruction
+from recon.evaluate import EvaluationSettings, directional_distances, evaluate_reconstruction
 
 
 def sphere(radius: float) -> trimesh.Trimesh:
@@ -14,7 +14,7 @@ def sphere(radius: float) -> trimesh.Trimesh:
 
 
 def test_sphere_against_sphere_1mm_larger_is_1mm():
-    m = evaluate_reconstruction(sphere(0.05), sphere(0.051), n_samples=5000)
+    m = evaluate_reconstruction(sphere(0.05), sphere(0.051), EvaluationSettings(n_samples=5000))
     for key in ("hausdorff_mean_mm", "hausdorff_max_mm", "reverse_hausdorff_mean_mm",
                 "reverse_hausdorff_max_mm", "chamfer_mm"):
         assert m[key] == pytest.approx(1.0, abs=0.02), key
@@ -23,12 +23,13 @@ def test_sphere_against_sphere_1mm_larger_is_1mm():
 
 
 def test_vertex_sampling_gives_the_same_on_spheres():
-    m = evaluate_reconstruction(sphere(0.05), sphere(0.051), sampling="vertex")
+    m = evaluate_reconstruction(sphere(0.05), sphere(0.051), EvaluationSettings(sampling="vertex"))
     assert m["hausdorff_mean_mm"] == pytest.approx(1.0, abs=0.02)
 
 
 def test_completeness_threshold():
-    m = evaluate_reconstruction(sphere(0.05), sphere(0.057), n_samples=3000, threshold_mm=8.0)
+    m = evaluate_reconstruction(sphere(0.05), sphere(0.057),
+                                EvaluationSettings(n_samples=3000, threshold_mm=8.0))
     assert m["completeness_5mm"] == 0.0
     assert m["completeness"] == 1.0
 
@@ -36,7 +37,7 @@ def test_completeness_threshold():
 def test_agrees_with_trimesh_proximity_on_box_vs_sphere():
     rec = trimesh.creation.box((0.12, 0.07, 0.05))
     gt = sphere(0.05)
-    m = evaluate_reconstruction(rec, gt, n_samples=20000)
+    m = evaluate_reconstruction(rec, gt, EvaluationSettings(n_samples=20000))
     samples_r = trimesh.sample.sample_surface(rec, 20000, seed=0)[0]
     samples_g = trimesh.sample.sample_surface(gt, 20000, seed=1)[0]
     d_fwd = trimesh.proximity.closest_point(gt, samples_r)[1] * 1e3
@@ -52,7 +53,7 @@ def test_agrees_with_trimesh_proximity_on_box_vs_sphere():
 def test_half_reconstruction_completeness_matches_reference():
     gt = sphere(0.05)
     half = gt.submesh([np.nonzero(gt.triangles_center[:, 2] > 0)[0]], append=True)
-    m = evaluate_reconstruction(half, gt, n_samples=20000)
+    m = evaluate_reconstruction(half, gt, EvaluationSettings(n_samples=20000))
     assert m["hausdorff_mean_mm"] < 0.05  # every reconstructed point lies on the GT
     samples = trimesh.sample.sample_surface(gt, 20000, seed=2)[0]
     d = trimesh.proximity.closest_point(half, samples)[1] * 1e3
@@ -72,6 +73,6 @@ def test_bad_input_names_the_argument():
     with pytest.raises(ValueError, match="ground_truth"):
         evaluate_reconstruction(sphere(0.05), "not a mesh")
     with pytest.raises(ValueError, match="threshold_mm"):
-        evaluate_reconstruction(sphere(0.05), sphere(0.05), threshold_mm=-1.0)
+        evaluate_reconstruction(sphere(0.05), sphere(0.05), EvaluationSettings(threshold_mm=-1.0))
     with pytest.raises(ValueError, match="sampling"):
         directional_distances(sphere(0.05), sphere(0.05), sampling="edges")

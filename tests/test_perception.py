@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 from sklearn.cluster import DBSCAN
 
-from recon.perception import Plane, euclidean_clusters, fit_plane_ransac, segment_object
+from recon.perception import (
+    PerceptionSettings,
+    Plane,
+    euclidean_clusters,
+    fit_plane_ransac,
+    segment_object,
+)
 from recon.sim import PAPER_OBJECTS, Workcell, depth_to_points, transform_points
 from recon.sim.camera import valid_depth_mask
 
@@ -109,7 +115,7 @@ def test_segmentation_with_kinect_noise(wc, name):
         pts, labels = _cloud(wc.capture())
     finally:
         wc.depth_noise = False
-    seg = segment_object(pts, plane_threshold=0.005)
+    seg = segment_object(pts, PerceptionSettings(plane_threshold=0.005))
     pred = np.zeros(len(pts), dtype=bool)
     pred[seg.object_indices] = True
     tp = np.sum(pred & labels)

@@ -16,22 +16,23 @@ from scipy.spatial.transform import Rotation
 from sklearn.mixture import GaussianMixture
 
 from recon.planning import (
-    PLANNERS,
-    GraspConfig,
+    BUILTIN_PLANNERS,
+    GraspSettings,
+    PlanningSettings,
+    SearchSettings,
     TransitionProblem,
     get_planner,
     plan_grasp,
 )
 from recon.planning.base import KinCache
 from recon.planning.cem import (
-    ReconAwareSettings,
     cross_entropy,
     fit_gmm,
     sample_gmm_constrained,
 )
 from recon.planning.cost import ReconstructionScorer, farthest_points
-from recon.planning.grasp import voxel_downsample
 from recon.planning.transition import TransitionModel, TransitionSettings
+from recon.spatial import voxel_downsample
 
 OBJECT = "010_potted_meat_can"  # short enough for the jaw centre to reach its centroid
 OBJECT_POSE = (0.66, -0.25, 0.3)  # (x, y, yaw) on the table
@@ -56,7 +57,7 @@ def scene():
     points = transform_points(frame.world_from_camera,
                               depth_to_points(depth, frame.intrinsics))
     cloud = segment_object(points).object_points
-    cloud_gp = voxel_downsample(cloud, 0.01)
+    cloud_gp = voxel_downsample(cloud, 0.01)[0]
     gp = GPIS(kernel="se", length_scale=0.1, variance=2.0, noise=0.1)
     gp.fit(cloud_gp)
     mesh = gp.surface(resolution=0.01)
@@ -94,7 +95,7 @@ def problem(scene, lifted):
 
 @pytest.fixture(scope="module")
 def results(problem):
-    return {name: get_planner(name).plan(problem, seed=0) for name in PLANNERS}
+    return {name: get_planner(name).plan(problem, seed=0) for name in BUILTIN_PLANNERS}
 
 
 # ------------------------------------------------------------------------------------------
@@ -156,7 +157,7 @@ def test_grasp_ends_at_centroid_within_limits_and_clear(scene):
     kin = wc.kin
     assert grasp.success, grasp.reason
     traj = grasp.trajectory
-    assert traj.shape == (GraspConfig().n_waypoints, 7)
+    assert traj.shape == (GraspSettings().n_waypoints, 7)
     np.testing.assert_array_equal(grasp.q_grasp, traj[-1])
     # Eq. 1: jaw-tip midpoint on x_c*
     mid = np.mean(kin.jaw_tips(grasp.q_grasp), axis=0)
@@ -170,12 +171,12 @@ def test_grasp_ends_at_centroid_within_limits_and_clear(scene):
     tree = cKDTree(cloud)
     q0_c, q0_r, _ = kin.collision_spheres(kin.q_home)
     start_clear = np.minimum(wc.table.signed_distance(q0_c), tree.query(q0_c)[0]) - q0_r
-    need = np.minimum(GraspConfig().collision_margin, start_clear - 0.002)
+    need = np.minimum(GraspSettings().collision_margin, start_clear - 0.002)
     for q in traj:
         c, r, _ = kin.collision_spheres(q)
         clear = np.minimum(wc.table.signed_distance(c), tree.query(c)[0]) - r
         # downsampled cloud in the SQP: allow the voxel's half diagonal
-        assert np.all(clear >= need - 0.5 * np.sqrt(3) * GraspConfig().cloud_voxel - 1e-3)
+        assert np.all(clear >= need - 0.5 * np.sqrt(3) * GraspSettings().cloud_voxel - 1e-3)
     # cheapest feasible axis was kept
     feasible = [a for a in grasp.attempts if a.get("success")]
     assert grasp.cost == pytest.approx(min(a["cost"] for a in feasible))
@@ -201,7 +202,7 @@ def test_grasp_rejects_bad_input(scene):
     far = pose.copy()
     far[:3, 3] = [3.0, 0.0, 0.0]  # out of reach -> typed failure, not an exception
     out = plan_grasp(kin, far, np.zeros((0, 3)), kin.q_home, table,
-                     GraspConfig(maxiter=20))
+                     GraspSettings(maxiter=20))
     assert not out.success and "x_c*" in out.reason
 
 
@@ -316,9 +317,14 @@ def test_scores_match_an_independent_entropy(problem, results):
     assert sc.entropy[0] == pytest.approx(problem.gpis.conditional_entropy(pts), rel=1e-6)
 
 
+def _search(**fields):
+    return PlanningSettings(search=SearchSettings(**fields))
+
+
 def test_recon_aware_is_deterministic_per_seed(problem):
-    a = get_planner("recon-aware", n_orientations=8, max_iterations=2).plan(problem, seed=7)
-    b = get_planner("recon-aware", n_orientations=8, max_iterations=2).plan(problem, seed=7)
+    settings = _search(n_orientations=8, n_samples=8, max_iterations=2)
+    a = get_planner("recon-aware", settings).plan(problem, seed=7)
+    b = get_planner("recon-aware", settings).plan(problem, seed=7)
     assert a.success and b.success
     np.testing.assert_array_equal(a.trajectory, b.trajectory)
     assert a.entropy == b.entropy
@@ -333,19 +339,19 @@ def test_infeasible_goal_and_empty_surface_fail_with_reason(problem):
     import trimesh
 
     far_goal = dataclasses.replace(problem, goal_position_in_world=np.array([0.0, 0.0, 3.0]))
-    for name in PLANNERS:
-        res = get_planner(name, n_orientations=4).plan(far_goal)
+    for name in BUILTIN_PLANNERS:
+        res = get_planner(name, _search(n_orientations=4)).plan(far_goal)
         assert not res.success and "infeasible goal" in res.reason, name
         assert res.trajectory.shape == (0, 7)
     empty = dataclasses.replace(problem, surface_mesh=trimesh.Trimesh())
-    res = get_planner("recon-aware", n_orientations=4).plan(empty)
+    res = get_planner("recon-aware", _search(n_orientations=4)).plan(empty)
     assert not res.success and "empty GPIS surface" in res.reason
 
 
 def test_sampler_exhaustion_is_a_typed_failure(problem):
     # a GMM so wide (10 rad std) that every draw leaves the joint limits
-    planner = get_planner("recon-aware", n_orientations=6, max_tries_factor=2,
-                          reg_covar=100.0)
+    planner = get_planner("recon-aware", _search(n_orientations=6, n_samples=6,
+                                                 max_tries_factor=2, reg_covar=100.0))
     res = planner.plan(problem)
     assert not res.success and "no GMM sample" in res.reason
     assert res.history[-1]["n_rejected"] == 12
@@ -354,10 +360,10 @@ def test_sampler_exhaustion_is_a_typed_failure(problem):
 def test_problem_and_planner_validation(scene, problem):
     import dataclasses
 
-    with pytest.raises(ValueError, match="name"):
+    with pytest.raises(ValueError, match="unknown planner 'rrt'; available: recon-aware"):
         get_planner("rrt")
-    with pytest.raises(ValueError, match="unknown"):
-        get_planner("recon-aware", not_a_setting=1)
+    with pytest.raises(TypeError, match="not_a_setting"):
+        SearchSettings(not_a_setting=1)
     with pytest.raises(ValueError, match="q_start"):
         dataclasses.replace(problem, q_start=np.full(7, np.nan))
     with pytest.raises(ValueError, match="goal_position_in_world"):
@@ -402,7 +408,7 @@ def test_cross_entropy_minimises_a_constrained_multimodal_function():
 
     rng = np.random.default_rng(0)
     init = rng.uniform(-1, 1, size=(50, 3))
-    settings = ReconAwareSettings(max_iterations=30, eps_c=1e-6, reg_covar=1e-4)
+    settings = SearchSettings(max_iterations=30, eps_c=1e-6, reg_covar=1e-4)
     out = cross_entropy(init, cost, lambda z: (z, z[:, 0] >= -1), settings, rng)
     best = [h["best"] for h in out.history]
     assert np.all(np.diff(best) <= 0)
@@ -438,9 +444,9 @@ def test_tall_object_grasp_from_the_perception_cloud_lifts_it():
         cloud = segment_object(transform_points(
             frame.world_from_camera, depth_to_points(depth, frame.intrinsics))).object_points
         gp = GPIS(kernel="se", length_scale=0.1, variance=2.0, noise=0.1)
-        gp.fit(voxel_downsample(cloud, 0.01))
+        gp.fit(voxel_downsample(cloud, 0.01)[0])
         pose = gp.centroid_pose(gp.surface(resolution=0.01))
-        grasp = plan_grasp(wc.kin, pose, cloud, frame.q, wc.table, GraspConfig(n_waypoints=10))
+        grasp = plan_grasp(wc.kin, pose, cloud, frame.q, wc.table, GraspSettings(n_waypoints=10))
         assert grasp.success, grasp.reason
         # the palm (8 cm behind the pads) stays outside the true object at the grasp
         true = wc.object_mesh_ycb.copy()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -9,9 +11,10 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from sklearn.neighbors import NearestNeighbors
 
-from recon.evaluate import evaluate_reconstruction
+from recon.evaluate import EvaluationSettings, evaluate_reconstruction
 from recon.reconstruct import (
-    backproject,
+    FusionSettings,
+    MeshingSettings,
     estimate_normals,
     fuse_clouds,
     fuse_frames,
@@ -19,9 +22,11 @@ from recon.reconstruct import (
     orient_normals,
     poisson_reconstruct,
     statistical_outlier_mask,
-    transform_points,
-    voxel_downsample,
 )
+from recon.spatial import backproject, transform_points, voxel_downsample
+
+#: ICP on every frame, no gate (the pipeline gates the first view only)
+ICP = FusionSettings(voxel_size=0.002, icp=True, icp_gate_distance=np.inf)
 
 K = np.array([[300.0, 0.0, 80.0], [0.0, 300.0, 60.0], [0.0, 0.0, 1.0]])
 W, H = 160, 120
@@ -161,8 +166,7 @@ def test_icp_leaves_exact_poses_alone():
     box = trimesh.creation.box((0.10, 0.07, 0.05))
     angles = np.deg2rad([0, 50, 100, 150])
     poses = np.array([look_at(0.45 * np.array([np.cos(a), np.sin(a), 0.6])) for a in angles])
-    fused = fuse_frames([mesh_depth(p, box) for p in poses], K, poses, voxel_size=0.002,
-                        icp=True)
+    fused = fuse_frames([mesh_depth(p, box) for p in poses], K, poses, settings=ICP)
     shifts = [np.linalg.norm(c[:3, 3]) for c in fused.icp_corrections]
     assert max(shifts) < 5e-4
 
@@ -172,18 +176,18 @@ def test_fuse_and_poisson_sphere_from_six_views():
     poses = np.array([look_at(e) for e in SIX_EYES])
     rng = np.random.default_rng(6)
     depths = [sphere_depth(p, radius) + rng.normal(0, 5e-4, (H, W)) for p in poses]
-    fused = fuse_frames(depths, K, poses, voxel_size=0.002, icp=True)
+    fused = fuse_frames(depths, K, poses, settings=ICP)
     radial_error = np.abs(np.linalg.norm(fused.points_in_object, axis=1) - radius)
     assert np.median(radial_error) < 1e-3
     outward = np.einsum("ij,ij->i", fused.normals_in_object,
                         fused.points_in_object / np.linalg.norm(fused.points_in_object, axis=1,
                                                                 keepdims=True))
     assert np.mean(outward > 0.9) > 0.98
-    mesh = poisson_reconstruct(fused.points_in_object, fused.normals_in_object, depth=7,
-                               trim="none")
+    mesh = poisson_reconstruct(fused.points_in_object, fused.normals_in_object,
+                               MeshingSettings(poisson_depth=7, poisson_scale=1.1, trim="none"))
     assert mesh.is_watertight
     metrics = evaluate_reconstruction(mesh, trimesh.creation.icosphere(5, radius=radius),
-                                      n_samples=5000)
+                                      EvaluationSettings(n_samples=5000))
     assert metrics["hausdorff_mean_mm"] < 2.0
     assert metrics["completeness_5mm"] > 0.99
 
@@ -215,8 +219,9 @@ def test_fuse_frames_with_masks_and_pose_noise_icp_undoes_it():
     surface = dense[::50]
     mean_dist = {}
     for icp in (False, True):
-        fused = fuse_frames(depths, K, noisy, masks, voxel_size=0.002, icp=icp,
-                            icp_max_distance=0.008)
+        settings = FusionSettings(voxel_size=0.002, icp=icp, icp_max_distance=0.008,
+                                  icp_gate_distance=np.inf)
+        fused = fuse_frames(depths, K, noisy, masks, settings)
         mean_dist[icp] = float(np.mean(cKDTree(dense).query(fused.points_in_object)[0]))
     before, after = [], []
     for i in range(1, len(poses)):
@@ -238,12 +243,14 @@ def test_poisson_distance_trim_removes_unsupported_surface():
     pts, fi = trimesh.sample.sample_surface(sphere, 6000, seed=8)
     keep = pts[:, 2] > 0
     pts, normals = pts[keep], sphere.face_normals[fi][keep]
-    closed = poisson_reconstruct(pts, normals, depth=7, trim="none")
-    trimmed = poisson_reconstruct(pts, normals, depth=7, trim="distance", trim_distance=0.005)
+    mesh7 = MeshingSettings(poisson_depth=7, poisson_scale=1.1)
+    closed = poisson_reconstruct(pts, normals, dataclasses.replace(mesh7, trim="none"))
+    trimmed = poisson_reconstruct(pts, normals, dataclasses.replace(mesh7, trim_distance=0.005))
     assert trimmed.area < 0.8 * closed.area
     _, dist, _ = trimesh.proximity.closest_point(sphere, trimmed.vertices)
     assert np.max(dist) < 0.01
-    dens = poisson_reconstruct(pts, normals, depth=7, trim="density", trim_density_quantile=0.3)
+    dens = poisson_reconstruct(pts, normals, dataclasses.replace(
+        mesh7, trim="density", trim_density_quantile=0.3))
     assert dens.area < closed.area
     assert "density" in closed.vertex_attributes
 
@@ -256,7 +263,6 @@ def test_fuse_clouds_and_poisson_reject_bad_input():
     with pytest.raises(ValueError, match="points"):
         poisson_reconstruct(np.zeros((5, 2)), np.zeros((5, 2)))
     with pytest.raises(ValueError, match="trim"):
-        poisson_reconstruct(np.random.default_rng(0).normal(size=(50, 3)),
-                            np.ones((50, 3)), trim="bogus")
+        MeshingSettings(trim="bogus")
     with pytest.raises(ValueError, match="object_from_camera"):
         fuse_frames([np.ones((4, 4))], K, np.eye(4)[None].repeat(2, 0))

@@ -33,6 +33,7 @@ from recon.sim.camera import (
     pixels_to_points,
     valid_depth_mask,
 )
+from recon.sim.testing import scripted_top_grasp
 
 RIGHT_ARM = ["right_s0", "right_s1", "right_e0", "right_e1", "right_w0", "right_w1", "right_w2"]
 
@@ -397,7 +398,7 @@ def test_bad_trajectories_give_failure_results(wc):
 def test_scripted_top_grasp_lifts_each_paper_object(wc, name):
     wc.reset_object(name, seed=11)
     z0 = wc.world_from_object_true()[2, 3]
-    traj, reason = wc.scripted_top_grasp()
+    traj, reason = scripted_top_grasp(wc)
     assert traj is not None, reason
     res = wc.execute_grasp(traj, lift_height=0.10)
     assert res.success, res.reason
@@ -409,7 +410,7 @@ def test_scripted_top_grasp_lifts_each_paper_object(wc, name):
 
 def test_transition_captures_rigidly_carried_object_and_place(wc):
     wc.reset_object("006_mustard_bottle", seed=2)
-    traj, reason = wc.scripted_top_grasp()
+    traj, reason = scripted_top_grasp(wc)
     assert traj is not None, reason
     grasp = wc.execute_grasp(traj)
     assert grasp.success, grasp.reason

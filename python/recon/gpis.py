@@ -35,12 +35,15 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["GPIS", "EntropyContext", "KERNELS", "PRIOR_MEANS"]
+from recon.settings import check_choice, check_positive
+
+__all__ = ["GPIS", "EntropyContext", "GPISSettings", "KERNELS", "PRIOR_MEANS"]
 
 KERNELS: tuple[str, ...] = ("se", "matern52", "thin_plate")
 """Kernel names: squared exponential (the paper's), Matern 5/2, thin-plate (Williams &
@@ -49,6 +52,41 @@ Fitzgibbon 2006; ``length_scale`` is its radius ``R``, which must exceed the dat
 PRIOR_MEANS: tuple[str, ...] = ("zero", "sphere", "ellipsoid")
 
 _FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class GPISSettings:
+    """The GPIS of the first view (config section ``[gpis]``; the original code's values).
+
+    Attributes
+    ----------
+    kernel : {"se", "matern52", "thin_plate"}
+    length_scale : float, metres
+    variance : float
+        Signal variance.
+    noise : float
+        Likelihood variance (diagonal of K and of the entropy's covariance).
+    prior_mean : {"zero", "sphere", "ellipsoid"}
+        ``"zero"`` is the paper's.
+    surface_resolution : float, metres
+        Marching-cubes grid spacing of the estimated surface S_e.
+    fit_voxel : float, metres
+        The segmented cloud is voxel-downsampled to this before fitting (exact GP: O(n^3)).
+    """
+
+    kernel: str = "se"
+    length_scale: float = 0.1
+    variance: float = 2.0
+    noise: float = 0.1
+    prior_mean: str = "zero"
+    surface_resolution: float = 0.005
+    fit_voxel: float = 0.01
+
+    def __post_init__(self) -> None:
+        check_choice(self, "kernel", KERNELS)
+        check_choice(self, "prior_mean", PRIOR_MEANS)
+        check_positive(self, "length_scale", "variance", "noise", "surface_resolution",
+                       "fit_voxel")
 
 
 def _core() -> Any:
@@ -202,6 +240,10 @@ class GPIS:
 
     Attributes
     ----------
+    length_scale_, variance_, noise_ : float
+        The hyperparameters of the fitted model: the constructor's values after :meth:`fit`,
+        the maximum-likelihood ones after :meth:`optimize` (the constructor's parameters are
+        never changed, as in scikit-learn).
     points_in_world : (n, 3) float64
         The surface points given to :meth:`fit`.
     training_points : (N, 3) float64
@@ -238,6 +280,13 @@ class GPIS:
         self.points_in_world: np.ndarray | None = None
         self.training_points: np.ndarray | None = None
         self.training_values: np.ndarray | None = None
+        self.length_scale_ = self.variance_ = self.noise_ = float("nan")
+
+    @classmethod
+    def from_settings(cls, settings: GPISSettings) -> GPIS:
+        """An unfitted GPIS with the kernel, hyperparameters and prior mean of ``settings``."""
+        return cls(settings.kernel, settings.length_scale, settings.variance, settings.noise,
+                   prior_mean=settings.prior_mean)
 
     # ------------------------------------------------------------------ fitting
     def fit(
@@ -274,7 +323,7 @@ class GPIS:
             y = _as_values("values", values, len(pts))
             x = pts
         self._prior = self._fit_prior(pts)
-        self._fit_arrays(pts, x, y)
+        self._fit_arrays(pts, x, y, (self.length_scale, self.variance, self.noise))
         return self
 
     def _augment(self, pts: np.ndarray, interior_points: npt.ArrayLike | None):
@@ -313,15 +362,14 @@ class GPIS:
             semi = np.maximum(np.sqrt(3.0 * evals), 1e-3)
         return {"centre": centre, "rotation": axes, "semi_axes": semi}
 
-    def _fit_arrays(self, surface: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
+    def _fit_arrays(self, surface: np.ndarray, x: np.ndarray, y: np.ndarray,
+                    hyper: tuple[float, float, float]) -> None:
         prior = self._prior or {}
         self._model = _core().GpModel.fit(
             x,
             np.ascontiguousarray(y, dtype=np.float64),
             self.kernel,
-            self.length_scale,
-            self.variance,
-            self.noise,
+            *hyper,
             prior_centre=prior["centre"].tolist() if prior else None,
             prior_rotation=prior["rotation"].tolist() if prior else None,
             prior_semi_axes=prior["semi_axes"].tolist() if prior else None,
@@ -329,6 +377,7 @@ class GPIS:
         self.points_in_world = surface
         self.training_points = x
         self.training_values = np.asarray(y, dtype=np.float64)
+        self.length_scale_, self.variance_, self.noise_ = (float(h) for h in hyper)
         self._surface_cache = None
 
     def _require_fit(self) -> Any:
@@ -440,7 +489,7 @@ class GPIS:
                 self.kernel,
                 p["length_scale"],
                 p["variance"],
-                p.get("noise", self.noise),
+                p.get("noise", self.noise_),
                 prior_centre=prior["centre"].tolist() if prior else None,
                 prior_rotation=prior["rotation"].tolist() if prior else None,
                 prior_semi_axes=prior["semi_axes"].tolist() if prior else None,
@@ -454,7 +503,7 @@ class GPIS:
             g = np.asarray(m.log_marginal_likelihood_gradient())[: len(names)]
             return -m.log_marginal_likelihood(), -g
 
-        theta0 = np.log([getattr(self, k) for k in names])
+        theta0 = np.log([getattr(self, f"{k}_") for k in names])
         log_bounds = [(np.log(b[k][0]), np.log(b[k][1])) for k in names]
         res = minimize(
             objective,
@@ -464,13 +513,13 @@ class GPIS:
             bounds=log_bounds,
             options={"maxiter": int(maxiter)},
         )
-        for k, v in zip(names, np.exp(res.x), strict=True):
-            setattr(self, k, float(v))
-        self._fit_arrays(self.points_in_world, x, y)
+        fitted = dict(zip(names, (float(v) for v in np.exp(res.x)), strict=True))
+        self._fit_arrays(self.points_in_world, x, y, (
+            fitted["length_scale"], fitted["variance"], fitted.get("noise", self.noise_)))
         return {
-            "length_scale": self.length_scale,
-            "variance": self.variance,
-            "noise": self.noise,
+            "length_scale": self.length_scale_,
+            "variance": self.variance_,
+            "noise": self.noise_,
             "log_marginal_likelihood": self.log_marginal_likelihood(),
         }
 
@@ -628,6 +677,7 @@ class GPIS:
             kernel=self.kernel,
             prior_mean=self.prior_mean,
             hyper=np.array([self.length_scale, self.variance, self.noise, self.exterior_margin]),
+            fitted_hyper=np.array([self.length_scale_, self.variance_, self.noise_]),
             augment=self.augment,
             points_in_world=self.points_in_world,
             training_points=self.training_points,
@@ -659,9 +709,11 @@ class GPIS:
                     "rotation": np.array(z["prior_rotation"]),
                     "semi_axes": np.array(z["prior_semi_axes"]),
                 }
+            fitted = z["fitted_hyper"] if "fitted_hyper" in z.files else z["hyper"][:3]
             gp._fit_arrays(
                 np.array(z["points_in_world"]),
                 np.ascontiguousarray(z["training_points"]),
                 np.array(z["training_values"]),
+                tuple(float(v) for v in fitted),
             )
         return gp

@@ -6,37 +6,80 @@
 4. the object is the cluster resting on the table nearest the work area
    (:func:`segment_object`).
 
-No simulator mask is used. (During execution, robot pixels may be dropped beforehand with the
-frame's ``robot_mask``; that stands in for the paper's DART arm tracker.)
+During transport, :func:`object_points_in_hand` keeps the points of a frame that lie in a box
+around the (believed) gripper. No simulator mask is used. (Robot pixels may be dropped
+beforehand with the frame's ``robot_mask``; that stands in for the paper's DART arm tracker.)
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from recon.settings import check_non_negative, check_positive
+from recon.spatial import transform_points
+from recon.validation import as_array, as_points
+
 __all__ = [
+    "PerceptionSettings",
     "Plane",
     "Segmentation",
     "euclidean_clusters",
     "fit_plane_ransac",
+    "object_points_in_hand",
     "segment_object",
 ]
 
 
-def _check_points(name: str, points: np.ndarray, min_count: int = 1) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (n, 3), got {points.shape}")
-    if len(points) < min_count:
-        raise ValueError(f"{name} needs at least {min_count} points, got {len(points)}")
-    if not np.all(np.isfinite(points)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return points
+@dataclass(frozen=True)
+class PerceptionSettings:
+    """Segmentation of the first view and point selection in hand (config ``[perception]``).
+
+    Attributes
+    ----------
+    plane_threshold : float, metres
+        RANSAC inlier distance of the table plane.
+    min_height, max_height : float, metres
+        Points kept above the plane (``min_height`` None = ``plane_threshold``).
+    cluster_tolerance : float, metres
+        Euclidean clustering tolerance.
+    min_cluster_size : int
+        Smallest accepted object cluster, points.
+    support_tolerance : float, metres
+        A candidate cluster must come within this height of the table (it rests on it).
+    merge_distance : float, metres
+        Smaller supported clusters within this distance of the chosen one are merged into it
+        (surfaces seen at grazing angles break into sparse fragments).
+    table_margin : float, metres
+        In hand: points closer than this to the table top (or below it) are dropped.
+    gripper_box_half_extents, gripper_box_centre : (3,) float, metres, gripper frame
+        In hand: the box around the gripper that keeps object points (the object hangs beyond
+        the jaw tips, +z).
+    robot_mask_dilation : int
+        Pixels dilated around the robot mask before dropping them (mask edges are mixed).
+    """
+
+    plane_threshold: float = 0.005
+    min_height: float | None = None
+    max_height: float = 0.45
+    cluster_tolerance: float = 0.01
+    min_cluster_size: int = 50
+    support_tolerance: float = 0.02
+    merge_distance: float = 0.03
+    table_margin: float = 0.006
+    gripper_box_half_extents: tuple[float, float, float] = (0.16, 0.16, 0.20)
+    gripper_box_centre: tuple[float, float, float] = (0.0, 0.0, 0.08)
+    robot_mask_dilation: int = 2
+
+    def __post_init__(self) -> None:
+        check_positive(self, "plane_threshold", "max_height", "cluster_tolerance",
+                       "min_cluster_size")
+        check_non_negative(self, "support_tolerance", "merge_distance", "robot_mask_dilation")
 
 
 @dataclass
@@ -56,7 +99,7 @@ class Plane:
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distances (n,) in metres of points (n, 3) (positive on the normal's side)."""
-        return _check_points("points", points) @ self.normal + self.offset
+        return as_points(points, "points") @ self.normal + self.offset
 
 
 def _plane_from_points(pts: np.ndarray) -> tuple[np.ndarray, float]:
@@ -98,7 +141,7 @@ def fit_plane_ransac(
     Plane
         With ``inliers`` over all ``points``.
     """
-    points = _check_points("points", points, min_count=3)
+    points = as_points(points, "points", min_count=3)
     if not (np.isfinite(distance_threshold) and distance_threshold > 0):
         raise ValueError(f"distance_threshold must be positive, got {distance_threshold}")
     if iterations < 1:
@@ -164,7 +207,7 @@ def euclidean_clusters(
     -------
     list of (k,) int64 index arrays into ``points``, largest cluster first.
     """
-    points = _check_points("points", points, min_count=0)
+    points = as_points(points, "points")
     if not (np.isfinite(tolerance) and tolerance > 0):
         raise ValueError(f"tolerance must be positive, got {tolerance}")
     n = len(points)
@@ -202,60 +245,10 @@ class Segmentation:
     clusters: list[np.ndarray]
 
 
-def segment_object(
-    points_in_world: np.ndarray,
-    work_area_centre: np.ndarray | None = None,
-    up: np.ndarray = (0.0, 0.0, 1.0),
-    plane_threshold: float = 0.005,
-    min_height: float | None = None,
-    max_height: float = 0.45,
-    cluster_tolerance: float = 0.01,
-    min_cluster_size: int = 50,
-    support_tolerance: float = 0.02,
-    merge_distance: float = 0.03,
-    seed: int = 0,
-) -> Segmentation:
-    """Segment the single object resting on the table from a world-frame point cloud.
-
-    Parameters
-    ----------
-    points_in_world : (n, 3) float64, metres
-    work_area_centre : (3,) float64 or None, metres
-        The object is the supported cluster whose centroid is nearest this point (default:
-        the largest supported cluster, as there is one object on the table).
-    up : (3,) float64
-        Approximate table normal (world up).
-    plane_threshold : float, metres
-        RANSAC inlier distance.
-    min_height, max_height : float, metres
-        Points kept above the plane (``min_height`` defaults to ``plane_threshold``).
-    cluster_tolerance : float, metres
-    min_cluster_size : int
-    support_tolerance : float, metres
-        A candidate cluster must come within this height of the table (it rests on it); this
-        rejects e.g. the robot's arm hovering above the table.
-    merge_distance : float, metres
-        Smaller supported clusters within this distance of the chosen one are merged into it
-        (surfaces seen at grazing angles break into sparse fragments).
-    seed : int
-        RANSAC seed.
-
-    Returns
-    -------
-    Segmentation
-
-    Raises
-    ------
-    ValueError
-        On bad input or when no object cluster is found.
-    """
-    points = _check_points("points_in_world", points_in_world, min_count=3)
-    plane = fit_plane_ransac(points, plane_threshold, seed=seed, normal_hint=np.asarray(up, float))
-    height = plane.signed_distance(points)
-    lo = plane_threshold if min_height is None else float(min_height)
-    above = (height > lo) & (height < max_height)
-    # keep what stands over the table: inside the convex hull of the plane inliers (PCL's
-    # ExtractPolygonalPrismData), which drops e.g. the robot's body behind the table edge
+def _inside_table_prism(points: np.ndarray, plane: Plane, above: np.ndarray,
+                        seed: int) -> np.ndarray:
+    """``above`` restricted to points over the table's convex hull (PCL's
+    ExtractPolygonalPrismData), which drops e.g. the robot's body behind the table edge."""
     u = np.cross(plane.normal, [1.0, 0.0, 0.0])
     if np.linalg.norm(u) < 0.1:
         u = np.cross(plane.normal, [0.0, 1.0, 0.0])
@@ -278,24 +271,102 @@ def segment_object(
         tri = Delaunay(table_2d[hull.vertices])
         idx = np.nonzero(above)[0]
         above[idx] = tri.find_simplex(flat[idx]) >= 0
-    above = np.nonzero(above)[0]
-    clusters = [
-        above[c] for c in euclidean_clusters(points[above], cluster_tolerance, min_cluster_size)
-    ]
-    supported = [c for c in clusters if height[c].min() <= support_tolerance]
-    if not supported:
-        raise ValueError("segment_object found no cluster resting on the table plane")
+    return above
+
+
+def _pick_cluster(points: np.ndarray, supported: list[np.ndarray],
+                  work_area_centre: np.ndarray | None, merge_distance: float) -> np.ndarray:
+    """The supported cluster nearest ``work_area_centre`` (default: the largest), with the
+    smaller supported clusters within ``merge_distance`` of it merged in."""
     if work_area_centre is None:
         k = 0  # clusters are sorted by size: the largest supported one
     else:
-        centre = np.asarray(work_area_centre, dtype=np.float64)
-        if centre.shape != (3,) or not np.all(np.isfinite(centre)):
-            raise ValueError("work_area_centre must be a finite (3,) vector")
+        centre = as_array(work_area_centre, "work_area_centre", (3,))
         k = int(np.argmin([np.linalg.norm(points[c].mean(axis=0) - centre) for c in supported]))
     chosen = [supported[k]]
     tree = cKDTree(points[supported[k]])
     for j, c in enumerate(supported):
         if j != k and np.min(tree.query(points[c], k=1)[0]) <= merge_distance:
             chosen.append(c)
-    chosen = np.sort(np.concatenate(chosen))
+    return np.sort(np.concatenate(chosen))
+
+
+def segment_object(
+    points_in_world: np.ndarray,
+    settings: PerceptionSettings | None = None,
+    *,
+    work_area_centre: np.ndarray | None = None,
+    up: np.ndarray = (0.0, 0.0, 1.0),
+    seed: int = 0,
+) -> Segmentation:
+    """Segment the single object resting on the table from a world-frame point cloud.
+
+    Parameters
+    ----------
+    points_in_world : (n, 3) float64, metres
+    settings : PerceptionSettings, optional
+        RANSAC threshold, height band, clustering tolerance and size, support and merge
+        distances (defaults: the paper's PCL values).
+    work_area_centre : (3,) float64 or None, metres
+        The object is the supported cluster whose centroid is nearest this point (default:
+        the largest supported cluster, as there is one object on the table).
+    up : (3,) float64
+        Approximate table normal (world up).
+    seed : int
+        RANSAC seed.
+
+    Returns
+    -------
+    Segmentation
+
+    Raises
+    ------
+    ValueError
+        On bad input or when no object cluster is found.
+    """
+    s = settings or PerceptionSettings()
+    points = as_points(points_in_world, "points_in_world", min_count=3)
+    plane = fit_plane_ransac(points, s.plane_threshold, seed=seed,
+                             normal_hint=np.asarray(up, float))
+    height = plane.signed_distance(points)
+    lo = s.plane_threshold if s.min_height is None else float(s.min_height)
+    above = _inside_table_prism(points, plane, (height > lo) & (height < s.max_height), seed)
+    above = np.nonzero(above)[0]
+    clusters = [above[c] for c in euclidean_clusters(points[above], s.cluster_tolerance,
+                                                      s.min_cluster_size)]
+    supported = [c for c in clusters if height[c].min() <= s.support_tolerance]
+    if not supported:
+        raise ValueError("segment_object found no cluster resting on the table plane")
+    chosen = _pick_cluster(points, supported, work_area_centre, s.merge_distance)
     return Segmentation(points[chosen], chosen, plane, clusters)
+
+
+def object_points_in_hand(
+    points_in_world: np.ndarray,
+    table: Any | None,
+    gripper_from_world: np.ndarray,
+    settings: PerceptionSettings | None = None,
+) -> np.ndarray:
+    """The points of a frame that belong to the object held in the gripper, gripper frame.
+
+    Keeps points more than ``table_margin`` above the table and inside the box
+    ``gripper_box_centre +- gripper_box_half_extents`` of the gripper frame.
+
+    Parameters
+    ----------
+    points_in_world : (n, 3) float64, metres (robot pixels already removed)
+    table : object with ``signed_distance((n, 3)) -> (n,)`` (the believed table box), or None
+        for points that are already segmented (no table test)
+    gripper_from_world : (4, 4) float64, the believed gripper pose, inverted
+
+    Returns
+    -------
+    points_in_gripper : (k, 3) float64, metres
+    """
+    s = settings or PerceptionSettings()
+    pts = as_points(points_in_world, "points_in_world")
+    if len(pts) and table is not None:
+        pts = pts[np.asarray(table.signed_distance(pts)) > s.table_margin]
+    in_gripper = transform_points(gripper_from_world, pts)
+    offset = np.abs(in_gripper - np.asarray(s.gripper_box_centre))
+    return in_gripper[np.all(offset <= np.asarray(s.gripper_box_half_extents), axis=1)]

@@ -15,6 +15,7 @@ All lengths are metres. Camera frames follow OpenCV (x right, y down, z forward)
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,151 +24,126 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from recon.settings import check_choice, check_fraction, check_non_negative, check_positive
+from recon.spatial import backproject, transform_points, voxel_downsample
+from recon.validation import as_points, as_transform, invalid
+
 __all__ = [
     "FusedCloud",
-    "backproject",
+    "FusionSettings",
+    "MeshingSettings",
     "estimate_normals",
     "fuse_clouds",
     "fuse_frames",
     "icp_point_to_plane",
+    "mesh_surface",
     "orient_normals",
     "point_to_plane_residual",
     "poisson_reconstruct",
     "statistical_outlier_mask",
-    "transform_points",
     "trim_surface",
-    "voxel_downsample",
 ]
 
-
-# ----------------------------------------------------------------------------- validation
-
-
-def _as_points(points: Any, name: str, allow_empty: bool = False) -> np.ndarray:
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (n, 3), got {arr.shape}")
-    if not allow_empty and arr.shape[0] == 0:
-        raise ValueError(f"{name} must not be empty")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return arr
+#: Trimming modes of :func:`trim_surface`.
+TRIM_MODES = ("distance", "density", "none")
 
 
-def _as_transform(matrix: Any, name: str) -> np.ndarray:
-    arr = np.asarray(matrix, dtype=np.float64)
-    if arr.shape != (4, 4):
-        raise ValueError(f"{name} must have shape (4, 4), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or inf")
-    rot = arr[:3, :3]
-    if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-5) or not np.allclose(
-        arr[3], [0, 0, 0, 1]
-    ):
-        raise ValueError(f"{name} is not a rigid transform")
-    return arr
+@dataclass(frozen=True)
+class FusionSettings:
+    """Fusion of the frames in the object frame (config section ``[fusion]``).
+
+    Attributes
+    ----------
+    use_first_view : bool
+        Fuse the single view taken before grasping too.
+    icp : bool
+        ICP-refine every in-hand frame against the model fused so far (off: the simulated
+        gripper pose is exact, and ICP then only slides along weakly constrained directions).
+    icp_first_view : bool
+        ICP-refine the first (pre-grasp) view, which the grasp itself may have displaced.
+    icp_gate_distance : float, metres
+        A refined frame with less than ``icp_gate_share`` of its points within this distance
+        of the model is left out (the jaws often push the object while closing, so the first
+        view no longer matches); ``inf`` disables the gate.
+    icp_gate_share : float
+    icp_iterations : int
+    icp_max_distance : float, metres
+        Correspondences farther apart than this are ignored.
+    icp_max_translation : float, metres
+        ICP corrections larger than this are rejected.
+    icp_max_rotation : float, radians
+        ICP corrections larger than this are rejected.
+    icp_min_improvement : float
+        An ICP correction must lower the point-to-plane RMS residual by this share.
+    voxel_size : float, metres
+    outlier_k, outlier_std_ratio : statistical outlier removal (:func:`statistical_outlier_mask`)
+    normal_k : int, neighbours for PCA normals
+    min_points : int
+        Fewer fused points than this is a failed reconstruction.
+    """
+
+    use_first_view: bool = True
+    icp: bool = False
+    icp_first_view: bool = True
+    icp_gate_distance: float = 0.004
+    icp_gate_share: float = 0.3
+    icp_iterations: int = 20
+    icp_max_distance: float = 0.01
+    icp_max_translation: float = 0.02
+    icp_max_rotation: float = 0.2
+    icp_min_improvement: float = 0.2
+    voxel_size: float = 0.002
+    outlier_k: int = 20
+    outlier_std_ratio: float = 2.0
+    normal_k: int = 20
+    min_points: int = 200
+
+    def __post_init__(self) -> None:
+        check_positive(self, "icp_gate_distance", "icp_max_distance", "voxel_size", "outlier_k",
+                       "normal_k")
+        check_non_negative(self, "icp_gate_share", "icp_iterations", "icp_max_translation",
+                           "icp_max_rotation", "icp_min_improvement", "outlier_std_ratio",
+                           "min_points")
 
 
-def _intrinsics(intrinsics: Any, name: str = "intrinsics") -> tuple[float, float, float, float]:
-    """(fx, fy, cx, cy) from an object with those attributes or a (3, 3) matrix K."""
-    if all(hasattr(intrinsics, a) for a in ("fx", "fy", "cx", "cy")):
-        values = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
-    else:
-        k = np.asarray(intrinsics, dtype=np.float64)
-        if k.shape != (3, 3):
+@dataclass(frozen=True)
+class MeshingSettings:
+    """Screened Poisson meshing and trimming (config section ``[meshing]``).
+
+    Attributes
+    ----------
+    poisson_depth : int, octree depth (cell ~ scale * extent / 2**depth), 1-14
+    poisson_scale : float
+        Poisson's bounding cube relative to the points' box: MeshLab's 1.1 clips the surface
+        grown over unseen regions (the jaws, the table contact), leaving it open; 2.0 closes it.
+    poisson_samples_per_node, poisson_point_weight : float
+        MeshLab's ``samplespernode`` and ``pointweight`` (screening weight).
+    trim : {"distance", "density", "none"}
+        "distance": faces far from every input point; "density": low Poisson density.
+    trim_distance : float, metres
+        1 cm keeps hole fills near the data and cuts Poisson's balloons over unseen regions.
+    trim_density_quantile : float, share
+    keep_largest_component : bool
+        Keep only the connected component of largest area after trimming.
+    """
+
+    poisson_depth: int = 8
+    poisson_scale: float = 2.0
+    poisson_samples_per_node: float = 1.5
+    poisson_point_weight: float = 4.0
+    trim: str = "distance"
+    trim_distance: float = 0.01
+    trim_density_quantile: float = 0.02
+    keep_largest_component: bool = True
+
+    def __post_init__(self) -> None:
+        check_positive(self, "poisson_scale", "poisson_samples_per_node", "trim_distance")
+        check_non_negative(self, "poisson_point_weight")
+        check_choice(self, "trim", TRIM_MODES)
+        check_fraction(self, "trim_density_quantile", open_low=False)
+        if not 1 <= self.poisson_depth <= 14:
             raise ValueError(
-                f"{name} must have attributes fx, fy, cx, cy or be a (3, 3) matrix, "
-                f"got {type(intrinsics).__name__} {getattr(k, 'shape', '')}"
-            )
-        values = (k[0, 0], k[1, 1], k[0, 2], k[1, 2])
-    fx, fy, cx, cy = (float(v) for v in values)
-    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
-        raise ValueError(f"{name}: focal lengths must be positive and finite")
-    return fx, fy, cx, cy
-
-
-def transform_points(target_from_source: np.ndarray, points_in_source: np.ndarray) -> np.ndarray:
-    """Apply a (4, 4) rigid transform to (n, 3) points; returns (n, 3)."""
-    t = np.asarray(target_from_source, dtype=np.float64)
-    p = np.asarray(points_in_source, dtype=np.float64)
-    return p @ t[:3, :3].T + t[:3, 3]
-
-
-# ----------------------------------------------------------------------------- geometry steps
-
-
-def backproject(
-    depth: np.ndarray,
-    intrinsics: Any,
-    mask: np.ndarray | None = None,
-    max_depth: float = np.inf,
-) -> np.ndarray:
-    """Back-project a depth image to points in the camera frame (OpenCV pinhole model).
-
-    Parameters
-    ----------
-    depth : (H, W) float, metres along the optical axis; 0, NaN or inf mark invalid pixels
-    intrinsics : object with fx, fy, cx, cy (pixels) or (3, 3) matrix K
-    mask : (H, W) bool, optional
-        Pixels to keep (e.g. the object's pixels); invalid depth is always dropped.
-    max_depth : float
-        Depths beyond this are dropped, metres.
-
-    Returns
-    -------
-    points_in_camera : (n, 3) float64, metres, in row-major pixel order
-    """
-    d = np.asarray(depth, dtype=np.float64)
-    if d.ndim != 2 or d.size == 0:
-        raise ValueError(f"depth must be a non-empty (H, W) array, got shape {d.shape}")
-    fx, fy, cx, cy = _intrinsics(intrinsics)
-    valid = np.isfinite(d) & (d > 0) & (d <= max_depth)
-    if mask is not None:
-        m = np.asarray(mask)
-        if m.shape != d.shape:
-            raise ValueError(f"mask must have the depth's shape {d.shape}, got {m.shape}")
-        valid &= m.astype(bool)
-    v, u = np.nonzero(valid)
-    z = d[v, u]
-    x = (u - cx) * z / fx
-    y = (v - cy) * z / fy
-    return np.column_stack([x, y, z])
-
-
-def voxel_downsample(
-    points: np.ndarray, voxel_size: float, *attributes: np.ndarray
-) -> tuple[np.ndarray, ...]:
-    """Replace the points of each occupied voxel by their mean.
-
-    Parameters
-    ----------
-    points : (n, 3) float, metres
-    voxel_size : float, metres (> 0)
-    *attributes : (n, ...) arrays averaged the same way (e.g. view directions)
-
-    Returns
-    -------
-    (points_down (m, 3), *attributes_down) ; m = number of occupied voxels
-    """
-    p = _as_points(points, "points", allow_empty=True)
-    if not (np.isfinite(voxel_size) and voxel_size > 0):
-        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
-    for i, a in enumerate(attributes):
-        if len(a) != len(p):
-            raise ValueError(f"attribute {i} has {len(a)} rows, points have {len(p)}")
-    if len(p) == 0:
-        return (p, *(np.asarray(a, dtype=np.float64) for a in attributes))
-    keys = np.floor(p / voxel_size).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    out = []
-    for arr in (p, *attributes):
-        a = np.asarray(arr, dtype=np.float64)
-        flat = a.reshape(len(a), -1)
-        sums = np.zeros((len(counts), flat.shape[1]))
-        np.add.at(sums, inverse, flat)
-        out.append((sums / counts[:, None]).reshape((len(counts), *a.shape[1:])))
-    return tuple(out)
+                f"invalid setting `poisson_depth`: must be in [1, 14], got {self.poisson_depth}")
 
 
 def statistical_outlier_mask(points: np.ndarray, k: int = 20, std_ratio: float = 2.0) -> np.ndarray:
@@ -186,7 +162,7 @@ def statistical_outlier_mask(points: np.ndarray, k: int = 20, std_ratio: float =
     -------
     inliers : (n,) bool
     """
-    p = _as_points(points, "points", allow_empty=True)
+    p = as_points(points, "points")
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
     if len(p) <= k:
@@ -207,7 +183,7 @@ def estimate_normals(points: np.ndarray, k: int = 20) -> np.ndarray:
     -------
     normals : (n, 3) float64, unit length, eigenvector of the smallest covariance eigenvalue
     """
-    p = _as_points(points, "points")
+    p = as_points(points, "points")
     if len(p) < 3:
         raise ValueError(f"points must hold at least 3 points for normals, got {len(p)}")
     k = int(min(max(k, 3), len(p)))
@@ -228,8 +204,8 @@ def orient_normals(normals: np.ndarray, view_directions: np.ndarray) -> np.ndarr
     normals : (n, 3)
     view_directions : (n, 3), from each point towards the camera that saw it
     """
-    n = _as_points(normals, "normals", allow_empty=True)
-    v = _as_points(view_directions, "view_directions", allow_empty=True)
+    n = as_points(normals, "normals")
+    v = as_points(view_directions, "view_directions")
     if n.shape != v.shape:
         raise ValueError(f"normals {n.shape} and view_directions {v.shape} differ in shape")
     sign = np.where(np.einsum("ij,ij->i", n, v) < 0, -1.0, 1.0)
@@ -281,6 +257,32 @@ class ICPResult:
     converged: bool
 
 
+def _point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, damping: float,
+                         degeneracy_ratio: float) -> tuple[np.ndarray, float, float]:
+    """One Gauss-Newton step of point-to-plane ICP on pairs (p_i, q_i, n_i).
+
+    Returns the (4, 4) step, the RMS residual before it and the step's size (m + rad).
+    """
+    # linearise about the centroid, rotation scaled by the cloud's radius, so that the six
+    # unknowns share units (metres) and their eigenvalues are comparable
+    centre = p.mean(axis=0)
+    radius = float(np.sqrt(np.mean(np.sum((p - centre) ** 2, axis=1)))) + 1e-9
+    a = np.hstack([np.cross(p - centre, n) / radius, n])  # (k, 6)
+    b = -np.einsum("ij,ij->i", p - q, n)
+    rmse = float(np.sqrt(np.mean(b**2)))
+    # degeneracy-aware solve (Zhang et al. 2016): no update along directions the overlap
+    # does not constrain (sliding along a plane, turning a cylinder), plus damping
+    evals, evecs = np.linalg.eigh(a.T @ a)
+    keep = evals > degeneracy_ratio * evals[-1]
+    inv = np.where(keep, 1.0 / (evals + damping * evals[-1]), 0.0)
+    x = evecs @ (inv * (evecs.T @ (a.T @ b)))
+    omega, t = x[:3] / radius, x[3:]
+    step = np.eye(4)
+    step[:3, :3] = _rotation_from_vector(omega)
+    step[:3, 3] = centre - step[:3, :3] @ centre + t
+    return step, rmse, float(np.linalg.norm(omega) + np.linalg.norm(t))
+
+
 def icp_point_to_plane(
     source: np.ndarray,
     target: np.ndarray,
@@ -321,15 +323,15 @@ def icp_point_to_plane(
     -------
     ICPResult
     """
-    src = _as_points(source, "source")
-    tgt = _as_points(target, "target")
-    nrm = _as_points(target_normals, "target_normals")
+    src = as_points(source, "source", min_count=1)
+    tgt = as_points(target, "target", min_count=1)
+    nrm = as_points(target_normals, "target_normals", min_count=1)
     if nrm.shape != tgt.shape:
         raise ValueError("target_normals must have the shape of target")
-    transform = np.eye(4) if init is None else _as_transform(init, "init").copy()
+    transform = np.eye(4) if init is None else as_transform(init, "init").copy()
     src_n = None
     if source_normals is not None:
-        src_n = _as_points(source_normals, "source_normals")
+        src_n = as_points(source_normals, "source_normals")
         if src_n.shape != src.shape:
             raise ValueError("source_normals must have the shape of source")
     cos_max = float(np.cos(max_normal_angle))
@@ -346,26 +348,10 @@ def icp_point_to_plane(
         inlier_fraction = float(ok.mean())
         if ok.sum() < 6:
             break
-        p, q, n = moved[ok], tgt[idx[ok]], nrm[idx[ok]]
-        # linearise about the centroid, rotation scaled by the cloud's radius, so that the six
-        # unknowns share units (metres) and their eigenvalues are comparable
-        centre = p.mean(axis=0)
-        radius = float(np.sqrt(np.mean(np.sum((p - centre) ** 2, axis=1)))) + 1e-9
-        a = np.hstack([np.cross(p - centre, n) / radius, n])  # (k, 6)
-        b = -np.einsum("ij,ij->i", p - q, n)
-        rmse = float(np.sqrt(np.mean(b**2)))
-        # degeneracy-aware solve (Zhang et al. 2016): no update along directions the overlap
-        # does not constrain (sliding along a plane, turning a cylinder), plus damping
-        evals, evecs = np.linalg.eigh(a.T @ a)
-        keep = evals > degeneracy_ratio * evals[-1]
-        inv = np.where(keep, 1.0 / (evals + damping * evals[-1]), 0.0)
-        x = evecs @ (inv * (evecs.T @ (a.T @ b)))
-        omega, t = x[:3] / radius, x[3:]
-        step = np.eye(4)
-        step[:3, :3] = _rotation_from_vector(omega)
-        step[:3, 3] = centre - step[:3, :3] @ centre + t
+        step, rmse, size = _point_to_plane_step(moved[ok], tgt[idx[ok]], nrm[idx[ok]],
+                                                damping, degeneracy_ratio)
         transform = step @ transform
-        if np.linalg.norm(omega) + np.linalg.norm(t) < tolerance:
+        if size < tolerance:
             converged = True
             break
     return ICPResult(transform, rmse, inlier_fraction, it, converged)
@@ -398,23 +384,76 @@ def _rotation_angle(rot: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1.0, 1.0)))
 
 
+def _icp_refine(cloud: np.ndarray, model: np.ndarray, model_normals: np.ndarray,
+                s: FusionSettings) -> tuple[np.ndarray, bool, dict[str, float]]:
+    """ICP of one frame's cloud onto the model; returns (correction, accepted, log entry).
+
+    A correction is accepted only when it lowers the point-to-plane RMS residual by at least
+    ``icp_min_improvement``, stays within ``icp_max_translation`` and ``icp_max_rotation`` and
+    has >= 30 % inliers: with exact poses ICP can only slide along weakly constrained
+    directions.
+    """
+    src = voxel_downsample(cloud, s.voxel_size)[0]
+    res = icp_point_to_plane(src, model, model_normals,
+                             source_normals=estimate_normals(src, s.normal_k),
+                             max_iterations=s.icp_iterations, max_distance=s.icp_max_distance)
+    t = res.target_from_source
+    tree = cKDTree(model)
+    rmse_before, _ = point_to_plane_residual(src, tree, model_normals, np.eye(4),
+                                             s.icp_max_distance)
+    rmse_after, inliers_after = point_to_plane_residual(src, tree, model_normals, t,
+                                                        s.icp_max_distance)
+    accept = (rmse_after <= (1.0 - s.icp_min_improvement) * rmse_before
+              and np.linalg.norm(t[:3, 3]) <= s.icp_max_translation
+              and _rotation_angle(t[:3, :3]) <= s.icp_max_rotation
+              and res.inlier_fraction >= 0.3)
+    log = {"accepted": float(accept), "rmse_before_m": rmse_before,
+           "rmse_after_m": rmse_after, "inlier_fraction": inliers_after,
+           "translation_m": float(np.linalg.norm(t[:3, 3])),
+           "rotation_rad": _rotation_angle(t[:3, :3])}
+    return t, bool(accept), log
+
+
+def _check_fusion_input(clouds_in_object: Sequence[np.ndarray],
+                        camera_centres_in_object: np.ndarray) -> tuple[list[np.ndarray],
+                                                                       np.ndarray]:
+    clouds = [as_points(c, f"clouds_in_object[{i}]") for i, c in enumerate(clouds_in_object)]
+    centres = np.asarray(camera_centres_in_object, dtype=np.float64)
+    if centres.shape != (len(clouds), 3):
+        raise invalid("camera_centres_in_object",
+                      f"must have shape ({len(clouds)}, 3), got {centres.shape}")
+    if not np.all(np.isfinite(centres)):
+        raise invalid("camera_centres_in_object", "contains NaN or inf")
+    total = sum(len(c) for c in clouds)
+    if total < 3:
+        raise invalid("clouds_in_object", f"hold {total} points in total; need >= 3")
+    return clouds, centres
+
+
+def _finish_fusion(aligned: list[np.ndarray], view_dirs: list[np.ndarray],
+                   s: FusionSettings) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """Downsample, drop outliers and orient normals of the aligned clouds."""
+    points = np.concatenate(aligned)
+    views = np.concatenate(view_dirs)
+    n_raw = len(points)
+    points, views = voxel_downsample(points, s.voxel_size, views)
+    n_down = len(points)
+    keep = statistical_outlier_mask(points, s.outlier_k, s.outlier_std_ratio)
+    points, views = points[keep], views[keep]
+    if len(points) < 3:
+        raise ValueError("fewer than 3 points survive downsampling and outlier removal")
+    views /= np.maximum(np.linalg.norm(views, axis=1, keepdims=True), 1e-12)
+    normals = orient_normals(estimate_normals(points, s.normal_k), views)
+    return points, normals, {"raw": int(n_raw), "downsampled": int(n_down),
+                             "inliers": int(len(points))}
+
+
 def fuse_clouds(
     clouds_in_object: Sequence[np.ndarray],
     camera_centres_in_object: np.ndarray,
+    settings: FusionSettings | None = None,
     *,
-    voxel_size: float = 0.002,
-    icp: bool = False,
-    icp_iterations: int = 20,
-    icp_max_distance: float = 0.01,
-    icp_max_translation: float = 0.02,
-    icp_max_rotation: float = 0.2,
-    icp_min_improvement: float = 0.2,
     icp_frames: Sequence[int] | None = None,
-    icp_gate_distance: float | None = None,
-    icp_gate_share: float = 0.3,
-    outlier_k: int = 20,
-    outlier_std_ratio: float = 2.0,
-    normal_k: int = 20,
 ) -> FusedCloud:
     """Fuse per-frame clouds already expressed in the object frame.
 
@@ -422,41 +461,25 @@ def fuse_clouds(
     ----------
     clouds_in_object : sequence of F arrays (n_i, 3), metres (empty frames allowed)
     camera_centres_in_object : (F, 3), optical centre of the camera of each frame, metres
-    voxel_size : float, metres
-    icp : bool
-        Refine each frame against the model fused so far (frame 0 is the reference), with
-        point-to-plane ICP. A correction is kept only when it lowers the point-to-plane RMS
-        residual by at least ``icp_min_improvement`` (share), stays within
-        ``icp_max_translation`` (m) and ``icp_max_rotation`` (rad) and has >= 30 % inliers:
-        with exact poses ICP can only slide along weakly constrained directions.
-    icp_frames : indices of the frames to refine (default: all but the first)
-    icp_gate_distance : float, optional, metres
-    icp_gate_share : float
-        A refined frame of which less than ``icp_gate_share`` of the points lie within
-        ``icp_gate_distance`` of the model after ICP is left out (``FusedCloud.dropped_frames``):
-        e.g. a view taken before the object moved. (A share, not the median: the frame may
-        also see parts the model lacks.)
-    outlier_k, outlier_std_ratio : statistical outlier removal (see statistical_outlier_mask)
-    normal_k : neighbours for PCA normals
+    settings : FusionSettings
+        Each frame in ``icp_frames`` is refined against the model fused so far
+        (frame 0 is the reference) by point-to-plane ICP (see :func:`_icp_refine`); a refined
+        frame of which less than ``icp_gate_share`` of the points lie within
+        ``icp_gate_distance`` of the model afterwards is left out
+        (``FusedCloud.dropped_frames``): e.g. a view taken before the object moved. (A share,
+        not the median: the frame may also see parts the model lacks.)
+    icp_frames : indices of the frames to refine by ICP (default: every frame when
+        ``settings.icp``, else none; the first frame with points is the reference)
 
     Returns
     -------
     FusedCloud
     """
-    clouds = [_as_points(c, f"clouds_in_object[{i}]", True) for i, c in enumerate(clouds_in_object)]
-    centres = np.asarray(camera_centres_in_object, dtype=np.float64)
-    if centres.shape != (len(clouds), 3):
-        raise ValueError(
-            f"camera_centres_in_object must have shape ({len(clouds)}, 3), got {centres.shape}"
-        )
-    if not np.all(np.isfinite(centres)):
-        raise ValueError("camera_centres_in_object contains NaN or inf")
-    if not (np.isfinite(voxel_size) and voxel_size > 0):
-        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
-    counts = np.array([len(c) for c in clouds], dtype=np.int64)
-    if counts.sum() < 3:
-        raise ValueError(f"clouds_in_object hold {counts.sum()} points in total; need >= 3")
-
+    s = settings or FusionSettings()
+    clouds, centres = _check_fusion_input(clouds_in_object, camera_centres_in_object)
+    if icp_frames is None:
+        icp_frames = range(len(clouds)) if s.icp else ()
+    refine = {int(i) for i in icp_frames}
     corrections = np.repeat(np.eye(4)[None], len(clouds), axis=0)
     icp_log: list[dict[str, float]] = []
     aligned: list[np.ndarray] = []
@@ -467,78 +490,31 @@ def fuse_clouds(
     for i, cloud in enumerate(clouds):
         if len(cloud) == 0:
             continue
-        refine = icp_frames is None or i in set(icp_frames)
-        if icp and refine and model is not None and len(model) >= 20 and len(cloud) >= 20:
-            src = voxel_downsample(cloud, voxel_size)[0]
-            res = icp_point_to_plane(
-                src,
-                model,
-                model_normals,
-                source_normals=estimate_normals(src, normal_k),
-                max_iterations=icp_iterations,
-                max_distance=icp_max_distance,
-            )
-            t = res.target_from_source
-            tree = cKDTree(model)
-            rmse_before, _ = point_to_plane_residual(src, tree, model_normals, np.eye(4),
-                                                     icp_max_distance)
-            rmse_after, inliers_after = point_to_plane_residual(src, tree, model_normals, t,
-                                                                icp_max_distance)
-            accept = (
-                rmse_after <= (1.0 - icp_min_improvement) * rmse_before
-                and np.linalg.norm(t[:3, 3]) <= icp_max_translation
-                and _rotation_angle(t[:3, :3]) <= icp_max_rotation
-                and res.inlier_fraction >= 0.3
-            )
-            icp_log.append(
-                {
-                    "frame": float(i),
-                    "accepted": float(accept),
-                    "rmse_before_m": rmse_before,
-                    "rmse_after_m": rmse_after,
-                    "inlier_fraction": inliers_after,
-                    "translation_m": float(np.linalg.norm(t[:3, 3])),
-                    "rotation_rad": _rotation_angle(t[:3, :3]),
-                }
-            )
+        if (i in refine and model is not None and model_normals is not None
+                and len(model) >= 20 and len(cloud) >= 20):
+            t, accept, log = _icp_refine(cloud, model, model_normals, s)
+            icp_log.append({"frame": float(i), **log})
             if accept:
                 corrections[i] = t
                 cloud = transform_points(t, cloud)
-            if icp_gate_distance is not None:
-                near = float(np.mean(cKDTree(model).query(cloud)[0] <= icp_gate_distance))
-                icp_log[-1]["share_near_model"] = near
-                if near < icp_gate_share:
-                    icp_log[-1]["dropped"] = 1.0
-                    dropped.append(i)
-                    continue
+            near = float(np.mean(cKDTree(model).query(cloud)[0] <= s.icp_gate_distance))
+            icp_log[-1]["share_near_model"] = near
+            if near < s.icp_gate_share:
+                icp_log[-1]["dropped"] = 1.0
+                dropped.append(i)
+                continue
         centre = transform_points(corrections[i], centres[i][None])[0]
         d = centre - cloud
         view_dirs.append(d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12))
         aligned.append(cloud)
-        if icp:
-            model = voxel_downsample(np.concatenate(aligned), voxel_size)[0]
-            model_normals = estimate_normals(model, normal_k) if len(model) >= 3 else None
-
-    points = np.concatenate(aligned)
-    views = np.concatenate(view_dirs)
-    n_raw = len(points)
-    points, views = voxel_downsample(points, voxel_size, views)
-    n_down = len(points)
-    keep = statistical_outlier_mask(points, outlier_k, outlier_std_ratio)
-    points, views = points[keep], views[keep]
-    if len(points) < 3:
-        raise ValueError("fewer than 3 points survive downsampling and outlier removal")
-    views /= np.maximum(np.linalg.norm(views, axis=1, keepdims=True), 1e-12)
-    normals = orient_normals(estimate_normals(points, normal_k), views)
-    return FusedCloud(
-        points_in_object=points,
-        normals_in_object=normals,
-        icp_corrections=corrections,
-        points_per_frame=counts,
-        icp=icp_log,
-        counts={"raw": int(n_raw), "downsampled": int(n_down), "inliers": int(len(points))},
-        dropped_frames=dropped,
-    )
+        if refine:
+            model = voxel_downsample(np.concatenate(aligned), s.voxel_size)[0]
+            model_normals = estimate_normals(model, s.normal_k) if len(model) >= 3 else None
+    points, normals, counts = _finish_fusion(aligned, view_dirs, s)
+    return FusedCloud(points_in_object=points, normals_in_object=normals,
+                      icp_corrections=corrections,
+                      points_per_frame=np.array([len(c) for c in clouds], dtype=np.int64),
+                      icp=icp_log, counts=counts, dropped_frames=dropped)
 
 
 def fuse_frames(
@@ -546,9 +522,9 @@ def fuse_frames(
     intrinsics: Any,
     object_from_camera: Sequence[np.ndarray] | np.ndarray,
     masks: Sequence[np.ndarray | None] | None = None,
+    settings: FusionSettings | None = None,
     *,
     max_depth: float = np.inf,
-    **fuse_options: Any,
 ) -> FusedCloud:
     """Fuse depth images taken by cameras at known poses in the object frame.
 
@@ -558,9 +534,8 @@ def fuse_frames(
     intrinsics : one intrinsics (fx, fy, cx, cy attributes or (3, 3) K) or a sequence of F
     object_from_camera : (F, 4, 4) camera poses in the object frame
     masks : sequence of F (H, W) bool (True = object pixel) or None entries, optional
+    settings : FusionSettings, passed to :func:`fuse_clouds`
     max_depth : float, metres
-    **fuse_options
-        Passed to :func:`fuse_clouds` (voxel_size, icp, outlier_k, ...).
 
     Returns
     -------
@@ -569,76 +544,65 @@ def fuse_frames(
     depths = list(depths)
     poses = np.asarray(object_from_camera, dtype=np.float64)
     if poses.shape != (len(depths), 4, 4):
-        raise ValueError(
-            f"object_from_camera must have shape ({len(depths)}, 4, 4), got {poses.shape}"
-        )
+        raise invalid("object_from_camera",
+                      f"must have shape ({len(depths)}, 4, 4), got {poses.shape}")
     if len(depths) == 0:
-        raise ValueError("depths must hold at least one frame")
-    if masks is None:
-        masks = [None] * len(depths)
-    masks = list(masks)
+        raise invalid("depths", "must hold at least one frame")
+    masks = [None] * len(depths) if masks is None else list(masks)
     if len(masks) != len(depths):
-        raise ValueError(f"masks has {len(masks)} entries, depths has {len(depths)}")
+        raise invalid("masks", f"has {len(masks)} entries, depths has {len(depths)}")
     if isinstance(intrinsics, list | tuple) and len(intrinsics) == len(depths):
         intr = list(intrinsics)
     else:
         intr = [intrinsics] * len(depths)
     clouds, centres = [], []
     for i, (depth, mask) in enumerate(zip(depths, masks, strict=True)):
-        pose = _as_transform(poses[i], f"object_from_camera[{i}]")
+        pose = as_transform(poses[i], f"object_from_camera[{i}]")
         clouds.append(transform_points(pose, backproject(depth, intr[i], mask, max_depth)))
         centres.append(pose[:3, 3])
-    return fuse_clouds(clouds, np.array(centres), **fuse_options)
+    return fuse_clouds(clouds, np.array(centres), settings)
 
 
 # ----------------------------------------------------------------------------- meshing
 
 
 def trim_surface(
-    mesh: trimesh.Trimesh,
-    points: np.ndarray,
-    trim: str = "distance",
-    *,
-    trim_distance: float = 0.02,
-    trim_density_quantile: float = 0.02,
-    keep_largest_component: bool = True,
+    mesh: trimesh.Trimesh, points: np.ndarray, settings: MeshingSettings | None = None
 ) -> trimesh.Trimesh:
     """Remove low-support surface from a Poisson mesh (see :func:`poisson_reconstruct`).
 
     Parameters
     ----------
-    mesh : trimesh.Trimesh; for "density", ``vertex_attributes["density"]`` is required
+    mesh : trimesh.Trimesh; for ``trim="density"``, ``vertex_attributes["density"]`` is required
     points : (n, 3) the input points, metres
-    trim : {"distance", "density", "none"}
-    trim_distance : metres; faces whose vertices all lie farther from every point are removed
-    trim_density_quantile : share; faces touching a vertex below this density quantile go
-    keep_largest_component : keep only the connected component of largest area
+    settings : MeshingSettings
+        ``trim`` ("distance": faces whose vertices all lie farther than ``trim_distance`` from
+        every point go; "density": faces touching a vertex below the
+        ``trim_density_quantile`` density quantile go; "none"), ``keep_largest_component``.
 
     Returns
     -------
     trimesh.Trimesh, a new mesh (``mesh`` is not modified)
     """
-    p = _as_points(points, "points")
-    if trim not in ("distance", "density", "none"):
-        raise ValueError(f"trim must be 'distance', 'density' or 'none', got {trim!r}")
+    s = settings or MeshingSettings()
+    p = as_points(points, "points", min_count=1)
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     density = mesh.vertex_attributes.get("density")
-    if trim == "distance":
+    if s.trim == "distance":
         dist, _ = cKDTree(p).query(vertices)
-        far = dist > trim_distance
-        faces = faces[~far[faces].all(axis=1)]
-    elif trim == "density":
+        faces = faces[~(dist > s.trim_distance)[faces].all(axis=1)]
+    elif s.trim == "density":
         if density is None:
-            raise ValueError("mesh has no vertex_attributes['density'] for trim='density'")
+            raise invalid("mesh", "has no vertex_attributes['density'] for trim='density'")
         density = np.asarray(density, dtype=np.float64)
-        low = density < np.quantile(density, trim_density_quantile)
+        low = density < np.quantile(density, s.trim_density_quantile)
         faces = faces[~low[faces].any(axis=1)]
     attrs = {} if density is None else {"density": np.asarray(density, dtype=np.float64)}
     out = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_attributes=attrs,
                           process=False)
     out.remove_unreferenced_vertices()
-    if keep_largest_component and len(out.faces):
+    if s.keep_largest_component and len(out.faces):
         parts = out.split(only_watertight=False)
         if len(parts) > 1:
             out = max(parts, key=lambda m: m.area)
@@ -648,36 +612,44 @@ def trim_surface(
     return out
 
 
+def _screened_poisson(p: np.ndarray, unit_normals: np.ndarray, s: MeshingSettings,
+                      threads: int) -> trimesh.Trimesh:
+    """pymeshlab's screened Poisson on oriented points; density in the vertex attributes."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=p, v_normals_matrix=unit_normals))
+    ms.generate_surface_reconstruction_screened_poisson(
+        depth=int(s.poisson_depth), scale=float(s.poisson_scale),
+        samplespernode=float(s.poisson_samples_per_node),
+        pointweight=float(s.poisson_point_weight), preclean=False, threads=int(threads))
+    out = ms.current_mesh()
+    vertices = np.asarray(out.vertex_matrix(), dtype=np.float64)
+    faces = np.asarray(out.face_matrix(), dtype=np.int64)
+    density = (np.asarray(out.vertex_scalar_array(), dtype=np.float64)
+               if out.has_vertex_scalar() else np.zeros(len(vertices)))
+    if len(faces) == 0:
+        raise ValueError("Poisson reconstruction produced an empty mesh")
+    return trimesh.Trimesh(vertices=vertices, faces=faces,
+                           vertex_attributes={"density": density}, process=False)
+
+
 def poisson_reconstruct(
     points: np.ndarray,
     normals: np.ndarray,
+    settings: MeshingSettings | None = None,
     *,
-    depth: int = 8,
-    scale: float = 1.1,
-    samples_per_node: float = 1.5,
-    point_weight: float = 4.0,
-    trim: str = "distance",
-    trim_distance: float = 0.02,
-    trim_density_quantile: float = 0.02,
-    keep_largest_component: bool = True,
     threads: int = 1,
 ) -> trimesh.Trimesh:
-    """Screened Poisson surface reconstruction (Kazhdan & Hoppe 2013) via pymeshlab.
+    """Screened Poisson surface reconstruction (Kazhdan & Hoppe 2013) via pymeshlab, trimmed.
 
     Parameters
     ----------
-    points : (n, 3) float, metres
+    points : (n, 3) float, metres, n >= 10
     normals : (n, 3) float, outward (towards the observing camera) normals
-    depth : int, octree depth (cell ~ scale * extent / 2**depth)
-    scale, samples_per_node, point_weight : MeshLab's ``scale``, ``samplespernode``,
-        ``pointweight`` (screening weight)
-    trim : {"distance", "density", "none"}
-        Low-support surface removal: "distance" drops faces whose vertices are all farther than
-        ``trim_distance`` (m) from every input point; "density" drops vertices whose Poisson
-        density (MeshLab stores it in the vertex quality) is below the
-        ``trim_density_quantile`` quantile; "none" keeps the closed surface.
-    keep_largest_component : bool
-        Keep only the connected component with the largest area after trimming.
+    settings : MeshingSettings
+        Octree depth, scale, samples per node, screening weight, and the trimming of
+        :func:`trim_surface` (``trim="none"`` keeps the closed surface).
     threads : int, Poisson solver threads
 
     Returns
@@ -686,55 +658,34 @@ def poisson_reconstruct(
         Reconstruction in the points' frame; ``vertex_attributes["density"]`` holds the
         Poisson density and ``metadata["poisson"]`` the parameters used.
     """
-    import pymeshlab
-
-    p = _as_points(points, "points")
-    n = _as_points(normals, "normals")
+    s = settings or MeshingSettings()
+    p = as_points(points, "points")
+    n = as_points(normals, "normals")
     if p.shape != n.shape:
-        raise ValueError(f"points {p.shape} and normals {n.shape} differ in shape")
+        raise invalid("normals", f"shape {n.shape} differs from the points' {p.shape}")
     if len(p) < 10:
-        raise ValueError(f"points must hold at least 10 points for Poisson, got {len(p)}")
+        raise invalid("points", f"must hold at least 10 points for Poisson, got {len(p)}")
     norm = np.linalg.norm(n, axis=1)
     if np.any(norm < 1e-9):
-        raise ValueError("normals contains zero vectors")
-    if trim not in ("distance", "density", "none"):
-        raise ValueError(f"trim must be 'distance', 'density' or 'none', got {trim!r}")
-    if not 1 <= int(depth) <= 14:
-        raise ValueError(f"depth must be in [1, 14], got {depth}")
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=p, v_normals_matrix=n / norm[:, None]))
-    ms.generate_surface_reconstruction_screened_poisson(
-        depth=int(depth),
-        scale=float(scale),
-        samplespernode=float(samples_per_node),
-        pointweight=float(point_weight),
-        preclean=False,
-        threads=int(threads),
-    )
-    out = ms.current_mesh()
-    vertices = np.asarray(out.vertex_matrix(), dtype=np.float64)
-    faces = np.asarray(out.face_matrix(), dtype=np.int64)
-    density = (
-        np.asarray(out.vertex_scalar_array(), dtype=np.float64)
-        if out.has_vertex_scalar()
-        else np.zeros(len(vertices))
-    )
-    if len(faces) == 0:
-        raise ValueError("Poisson reconstruction produced an empty mesh")
-    mesh = trimesh.Trimesh(
-        vertices=vertices,
-        faces=faces,
-        vertex_attributes={"density": density},
-        process=False,
-    )
-    mesh = trim_surface(mesh, p, trim, trim_distance=trim_distance,
-                        trim_density_quantile=trim_density_quantile,
-                        keep_largest_component=keep_largest_component)
+        raise invalid("normals", "contains zero vectors")
+    mesh = trim_surface(_screened_poisson(p, n / norm[:, None], s, threads), p, s)
     mesh.metadata["poisson"] = {
-        "depth": int(depth),
-        "scale": float(scale),
-        "samples_per_node": float(samples_per_node),
-        "point_weight": float(point_weight),
-        "trim": trim,
+        "depth": int(s.poisson_depth), "scale": float(s.poisson_scale),
+        "samples_per_node": float(s.poisson_samples_per_node),
+        "point_weight": float(s.poisson_point_weight), "trim": s.trim,
     }
     return mesh
+
+
+def mesh_surface(points: np.ndarray, normals: np.ndarray,
+                 settings: MeshingSettings | None = None) -> tuple[trimesh.Trimesh,
+                                                                   trimesh.Trimesh]:
+    """The closed Poisson surface of fused points and the same surface trimmed.
+
+    Returns
+    -------
+    closed, trimmed : trimesh.Trimesh, in the points' frame
+    """
+    s = settings or MeshingSettings()
+    closed = poisson_reconstruct(points, normals, dataclasses.replace(s, trim="none"))
+    return closed, trim_surface(closed, points, s)

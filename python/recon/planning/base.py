@@ -21,17 +21,16 @@ from typing import Any
 
 import numpy as np
 
+from recon.spatial import damped_least_squares, skew
+from recon.validation import as_array, as_transform
+
 __all__ = [
-    "PLANNERS",
     "GraspPlan",
     "PlanResult",
     "Planner",
+    "TaskSettings",
     "TransitionProblem",
-    "get_planner",
 ]
-
-#: Names accepted by :func:`get_planner`.
-PLANNERS: tuple[str, ...] = ("recon-aware", "rotate-180", "direct")
 
 #: Length scale used to make SQP residuals well conditioned: positions enter the costs and
 #: constraints in centimetres (a 1 cm error costs 1).
@@ -39,6 +38,20 @@ POSITION_SCALE = 0.01
 
 #: Radians a measured start configuration may lie outside the joint limits (it is clipped).
 LIMIT_SLACK = 0.02
+
+
+@dataclass(frozen=True)
+class TaskSettings:
+    """The pick-and-place task (config section ``[task]``).
+
+    Attributes
+    ----------
+    goal_position_in_world : (3,) float, metres
+        Where the carried object's centroid must end (``TransitionProblem``'s goal): to the
+        side of the table centre, above it.
+    """
+
+    goal_position_in_world: tuple[float, float, float] = (0.62, -0.45, 0.05)
 
 
 # --------------------------------------------------------------------------------------------
@@ -113,32 +126,6 @@ class PlanResult:
     extras: dict[str, Any] = field(default_factory=dict)
 
 
-def _as_array(value: Any, name: str, shape: tuple[int | None, ...]) -> np.ndarray:
-    """Convert ``value`` to a finite float64 array of ``shape`` (None = any) or raise."""
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a float array of shape {shape}") from exc
-    if arr.ndim != len(shape) or any(
-        s is not None and s != d for s, d in zip(shape, arr.shape, strict=True)
-    ):
-        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return arr
-
-
-def check_pose(value: Any, name: str) -> np.ndarray:
-    """Validate a (4, 4) rigid transform and return it as float64."""
-    pose = _as_array(value, name, (4, 4))
-    rot = pose[:3, :3]
-    if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-5) or abs(np.linalg.det(rot) - 1) > 1e-5:
-        raise ValueError(f"{name} must be a rigid transform (orthonormal rotation, det +1)")
-    if not np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0]):
-        raise ValueError(f"{name} must have last row [0, 0, 0, 1]")
-    return pose
-
-
 @dataclass
 class TransitionProblem:
     """Inputs of a transition plan from the grasp to the goal (Eq. 13-16, Alg. 2).
@@ -195,11 +182,11 @@ class TransitionProblem:
             if not hasattr(self.kin, attr):
                 raise ValueError(f"kin must implement the BaxterKinematics interface ({attr})")
         n = int(np.asarray(self.kin.lower).shape[0])
-        self.q_start = _as_array(self.q_start, "q_start", (n,))
-        self.goal_position_in_world = _as_array(
+        self.q_start = as_array(self.q_start, "q_start", (n,))
+        self.goal_position_in_world = as_array(
             self.goal_position_in_world, "goal_position_in_world", (3,)
         )
-        self.world_from_camera = check_pose(self.world_from_camera, "world_from_camera")
+        self.world_from_camera = as_transform(self.world_from_camera, "world_from_camera")
         lower, upper = np.asarray(self.kin.lower), np.asarray(self.kin.upper)
         # measured joints can sit a hair outside the limits: clip up to LIMIT_SLACK
         if np.any(self.q_start < lower - LIMIT_SLACK) or np.any(self.q_start > upper + LIMIT_SLACK):
@@ -210,11 +197,11 @@ class TransitionProblem:
                 self.kin.gripper_pose(self.q_start), dtype=np.float64
             )
         else:
-            self.world_from_gripper_at_grasp = check_pose(
+            self.world_from_gripper_at_grasp = as_transform(
                 self.world_from_gripper_at_grasp, "world_from_gripper_at_grasp"
             )
         if self.object_centroid_in_object is not None:
-            self.object_centroid_in_object = _as_array(
+            self.object_centroid_in_object = as_array(
                 self.object_centroid_in_object, "object_centroid_in_object", (3,)
             )
         else:
@@ -245,7 +232,11 @@ class TransitionProblem:
 
 
 class Planner(abc.ABC):
-    """A transition planner: ``plan(problem, seed) -> PlanResult``, deterministic per seed."""
+    """A transition planner: ``plan(problem, seed) -> PlanResult``, deterministic per seed.
+
+    Planners are looked up by name in :mod:`recon.planning.registry`; one from another package
+    registers there (or through the ``recon.planners`` entry-point group).
+    """
 
     name: str = ""
 
@@ -254,39 +245,9 @@ class Planner(abc.ABC):
         """Plan a joint trajectory from ``problem.q_start`` to the goal."""
 
 
-def get_planner(name: str, **overrides: Any) -> Planner:
-    """Return a planner by name with the paper's defaults, overridden by keyword.
-
-    Parameters
-    ----------
-    name : {"recon-aware", "rotate-180", "direct"}
-    **overrides
-        Fields of the planner's settings dataclass (``ReconAwareSettings``,
-        ``TransitionSettings`` ...), e.g. ``n_orientations=20``.
-
-    Raises
-    ------
-    ValueError
-        Unknown ``name`` or unknown override.
-    """
-    from .baselines import DirectPlanner, Rotate180Planner
-    from .cem import ReconAwarePlanner
-
-    table = {"recon-aware": ReconAwarePlanner, "rotate-180": Rotate180Planner,
-             "direct": DirectPlanner}
-    if name not in table:
-        raise ValueError(f"name must be one of {PLANNERS}, got {name!r}")
-    return table[name](**overrides)
-
-
 # --------------------------------------------------------------------------------------------
 # kinematic helpers
 # --------------------------------------------------------------------------------------------
-def skew(v: np.ndarray) -> np.ndarray:
-    """(3, 3) cross-product matrix of v."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def point_jacobian(jac: np.ndarray, origin: np.ndarray, point: np.ndarray) -> np.ndarray:
     """(3, n) Jacobian of a point rigidly attached to a frame with Jacobian ``jac`` (6, n).
 
@@ -434,7 +395,6 @@ class KinCache:
             poses = self.poses_batch(qs)
             return qs, np.linalg.norm(poses[:, :3, 3] - targets[:, :3, 3], axis=1)
         w = np.array([1.0, 1.0, 1.0, rotation_weight, rotation_weight, rotation_weight])
-        eye = np.eye(6)[None]
         for _ in range(iterations):
             poses, jacs = self.model.frames(qs)
             e_p = targets[:, :3, 3] - poses[:, :3, 3]
@@ -442,9 +402,7 @@ class KinCache:
             e_r = 0.5 * np.cross(poses[:, :3, :3].transpose(0, 2, 1),
                                  targets[:, :3, :3].transpose(0, 2, 1)).sum(axis=1)
             err = np.concatenate([e_p, e_r], axis=1) * w[None]
-            jw = jacs * w[None, :, None]
-            jjt = jw @ jw.transpose(0, 2, 1) + 1e-4 * eye
-            step = np.einsum("bji,bj->bi", jw, np.linalg.solve(jjt, err[..., None])[..., 0])
+            step = damped_least_squares(jacs * w[None, :, None], err, 1e-4)
             norm = np.linalg.norm(step, axis=1, keepdims=True)
             step *= np.minimum(1.0, 0.3 / np.maximum(norm, 1e-12))
             qs = np.clip(qs + step, self.lower, self.upper)

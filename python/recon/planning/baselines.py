@@ -18,10 +18,12 @@ from __future__ import annotations
 import abc
 import dataclasses
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from recon.settings import check_positive
 
 from .base import (
     Planner,
@@ -30,15 +32,15 @@ from .base import (
     blas_single_thread,
     interpolate_joints,
 )
-from .cost import EmptySurfaceError, ReconstructionScorer
-from .transition import TransitionModel, TransitionSettings, apply_overrides
+from .cost import CostSettings, EmptySurfaceError, ReconstructionScorer
+from .transition import TransitionModel, TransitionSettings
 
 __all__ = ["BaselineSettings", "DirectPlanner", "Rotate180Planner"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class BaselineSettings:
-    """Parameters of the baselines.
+    """Parameters of the baselines (config section ``[baselines]``).
 
     Attributes
     ----------
@@ -46,37 +48,32 @@ class BaselineSettings:
         Waypoints of the wrist turn (rotate-180).
     turn_angle : float
         Wrist turn, radians (pi).
-    max_points, substeps : int
-        Scoring parameters, as in ``ReconAwareSettings`` (used only to report the entropy).
     """
 
     n_rotate: int = 4
     turn_angle: float = np.pi
-    max_points: int = 256
-    substeps: int = 1
-    transition: TransitionSettings = field(default_factory=TransitionSettings)
 
-
-def _split_overrides(settings: BaselineSettings, overrides: dict[str, Any], name: str) -> None:
-    own = {k: v for k, v in overrides.items()
-           if k in BaselineSettings.__dataclass_fields__ and k != "transition"}
-    rest = {k: v for k, v in overrides.items() if k not in own}
-    if "transition" in rest:
-        settings.transition = rest.pop("transition")
-    apply_overrides(settings, own, name)
-    # recon-aware-only settings are accepted and ignored so one override dict fits all
-    from .cem import ReconAwareSettings
-
-    ignored = set(ReconAwareSettings.__dataclass_fields__) - set(
-        BaselineSettings.__dataclass_fields__)
-    apply_overrides(settings.transition, {k: v for k, v in rest.items() if k not in ignored},
-                    f"{name}/transition")
+    def __post_init__(self) -> None:
+        check_positive(self, "n_rotate", "turn_angle")
 
 
 class _Baseline(Planner):
-    def __init__(self, **overrides: Any) -> None:
-        self.settings = BaselineSettings()
-        _split_overrides(self.settings, overrides, self.name)
+    """Shared parts of the baselines: the transition SQP and the entropy they report.
+
+    Parameters
+    ----------
+    transition : TransitionSettings
+    cost : CostSettings
+        Only to report the entropy of the chosen trajectory (same as recon-aware's).
+    baselines : BaselineSettings
+    """
+
+    def __init__(self, transition: TransitionSettings | None = None,
+                 cost: CostSettings | None = None,
+                 baselines: BaselineSettings | None = None) -> None:
+        self.transition = transition or TransitionSettings()
+        self.cost = cost or CostSettings()
+        self.settings = baselines or BaselineSettings()
 
     def plan(self, problem: TransitionProblem, seed: int = 0) -> PlanResult:
         """Plan; deterministic (``seed`` is unused: SLSQP from IK is deterministic)."""
@@ -90,8 +87,7 @@ class _Baseline(Planner):
     def _score(self, problem: TransitionProblem, traj: np.ndarray) -> tuple[float, np.ndarray,
                                                                              dict[str, Any]]:
         try:
-            scorer = ReconstructionScorer(problem, self.settings.max_points,
-                                          self.settings.substeps)
+            scorer = ReconstructionScorer(problem, self.cost)
         except (EmptySurfaceError, ValueError) as exc:
             return float("nan"), np.zeros(0, dtype=np.int64), {"score_error": str(exc)}
         sc = scorer.score(traj[None], with_vertices=True)
@@ -126,10 +122,10 @@ class DirectPlanner(_Baseline):
 
     def _plan(self, problem: TransitionProblem) -> PlanResult:
         t0 = time.perf_counter()
-        bad = _goal_in_cone(problem, self.settings.transition.cone_margin)
+        bad = _goal_in_cone(problem, self.transition.cone_margin)
         if bad:
             return self._fail(problem, bad, t0)
-        model = TransitionModel(problem, self.settings.transition)
+        model = TransitionModel(problem, self.transition)
         sol = model.solve(goal_rotation=None)
         if not sol.success:
             return self._fail(problem, f"infeasible goal: {sol.reason}", t0)
@@ -144,7 +140,7 @@ class Rotate180Planner(_Baseline):
     def _plan(self, problem: TransitionProblem) -> PlanResult:
         t0 = time.perf_counter()
         s = self.settings
-        bad = _goal_in_cone(problem, s.transition.cone_margin)
+        bad = _goal_in_cone(problem, self.transition.cone_margin)
         if bad:
             return self._fail(problem, bad, t0)
         kin = problem.kin
@@ -165,8 +161,8 @@ class Rotate180Planner(_Baseline):
             q_turned[j] += turn
             rot = interpolate_joints(q0, q_turned, s.n_rotate)
             rot_problem = dataclasses.replace(problem, q_start=q_turned)
-            model = TransitionModel(rot_problem, s.transition)
-            ok, why = TransitionModel(problem, s.transition).check(rot, check_goal=False)
+            model = TransitionModel(rot_problem, self.transition)
+            ok, why = TransitionModel(problem, self.transition).check(rot, check_goal=False)
             if not ok:
                 reason = f"wrist turn {np.degrees(turn):.0f} deg: {why}"
                 continue

@@ -27,21 +27,25 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from sklearn.mixture import GaussianMixture
+
+from recon.settings import check_fraction, check_non_negative, check_positive
 
 from .base import Planner, PlanResult, TransitionProblem, blas_single_thread
-from .cost import EmptySurfaceError, ReconstructionScorer
-from .transition import TransitionModel, TransitionSettings, apply_overrides
+from .cost import CostSettings, EmptySurfaceError, ReconstructionScorer
+from .transition import TransitionModel, TransitionSettings
+
+if TYPE_CHECKING:
+    from sklearn.mixture import GaussianMixture
 
 __all__ = [
     "CEMResult",
     "ReconAwarePlanner",
-    "ReconAwareSettings",
+    "SearchSettings",
     "cross_entropy",
     "fit_gmm",
     "random_rotations",
@@ -49,14 +53,19 @@ __all__ = [
 ]
 
 
-@dataclass
-class ReconAwareSettings:
-    """Parameters of Algorithm 2-3 (paper defaults: N_o = 50, N_c = 2).
+@dataclass(frozen=True)
+class SearchSettings:
+    """Parameters of the cross-entropy search of Algorithms 2-3 (config section ``[search]``).
+
+    Paper defaults: N_o = 50, N_c = 2; the elite threshold gamma_{j+1} is the paper's "1st
+    quantile" of the new set's costs, read as the first quartile (0.25).
 
     Attributes
     ----------
     n_orientations : int
-        N_o: surrogate goals / SQP seeds, and trajectories drawn per CEM iteration.
+        N_o: surrogate goals, i.e. SQP seed trajectories (Alg. 2 lines 2-6).
+    n_samples : int
+        Trajectories drawn from the GMM per CEM iteration (the paper draws N_o).
     n_components : int
         N_c: GMM components.
     reg_covar : float
@@ -72,21 +81,18 @@ class ReconAwareSettings:
     delta : float
         Stop when the worst elite cost is below this (``-inf`` disables).
     max_tries_factor : int
-        Rejection sampling draws at most ``max_tries_factor * n_orientations`` samples.
+        Rejection sampling draws at most ``max_tries_factor * n_samples`` samples.
     min_samples : int
         Fewer accepted samples than this ends the loop.
     surrogate_max_angle : float
         Largest rotation of a surrogate goal from the start orientation, radians (pi =
         uniformly random orientation).
-    max_points : int
-        Candidate points of S_e in the entropy (see :class:`ReconstructionScorer`).
-    substeps : int
-        Poses per segment in the ray casting (1 = the waypoints, as in Alg. 4).
     keep_incumbent_in_elite : bool
         Add the incumbent to every elite set (elitism).
     """
 
     n_orientations: int = 50
+    n_samples: int = 50
     n_components: int = 2
     reg_covar: float = 1e-4
     elite_quantile: float = 0.25
@@ -97,10 +103,13 @@ class ReconAwareSettings:
     max_tries_factor: int = 20
     min_samples: int = 4
     surrogate_max_angle: float = np.pi
-    max_points: int = 256
-    substeps: int = 1
     keep_incumbent_in_elite: bool = True
-    transition: TransitionSettings = field(default_factory=TransitionSettings)
+
+    def __post_init__(self) -> None:
+        check_positive(self, "n_orientations", "n_samples", "n_components", "min_elites",
+                       "max_tries_factor", "min_samples", "surrogate_max_angle")
+        check_non_negative(self, "reg_covar", "max_iterations", "eps_c")
+        check_fraction(self, "elite_quantile")
 
 
 def random_rotations(n: int, max_angle: float, rng: np.random.Generator) -> np.ndarray:
@@ -117,6 +126,8 @@ def random_rotations(n: int, max_angle: float, rng: np.random.Generator) -> np.n
 def fit_gmm(samples: np.ndarray, n_components: int, reg_covar: float,
             rng: np.random.Generator) -> GaussianMixture:
     """Fit a full-covariance GMM by EM to ``samples`` (k, D); components <= k."""
+    from sklearn.mixture import GaussianMixture
+
     x = np.asarray(samples, dtype=np.float64)
     if x.ndim != 2 or len(x) == 0:
         raise ValueError("samples must be a non-empty (k, D) array")
@@ -201,11 +212,24 @@ class CEMResult:
     timings: dict[str, float]
 
 
+def _elite_set(pop: np.ndarray, costs: np.ndarray, gamma: float, best: np.ndarray,
+               settings: SearchSettings) -> np.ndarray:
+    """Alg. 2 lines 8-12: {tau : J(tau) <= gamma} (at least ``min_elites``, best first), plus
+    the incumbent when ``keep_incumbent_in_elite``."""
+    elite_mask = costs <= gamma
+    if elite_mask.sum() < settings.min_elites:
+        order = np.argsort(costs, kind="stable")[: settings.min_elites]
+        elite_mask = np.zeros(len(costs), dtype=bool)
+        elite_mask[order] = True
+    elite = pop[elite_mask]
+    return np.vstack([elite, best[None]]) if settings.keep_incumbent_in_elite else elite
+
+
 def cross_entropy(
     initial: np.ndarray,
     cost_fn: Callable[[np.ndarray], np.ndarray],
     accept: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
-    settings: ReconAwareSettings,
+    settings: SearchSettings,
     rng: np.random.Generator,
     initial_costs: np.ndarray | None = None,
 ) -> CEMResult:
@@ -219,7 +243,7 @@ def cross_entropy(
         ``(k, D) -> (k,)`` costs, lower is better.
     accept : callable
         Projection/rejection used by :func:`sample_gmm_constrained`.
-    settings : ReconAwareSettings
+    settings : SearchSettings
     rng : numpy Generator
     initial_costs : (N,) float64, optional
         Costs of ``initial`` if already known.
@@ -228,7 +252,7 @@ def cross_entropy(
     pop = np.asarray(initial, dtype=np.float64)
     if pop.ndim != 2 or len(pop) == 0:
         raise ValueError("initial must be a non-empty (N, D) array")
-    n = settings.n_orientations
+    n = settings.n_samples
     t0 = time.perf_counter()
     costs = np.asarray(cost_fn(pop) if initial_costs is None else initial_costs, dtype=np.float64)
     t_score += time.perf_counter() - t0
@@ -243,14 +267,7 @@ def cross_entropy(
     sampler_failed_first = False
     stop = "iteration cap"
     for it in range(1, settings.max_iterations + 1):
-        elite_mask = costs <= gamma
-        if elite_mask.sum() < settings.min_elites:
-            order = np.argsort(costs, kind="stable")[: settings.min_elites]
-            elite_mask = np.zeros(len(costs), dtype=bool)
-            elite_mask[order] = True
-        elite = pop[elite_mask]
-        if settings.keep_incumbent_in_elite:
-            elite = np.vstack([elite, best[None]])
+        elite = _elite_set(pop, costs, gamma, best, settings)
         gmm = fit_gmm(elite, settings.n_components, settings.reg_covar, rng)
         t0 = time.perf_counter()
         new, n_rej = sample_gmm_constrained(gmm, n, accept, rng,
@@ -291,23 +308,23 @@ def cross_entropy(
 class ReconAwarePlanner(Planner):
     """Algorithm 2: reconstruction-aware trajectory optimisation (name ``"recon-aware"``).
 
-    Keyword overrides are fields of :class:`ReconAwareSettings` or of
-    :class:`~recon.planning.transition.TransitionSettings`.
+    Parameters
+    ----------
+    transition : TransitionSettings
+        The SQP of the seeds and the constraints every sample must meet (Eq. 13-16).
+    search : SearchSettings
+        The cross-entropy search (Alg. 2-3).
+    cost : CostSettings
+        The entropy cost J = -H(S_c | S_t) and its ray casting (Eq. 17, Alg. 4).
     """
 
     name = "recon-aware"
 
-    def __init__(self, **overrides: Any) -> None:
-        self.settings = ReconAwareSettings()
-        own = {k: v for k, v in overrides.items() if k != "transition"
-               and k in ReconAwareSettings.__dataclass_fields__}
-        rest = {k: v for k, v in overrides.items() if k not in own}
-        if "transition" in rest:
-            self.settings.transition = rest.pop("transition")
-        apply_overrides(self.settings, own, "recon-aware")
-        apply_overrides(self.settings.transition, rest, "recon-aware/transition")
-        if self.settings.n_orientations < 1:
-            raise ValueError("n_orientations must be >= 1")
+    def __init__(self, transition: TransitionSettings | None = None,
+                 search: SearchSettings | None = None, cost: CostSettings | None = None) -> None:
+        self.transition = transition or TransitionSettings()
+        self.search = search or SearchSettings()
+        self.cost = cost or CostSettings()
 
     def plan(self, problem: TransitionProblem, seed: int = 0) -> PlanResult:
         """Plan a reconstruction-aware trajectory; see the module docstring."""
@@ -315,9 +332,9 @@ class ReconAwarePlanner(Planner):
             return self._plan(problem, seed)
 
     def _plan(self, problem: TransitionProblem, seed: int) -> PlanResult:
-        s = self.settings
+        s, ts = self.search, self.transition
         t_start = time.perf_counter()
-        m = s.transition.n_waypoints
+        m = ts.n_waypoints
 
         def fail(reason: str, traj: np.ndarray | None = None, **kw: Any) -> PlanResult:
             return PlanResult(False, reason, np.zeros((0, len(problem.q_start)))
@@ -325,15 +342,15 @@ class ReconAwarePlanner(Planner):
                               timings={"total": time.perf_counter() - t_start}, **kw)
 
         try:
-            scorer = ReconstructionScorer(problem, max_points=s.max_points, substeps=s.substeps)
+            scorer = ReconstructionScorer(problem, self.cost)
         except EmptySurfaceError as exc:
             return fail(f"empty GPIS surface: {exc}")
         except ValueError as exc:
             return fail(f"cannot score trajectories: {exc}")
-        model = TransitionModel(problem, s.transition)
+        model = TransitionModel(problem, ts)
         goal_sd = float(np.asarray(problem.cone.signed_distance(
             problem.goal_position_in_world[None]))[0])
-        if goal_sd > -s.transition.cone_margin + 1e-3:
+        if goal_sd > -ts.cone_margin + 1e-3:
             return fail(f"infeasible goal: goal position is {goal_sd:.3g} m outside the view cone")
         rng = np.random.default_rng(seed)
         # ---- Alg. 2 lines 2-6: SQP seeds towards surrogate goals with random orientation
@@ -362,8 +379,8 @@ class ReconAwarePlanner(Planner):
 
         def accept(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             trajs = z.reshape(len(z), m, n).copy()
-            ok = np.all((trajs[:, :-1] >= model.kin.lower - s.transition.limit_tolerance)
-                        & (trajs[:, :-1] <= model.kin.upper + s.transition.limit_tolerance),
+            ok = np.all((trajs[:, :-1] >= model.kin.lower - ts.limit_tolerance)
+                        & (trajs[:, :-1] <= model.kin.upper + ts.limit_tolerance),
                         axis=(1, 2))
             if ok.any():
                 trajs[ok, -1], _ = model.project_goal_batch(trajs[ok, -1])

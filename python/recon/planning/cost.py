@@ -25,9 +25,41 @@ from typing import Any
 
 import numpy as np
 
+from recon.settings import check_positive
+
 from .base import KinCache, TransitionProblem
 
-__all__ = ["EmptySurfaceError", "ReconstructionScorer", "TrajectoryScores", "farthest_points"]
+__all__ = [
+    "CostSettings",
+    "EmptySurfaceError",
+    "ReconstructionScorer",
+    "TrajectoryScores",
+    "farthest_points",
+]
+
+
+@dataclass(frozen=True)
+class CostSettings:
+    """The reconstruction cost J = -H(S_c | S_t) and its ray casting (config ``[cost]``).
+
+    Attributes
+    ----------
+    camera_stride : int
+        Ray-casting beam subsampling, every k-th pixel: 640x480 / 8^2 = 4800 rays, about the
+        original code's 5.8k rays (+-26.5 degrees in 0.7 degree steps).
+    max_points : int
+        Size of the candidate subset of S_e used in the entropy (farthest-point sample).
+    substeps : int
+        Poses per trajectory segment (1 = waypoints only, as in Alg. 4; 2 adds the joint-space
+        midpoints).
+    """
+
+    camera_stride: int = 8
+    max_points: int = 256
+    substeps: int = 1
+
+    def __post_init__(self) -> None:
+        check_positive(self, "camera_stride", "max_points", "substeps")
 
 
 class EmptySurfaceError(ValueError):
@@ -81,10 +113,8 @@ class ReconstructionScorer:
     problem : TransitionProblem
         Needs ``gpis`` (fitted), ``surface_mesh`` (object frame), ``camera``; ``occluder``
         optional (gripper mesh in the gripper frame).
-    max_points : int
-        Size of the candidate subset of S_e used in the entropy.
-    substeps : int
-        Poses per trajectory segment (1 = waypoints only; 2 adds the joint-space midpoints).
+    settings : CostSettings
+        ``max_points`` and ``substeps`` (the beam is ``problem.camera``).
 
     Raises
     ------
@@ -94,15 +124,14 @@ class ReconstructionScorer:
         ``gpis`` missing.
     """
 
-    def __init__(self, problem: TransitionProblem, max_points: int = 256,
-                 substeps: int = 1) -> None:
+    def __init__(self, problem: TransitionProblem, settings: CostSettings | None = None) -> None:
+        settings = settings or CostSettings()
+        max_points, substeps = settings.max_points, settings.substeps
         mesh = problem.surface_mesh
         if mesh is None or len(mesh.vertices) == 0 or len(mesh.faces) == 0:
             raise EmptySurfaceError("surface_mesh is empty: the GPIS surface has no vertices")
         if problem.gpis is None:
             raise ValueError("gpis is required to compute H(S_c | S_t)")
-        if max_points < 1 or substeps < 1:
-            raise ValueError("max_points and substeps must be >= 1")
         from recon.raycast import Mesh  # compiled core, imported lazily
 
         self.problem = problem

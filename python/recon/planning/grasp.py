@@ -44,13 +44,15 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from recon.settings import check_positive
+from recon.spatial import voxel_downsample
+from recon.validation import as_array, as_transform
+
 from .base import (
     POSITION_SCALE,
     GraspPlan,
     KinCache,
-    _as_array,
     blas_single_thread,
-    check_pose,
     interpolate_joints,
     point_jacobian,
     rotation_cost,
@@ -58,12 +60,12 @@ from .base import (
     solve_slsqp,
 )
 
-__all__ = ["GraspConfig", "plan_grasp", "voxel_downsample"]
+__all__ = ["GraspSettings", "plan_grasp"]
 
 
-@dataclass
-class GraspConfig:
-    """Parameters of Algorithm 1.
+@dataclass(frozen=True)
+class GraspSettings:
+    """Parameters of Algorithm 1 and of the grasp's execution (config section ``[grasp]``).
 
     Attributes
     ----------
@@ -109,6 +111,8 @@ class GraspConfig:
         SLSQP iteration cap.
     ftol : float
         SLSQP tolerance on the scaled cost.
+    lift_height : float
+        How far the gripper rises straight up after closing, metres.
     """
 
     n_waypoints: int = 8
@@ -128,20 +132,13 @@ class GraspConfig:
     level_angle: float = 0.26
     maxiter: int = 100
     ftol: float = 1e-4
+    lift_height: float = 0.10
 
-
-def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """(k, 3) one point (the mean) per occupied voxel of edge ``voxel`` metres."""
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if len(pts) == 0 or voxel <= 0:
-        return pts
-    keys = np.floor(pts / voxel).astype(np.int64)
-    _, inv = np.unique(keys, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    sums = np.zeros((inv.max() + 1, 3))
-    np.add.at(sums, inv, pts)
-    counts = np.bincount(inv).astype(np.float64)
-    return sums / counts[:, None]
+    def __post_init__(self) -> None:
+        check_positive(self, "p_g", "approach_offset", "cloud_voxel", "maxiter", "ftol",
+                       "position_tolerance", "orientation_tolerance", "lift_height")
+        if self.n_waypoints < 2:
+            raise ValueError(f"invalid setting `n_waypoints`: must be >= 2, got {self.n_waypoints}")
 
 
 def _plane_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -277,7 +274,8 @@ class _GraspProblem:
 
     def __init__(self, kin: KinCache, q0: np.ndarray, centre: np.ndarray, axis: np.ndarray,
                  waypoints: np.ndarray, table: Any, tree: cKDTree | None,
-                 config: GraspConfig, box: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 config: GraspSettings,
+                 box: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                  gripper_spheres: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.kin, self.q0, self.centre, self.axis = kin, q0, centre, axis
         self.waypoints, self.table, self.tree, self.cfg = waypoints, table, tree, config
@@ -419,7 +417,7 @@ class _GraspProblem:
 
 
 def plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.ndarray,
-               q0: np.ndarray, table: Any, config: GraspConfig | None = None) -> GraspPlan:
+               q0: np.ndarray, table: Any, settings: GraspSettings | None = None) -> GraspPlan:
     """Algorithm 1: grasp trajectory from q0 to the estimated object centroid x_c*.
 
     Parameters
@@ -434,7 +432,7 @@ def plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.n
         Start configuration theta_0.
     table : TableBox
         Table box (``signed_distance``, ``gradient``).
-    config : GraspConfig, optional
+    settings : GraspSettings, optional
 
     Returns
     -------
@@ -449,23 +447,21 @@ def plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.n
     """
     with blas_single_thread():
         return _plan_grasp(kin, world_from_object_est, cloud_in_world, q0, table,
-                           config or GraspConfig())
+                           settings or GraspSettings())
 
 
 def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.ndarray,
-                q0: np.ndarray, table: Any, cfg: GraspConfig) -> GraspPlan:
-    if cfg.n_waypoints < 2:
-        raise ValueError("config.n_waypoints must be >= 2")
-    pose_obj = check_pose(world_from_object_est, "world_from_object_est")
+                q0: np.ndarray, table: Any, cfg: GraspSettings) -> GraspPlan:
+    pose_obj = as_transform(world_from_object_est, "world_from_object_est")
     cache = KinCache(kin)
-    q0 = _as_array(q0, "q0", (cache.n,))
+    q0 = as_array(q0, "q0", (cache.n,))
     if not cache.within_limits(q0, 1e-6):
         raise ValueError("q0 violates the joint limits")
     cloud = np.asarray(cloud_in_world, dtype=np.float64)
     if cloud.size == 0:
         cloud = np.zeros((0, 3))
-    cloud = _as_array(cloud, "cloud_in_world", (None, 3))
-    down = voxel_downsample(cloud, cfg.cloud_voxel)
+    cloud = as_array(cloud, "cloud_in_world", (None, 3))
+    down = voxel_downsample(cloud, cfg.cloud_voxel)[0]
     tree = cKDTree(down) if len(down) else None
     centre = pose_obj[:3, 3]
     rot_obj = _level_axes(pose_obj[:3, :3], cfg.level_angle)

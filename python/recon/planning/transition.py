@@ -22,11 +22,14 @@ their start clearance as threshold (the grasp itself happens close to the table)
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
+
+from recon.settings import check_non_negative, check_positive
+from recon.spatial import cross3
 
 from .base import (
     POSITION_SCALE,
@@ -49,18 +52,12 @@ def _points_jacobian(jacs: np.ndarray, origins: np.ndarray, points: np.ndarray) 
     return jacs[:, None, :3, :] + cross
 
 
-def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+__all__ = ["TransitionModel", "TransitionSettings", "TransitionSolution"]
 
 
-__all__ = ["TransitionModel", "TransitionSettings", "TransitionSolution", "apply_overrides"]
-
-
-@dataclass
+@dataclass(frozen=True)
 class TransitionSettings:
-    """Parameters of the transition SQP (paper defaults where the paper gives one).
+    """Parameters of the transition SQP (config ``[transition]``; paper defaults where given).
 
     Attributes
     ----------
@@ -105,14 +102,10 @@ class TransitionSettings:
     maxiter: int = 12
     ftol: float = 1e-3
 
-
-def apply_overrides(target: Any, overrides: dict[str, Any], owner: str) -> None:
-    """Set dataclass fields of ``target`` from ``overrides``; unknown names -> ValueError."""
-    names = {f.name for f in fields(target)}
-    for key, value in overrides.items():
-        if key not in names:
-            raise ValueError(f"unknown {owner} setting {key!r}; known: {sorted(names)}")
-        setattr(target, key, value)
+    def __post_init__(self) -> None:
+        check_positive(self, "n_waypoints", "goal_tolerance", "max_rounds", "maxiter", "ftol")
+        check_non_negative(self, "p_t", "w_goal_rotation", "w_path_rotation", "w_smooth",
+                           "table_margin", "limit_tolerance", "activation_distance")
 
 
 @dataclass
@@ -370,7 +363,7 @@ class TransitionModel:
             rot = kinem["poses"][:, :3, :3]
             jang = kinem["jacs"][:, 3:]
             cost += float(np.sum(wr * np.sum((rot - rts) ** 2, axis=(1, 2))))
-            axis = _cross3(rot.transpose(0, 2, 1), rts.transpose(0, 2, 1)).sum(axis=1)
+            axis = cross3(rot.transpose(0, 2, 1), rts.transpose(0, 2, 1)).sum(axis=1)
             grad -= 2.0 * wr[:, None] * np.einsum("mkn,mk->mn", jang, axis)
             hdiag += 4.0 * wr[:, None] * np.sum(jang * jang, axis=1)
         if s.w_smooth > 0:

@@ -1,28 +1,46 @@
-"""Simulated Baxter workcell in PyBullet (issue 4).
+"""Simulated Baxter workcell in PyBullet: the *true* world (robot, table, object, camera).
 
-Public names (see CONTRACTS): :class:`Workcell`, :class:`CameraIntrinsics`, :class:`ViewCone`,
+Public names: :class:`Workcell`, :class:`CameraIntrinsics`, :class:`ViewCone`,
 :class:`TableBox`, :class:`BaxterKinematics`, :class:`Frame`, :class:`GraspResult`,
-:class:`ExecutionResult`, :func:`depth_to_points` (also in :mod:`recon.sim.camera`).
+:class:`ExecutionResult`, :class:`WorldSettings`, :class:`CaptureSettings`, and the adapters
+:class:`SimRobot`, :class:`SimCamera` (what the pipeline sees) and :class:`SimTruth` (what only
+the simulator and evaluation see). Names are imported on first use, so ``import recon.sim``
+(and :mod:`recon.config`) does not load PyBullet.
 """
 
-from .assets import PAPER_OBJECTS, available_objects
-from .camera import CameraIntrinsics, depth_to_points, project_points, transform_points
-from .geometry import TableBox, ViewCone
-from .kinematics import BaxterKinematics
-from .workcell import ExecutionResult, Frame, GraspResult, Workcell
+from __future__ import annotations
 
-__all__ = [
-    "PAPER_OBJECTS",
-    "BaxterKinematics",
-    "CameraIntrinsics",
-    "ExecutionResult",
-    "Frame",
-    "GraspResult",
-    "TableBox",
-    "ViewCone",
-    "Workcell",
-    "available_objects",
-    "depth_to_points",
-    "project_points",
-    "transform_points",
-]
+import importlib
+from typing import Any
+
+_WHERE = {
+    "PAPER_OBJECTS": "assets",
+    "available_objects": "assets",
+    "CameraIntrinsics": "camera",
+    "depth_to_points": "camera",
+    "project_points": "camera",
+    "transform_points": "camera",
+    "TableBox": "geometry",
+    "ViewCone": "geometry",
+    "BaxterKinematics": "kinematics",
+    "ExecutionResult": "workcell",
+    "Frame": "workcell",
+    "GraspResult": "workcell",
+    "Workcell": "workcell",
+    "CaptureSettings": "settings",
+    "WorldSettings": "settings",
+    "SimCamera": "adapters",
+    "SimRobot": "adapters",
+    "SimTruth": "adapters",
+    "SimWorld": "adapters",
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'recon.sim' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"recon.sim.{_WHERE[name]}"), name)
+    globals()[name] = value
+    return value

@@ -11,6 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from recon.spatial import backproject, transform_points
+from recon.validation import as_points, invalid
+
 __all__ = [
     "CameraIntrinsics",
     "add_kinect_noise",
@@ -106,24 +109,6 @@ class CameraIntrinsics:
         )
 
 
-def _check_points(name: str, points: np.ndarray) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (n, 3), got {points.shape}")
-    if not np.all(np.isfinite(points)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return points
-
-
-def transform_points(a_from_b: np.ndarray, points_in_b: np.ndarray) -> np.ndarray:
-    """Apply a (4, 4) rigid transform to (n, 3) points."""
-    a_from_b = np.asarray(a_from_b, dtype=np.float64)
-    if a_from_b.shape != (4, 4):
-        raise ValueError(f"a_from_b must have shape (4, 4), got {a_from_b.shape}")
-    points_in_b = _check_points("points_in_b", points_in_b)
-    return points_in_b @ a_from_b[:3, :3].T + a_from_b[:3, 3]
-
-
 def valid_depth_mask(depth: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
     """(H, W) bool: finite depth within ``[near, far]`` (0 and inf mark missing returns)."""
     depth = np.asarray(depth)
@@ -150,21 +135,15 @@ def depth_to_points(
     """
     depth = np.asarray(depth, dtype=np.float64)
     if depth.shape != (intrinsics.height, intrinsics.width):
-        raise ValueError(
-            f"depth must have shape ({intrinsics.height}, {intrinsics.width}), got {depth.shape}"
-        )
+        raise invalid("depth", f"must have shape ({intrinsics.height}, {intrinsics.width}), "
+                      f"got {depth.shape}")
     valid = valid_depth_mask(depth, intrinsics)
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != depth.shape:
-            raise ValueError(f"mask must have shape {depth.shape}, got {mask.shape}")
+            raise invalid("mask", f"must have shape {depth.shape}, got {mask.shape}")
         valid &= mask
-    rows, cols = np.nonzero(valid)
-    z = depth[rows, cols]
-    return np.stack(
-        [(cols - intrinsics.cx) * z / intrinsics.fx, (rows - intrinsics.cy) * z / intrinsics.fy, z],
-        axis=1,
-    )
+    return backproject(depth, intrinsics, valid)
 
 
 def pixels_to_points(
@@ -196,7 +175,7 @@ def project_points(
     pixels : (n, 2) float64, ``(u, v)`` = (column, row)
     depth : (n,) float64, metres (z)
     """
-    points = _check_points("points_in_camera", points_in_camera)
+    points = as_points(points_in_camera, "points_in_camera")
     z = points[:, 2]
     if np.any(z <= 0):
         raise ValueError("points_in_camera must lie in front of the camera (z > 0)")

@@ -17,6 +17,9 @@ import numpy as np
 import pybullet as p
 import trimesh
 
+from recon.spatial import damped_least_squares
+from recon.validation import as_transform
+
 from .assets import FINGER_TRAVEL, baxter_urdf_path, silence_stdout
 
 __all__ = [
@@ -25,7 +28,6 @@ __all__ = [
     "GRIPPER_DEPTH",
     "JAW_HALF_GAP_CLOSED",
     "BaxterKinematics",
-    "skew",
 ]
 
 ARM_JOINTS: tuple[str, ...] = (
@@ -68,29 +70,6 @@ _SPHERE_SEGMENTS: tuple[tuple[str, tuple[float, ...], tuple[float, ...], float, 
 )
 
 
-def skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrices.
-
-    Parameters
-    ----------
-    v : (..., 3) float64
-
-    Returns
-    -------
-    (..., 3, 3) float64
-        ``skew(v) @ w == np.cross(v, w)``.
-    """
-    v = np.asarray(v, dtype=np.float64)
-    out = np.zeros((*v.shape[:-1], 3, 3))
-    out[..., 0, 1] = -v[..., 2]
-    out[..., 0, 2] = v[..., 1]
-    out[..., 1, 0] = v[..., 2]
-    out[..., 1, 2] = -v[..., 0]
-    out[..., 2, 0] = -v[..., 1]
-    out[..., 2, 1] = v[..., 0]
-    return out
-
-
 def _pose(position, quaternion_xyzw) -> np.ndarray:
     out = np.eye(4)
     out[:3, :3] = np.asarray(p.getMatrixFromQuaternion(quaternion_xyzw)).reshape(3, 3)
@@ -103,18 +82,6 @@ def _quat_from_matrix(rotation: np.ndarray) -> tuple[float, float, float, float]
 
     x, y, z, w = Rotation.from_matrix(rotation).as_quat()
     return (float(x), float(y), float(z), float(w))
-
-
-def _check_pose(name: str, pose: np.ndarray) -> np.ndarray:
-    pose = np.asarray(pose, dtype=np.float64)
-    if pose.shape != (4, 4):
-        raise ValueError(f"{name} must have shape (4, 4), got {pose.shape}")
-    if not np.all(np.isfinite(pose)):
-        raise ValueError(f"{name} contains NaN or inf")
-    rot = pose[:3, :3]
-    if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-5) or np.linalg.det(rot) < 0:
-        raise ValueError(f"{name} rotation block is not a proper rotation matrix")
-    return pose
 
 
 def _origin_matrix(xyz: str | None, rpy: str | None) -> np.ndarray:
@@ -245,6 +212,14 @@ class BaxterKinematics:
                 self._fixed_before.append(fused)
                 fused = np.eye(4)
         self._fixed_tip = fused
+        self._init_spheres()
+        for name, value in LEFT_ARM_PARK.items():
+            p.resetJointState(self.robot_id, names[name], value, physicsClientId=cid)
+        self._q_cache: np.ndarray | None = None
+        self._frames: dict[str, np.ndarray] = {}
+
+    def _init_spheres(self) -> None:
+        """Collision spheres along the arm links and which joints move each of them."""
         sphere_links, sphere_local, sphere_radii = [], [], []
         for link, a, b, radius, count in _SPHERE_SEGMENTS:
             for t in np.linspace(0.0, 1.0, count):
@@ -264,10 +239,6 @@ class BaxterKinematics:
         self._sphere_mask = np.array(
             [[k >= self._chain_count[link] for k in range(7)] for link in self._sphere_links]
         )
-        for name, value in LEFT_ARM_PARK.items():
-            p.resetJointState(self.robot_id, names[name], value, physicsClientId=cid)
-        self._q_cache: np.ndarray | None = None
-        self._frames: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ helpers
     def close(self) -> None:
@@ -524,7 +495,7 @@ class BaxterKinematics:
             Distance between the reached and the target gripper origin (metres). The caller
             decides what is reachable (e.g. < 5 mm).
         """
-        target = _check_pose("world_from_gripper_target", world_from_gripper_target)
+        target = as_transform(world_from_gripper_target, "world_from_gripper_target")
         q_seed = self.q_home if q_seed is None else self.check_q(q_seed, "q_seed")
         rng = np.random.default_rng(seed)
         world_from_base = target @ np.linalg.inv(self.base_from_gripper)
@@ -594,7 +565,7 @@ class BaxterKinematics:
                 break
             jac = self.jacobian(q)
             err = np.concatenate([dp, dw])
-            step = jac.T @ np.linalg.solve(jac @ jac.T + damping * np.eye(6), err)
+            step = damped_least_squares(jac, err, damping)
             norm = np.linalg.norm(step)
             if norm > 0.2:
                 step *= 0.2 / norm

@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pybullet as p
 
+from recon.spatial import damped_least_squares
+
 from .assets import (
     baxter_urdf_path,
     example_robot_data_share,
@@ -430,6 +432,11 @@ class Workcell:
         states = p.getJointStates(self.robot_id, self._arm, physicsClientId=self.client_id)
         return np.array([s[0] for s in states])
 
+    @property
+    def commanded_q(self) -> np.ndarray:
+        """(7,) the arm's current joint targets, radians."""
+        return self._q_target.copy()
+
     def finger_position(self) -> float:
         """Measured finger opening per jaw (m)."""
         s = p.getJointStates(self.robot_id, self._fingers, physicsClientId=self.client_id)
@@ -545,6 +552,22 @@ class Workcell:
         self._follow(traj)
         return ExecutionResult(True, "ok")
 
+    def open_gripper(self) -> None:
+        """Open the jaws fully (20 physics steps)."""
+        self._set_fingers(self.kin.finger_travel)
+        self._step(20)
+
+    def close_gripper(self, close_steps: int = 150) -> float:
+        """Close the jaws until both touch the object (at most ``close_steps`` steps), settle
+        5 steps; returns the finger position per jaw (m)."""
+        self._set_fingers(0.0)
+        for _ in range(close_steps):
+            self._step(1)
+            if all(self._jaw_contacts().values()):
+                break
+        self._step(5)
+        return self.finger_position()
+
     def execute_grasp(
         self,
         trajectory: np.ndarray,
@@ -569,19 +592,11 @@ class Workcell:
             return GraspResult(False, "an object is already attached")
         if not all(self.kin.within_limits(q) for q in traj):
             return GraspResult(False, "trajectory violates the joint limits")
-        self._set_fingers(self.kin.finger_travel)
-        self._step(20)
+        self.open_gripper()
         self._follow(traj)
         self._step(5)
         z_before = self._object_centre()[2]
-        self._set_fingers(0.0)
-        contacts = {"l": False, "r": False}
-        for _ in range(close_steps):
-            self._step(1)
-            contacts = self._jaw_contacts()
-            if all(contacts.values()):
-                break
-        self._step(5)
+        self.close_gripper(close_steps)
         contacts = self._jaw_contacts()
         q_grasp = self.measured_q()
         world_from_gripper = self.kin.gripper_pose(q_grasp)
@@ -657,10 +672,7 @@ class Workcell:
                 pos_err = float(np.linalg.norm(dp))
                 if pos_err < 1e-4 and np.linalg.norm(dw) < 1e-3:
                     break
-                jac = kin.jacobian(q)
-                delta = jac.T @ np.linalg.solve(
-                    jac @ jac.T + 1e-4 * np.eye(6), np.concatenate([dp, dw])
-                )
+                delta = damped_least_squares(kin.jacobian(q), np.concatenate([dp, dw]), 1e-4)
                 q = np.clip(q + delta, kin.lower, kin.upper)
             path.append(q.copy())
         if pos_err > 0.005:
@@ -781,72 +793,6 @@ class Workcell:
             self._follow(q_up[None])
         self._step(60)
         return ExecutionResult(True, "ok")
-
-    def scripted_top_grasp(
-        self, approach_height: float = 0.12, n_approach: int = 4
-    ) -> tuple[np.ndarray | None, str]:
-        """A top-down grasp trajectory computed from the TRUE object mesh (tests and demos only).
-
-        The grasp height is as low as the gripper housing allows (at least 2.5 cm above the
-        table, at least half the object's height); the jaw axis is the horizontal direction of
-        the narrowest chord of the mesh cross-section through its centroid at that height.
-
-        Returns
-        -------
-        trajectory : (H, 7) float64 or None, radians
-            Current configuration -> pre-grasp ``approach_height`` above -> straight descent.
-        reason : str
-            ``"ok"`` or why no trajectory was found.
-        """
-        import trimesh
-
-        mesh = self.object_mesh_ycb.copy()
-        mesh.apply_transform(self.world_from_object_true())
-        lo, hi = mesh.bounds
-        z = max(self.table.top_z + 0.025, (lo[2] + hi[2]) / 2.0, hi[2] - 0.07)
-        t = np.linspace(0.0, 1.0, 5)[:, None, None]
-        outline = []
-        for zz in z + np.array([-0.012, 0.0, 0.012]):
-            segs = trimesh.intersections.mesh_plane(mesh, [0, 0, 1], [0, 0, zz])
-            outline.append((segs[None, :, 0] * (1 - t) + segs[None, :, 1] * t).reshape(-1, 3))
-        xy = np.concatenate(outline)[:, :2]
-        if len(xy) < 10:
-            return None, "no cross-section at the grasp height"
-        centre = xy.mean(axis=0)
-        best = None
-        for a in np.linspace(0.0, np.pi, 72, endpoint=False):
-            d = np.array([np.cos(a), np.sin(a)])
-            band = xy[np.abs((xy - centre) @ np.array([-d[1], d[0]])) < 0.007]
-            if len(band) < 4:
-                continue
-            proj = (band - centre) @ d
-            width = proj.max() - proj.min()
-            if best is None or width < best[0]:
-                best = (width, d, centre + d * (proj.max() + proj.min()) / 2.0)
-        if best is None or best[0] > 2 * self.kin.jaw_half_gap() - 0.01:
-            return None, "object wider than the open gripper"
-        _, d, c = best
-        q0 = self._q_target.copy()
-        candidates = []
-        for sign in (1.0, -1.0):
-            x = np.array([sign * d[0], sign * d[1], 0.0])
-            zaxis = np.array([0.0, 0.0, -1.0])
-            pose = np.eye(4)
-            pose[:3, 0], pose[:3, 1], pose[:3, 2] = x, np.cross(zaxis, x), zaxis
-            pose[:3, 3] = (c[0], c[1], z)
-            waypoints, q_prev, worst = [q0], q0, 0.0
-            for h in np.linspace(approach_height, 0.0, n_approach + 1):
-                target = pose.copy()
-                target[2, 3] += h
-                q, err = self.kin.ik(target, q_seed=q_prev)
-                worst = max(worst, err)
-                waypoints.append(q)
-                q_prev = q
-            candidates.append((worst, np.array(waypoints)))
-        worst, traj = min(candidates, key=lambda c: c[0])
-        if worst > 0.005:
-            return None, f"grasp pose unreachable (IK error {worst * 1000:.1f} mm)"
-        return traj, "ok"
 
     def close(self) -> None:
         """Disconnect the PyBullet client."""

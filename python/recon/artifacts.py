@@ -1,0 +1,81 @@
+"""The files a run leaves behind: meshes, points, trajectory, camera frames, an image strip."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recon.settings import check_non_negative
+
+__all__ = ["OutputSettings", "save_frames", "write_ply_points"]
+
+
+@dataclass(frozen=True)
+class OutputSettings:
+    """Artifacts written per run (config section ``[output]``).
+
+    Attributes
+    ----------
+    n_png_frames : int, camera frames saved as PNG
+    n_strip_frames : int, frames in the image strip of the executed motion
+    """
+
+    n_png_frames: int = 4
+    n_strip_frames: int = 8
+
+    def __post_init__(self) -> None:
+        check_non_negative(self, "n_png_frames", "n_strip_frames")
+
+
+def write_ply_points(path: Path, points: np.ndarray, normals: np.ndarray | None = None) -> None:
+    """Binary little-endian PLY of (n, 3) points (metres) with optional (n, 3) normals."""
+    pts = np.asarray(points, dtype="<f4")
+    fields = ["x", "y", "z"]
+    cols = [pts]
+    if normals is not None:
+        fields += ["nx", "ny", "nz"]
+        cols.append(np.asarray(normals, dtype="<f4"))
+    data = np.ascontiguousarray(np.hstack(cols), dtype="<f4")
+    header = "ply\nformat binary_little_endian 1.0\n"
+    header += f"element vertex {len(pts)}\n"
+    header += "".join(f"property float {f}\n" for f in fields)
+    header += "end_header\n"
+    with open(path, "wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(data.tobytes())
+
+
+def save_frames(frames: list[Any], out: Path, settings: OutputSettings) -> list[str]:
+    """A few RGB frames as PNG and an image strip of the motion; returns the file names.
+
+    Parameters
+    ----------
+    frames : frames with an ``rgb`` (H, W, 3) uint8 image, in capture order
+    out : folder to write into
+    settings : OutputSettings
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    names: list[str] = []
+    if not frames:
+        return names
+    n = min(settings.n_png_frames, len(frames))
+    for k, i in enumerate(np.linspace(0, len(frames) - 1, n).round().astype(int)):
+        name = f"frame_{k:02d}.png"
+        plt.imsave(out / name, np.asarray(frames[i].rgb, dtype=np.uint8))
+        names.append(name)
+    m = min(settings.n_strip_frames, len(frames))
+    if m == 0:
+        return names
+    picks = np.linspace(0, len(frames) - 1, m).round().astype(int)
+    thumbs = [np.asarray(frames[i].rgb, dtype=np.uint8)[::2, ::2] for i in picks]
+    height = min(t.shape[0] for t in thumbs)
+    plt.imsave(out / "strip.png", np.concatenate([t[:height] for t in thumbs], axis=1))
+    names.append("strip.png")
+    return names

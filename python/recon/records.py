@@ -1,0 +1,115 @@
+"""The run record: what every ``metrics.json`` holds, and atomic JSON writing.
+
+A run is identified by a :class:`RunSpec` (object, planner, seed); its record is a flat dict
+with at least :data:`REQUIRED_METRIC_KEYS` (missing values are null). Files are written through
+a temporary file in the same folder and ``os.replace``, so a reader never sees half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "REQUIRED_METRIC_KEYS",
+    "RunSpec",
+    "failure_metrics",
+    "jsonable",
+    "normalise_metrics",
+    "write_json_atomic",
+]
+
+#: Keys every metrics.json holds; missing values are null.
+REQUIRED_METRIC_KEYS: tuple[str, ...] = (
+    "object",
+    "planner",
+    "seed",
+    "success",
+    "failure_reason",
+    "hausdorff_mean_mm",
+    "hausdorff_std_mm",
+    "hausdorff_max_mm",
+    "reverse_hausdorff_mean_mm",
+    "chamfer_mm",
+    "completeness_5mm",
+    "entropy_planned",
+    "n_frames",
+    "timings_s",
+)
+
+
+@dataclass(frozen=True, order=True)
+class RunSpec:
+    """One (object, planner, seed) run."""
+
+    object_name: str
+    planner: str
+    seed: int
+
+    @property
+    def run_id(self) -> str:
+        """Folder name of the run, e.g. ``003_cracker_box__recon-aware__seed0``."""
+        return f"{self.object_name}__{self.planner}__seed{self.seed}"
+
+
+def jsonable(value: Any) -> Any:
+    """``value`` as plain JSON data: arrays become lists, NaN/inf become None, others str."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return jsonable(value.item())
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return str(value)
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write ``jsonable(data)`` to ``path`` via a temporary file in the same folder."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(jsonable(data), fh, indent=2, sort_keys=False)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def failure_metrics(spec: RunSpec, reason: str, **extra: Any) -> dict[str, Any]:
+    """A metrics dict of a failed run, with every required key (null where unknown)."""
+    metrics: dict[str, Any] = {key: None for key in REQUIRED_METRIC_KEYS}
+    metrics.update(object=spec.object_name, planner=spec.planner, seed=spec.seed,
+                   success=False, failure_reason=reason, timings_s={})
+    metrics.update(extra)
+    return metrics
+
+
+def normalise_metrics(spec: RunSpec, metrics: Any) -> dict[str, Any]:
+    """Metrics with every required key, the run's identity, NaN/inf as None."""
+    if not isinstance(metrics, dict):
+        return failure_metrics(
+            spec, f"run function returned {type(metrics).__name__}, expected dict"
+        )
+    out: dict[str, Any] = {key: None for key in REQUIRED_METRIC_KEYS}
+    out["timings_s"] = {}
+    out.update(jsonable(metrics))
+    out.update(object=spec.object_name, planner=spec.planner, seed=spec.seed)
+    out["success"] = bool(out.get("success"))
+    if not out["success"] and not out.get("failure_reason"):
+        out["failure_reason"] = "run reported success=false without a reason"
+    return out
