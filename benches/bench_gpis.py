@@ -1,4 +1,4 @@
-"""Side-by-side benchmarks of recon.gpis against scikit-learn and numpy (issue 2, item 6).
+"""Side-by-side benchmarks of recon.gpis against scikit-learn and numpy.
 
 Run: ``python benches/bench_gpis.py`` (``--quick`` for a short smoke run). Both sides get the
 same number of threads (``--threads``, default 2): OpenBLAS/OpenMP for numpy and scikit-learn,

@@ -1,4 +1,4 @@
-"""Benchmark of the planners (issue 5): time per stage at the paper's settings.
+"""Benchmark of the planners: time per stage at the paper's settings.
 
 Stages, each side by side with a peer in the same run:
 

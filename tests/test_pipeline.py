@@ -1,4 +1,4 @@
-"""End to end on the real modules (issue 6, item 7): one object, coarse settings.
+"""End to end on the real modules: one object, coarse settings.
 
 Simulated scene -> single view -> segmentation -> GPIS -> grasp SQP -> grasp -> recon-aware
 plan -> execution with capture -> fusion -> screened Poisson -> metrics against the YCB mesh.

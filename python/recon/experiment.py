@@ -1,4 +1,4 @@
-"""Sweep objects x planners x seeds in worker processes, resumably (issue 6, item 4).
+"""Sweep objects x planners x seeds in worker processes, resumably.
 
 Layout of a sweep folder ``out_dir``::
 

@@ -277,9 +277,9 @@ class GPIS:
         self._model: Any = None
         self._prior: dict[str, np.ndarray] | None = None
         self._surface_cache: Any = None
-        self.points_in_world: np.ndarray | None = None
-        self.training_points: np.ndarray | None = None
-        self.training_values: np.ndarray | None = None
+        self.points_in_world: np.ndarray = np.zeros((0, 3))
+        self.training_points: np.ndarray = np.zeros((0, 3))
+        self.training_values: np.ndarray = np.zeros(0)
         self.length_scale_ = self.variance_ = self.noise_ = float("nan")
 
     @classmethod
@@ -530,7 +530,8 @@ class GPIS:
         p = self.points_in_world
         return np.stack([p.min(axis=0) - margin, p.max(axis=0) + margin])
 
-    def mean_on_grid(self, bounds: npt.ArrayLike, resolution: float) -> tuple[np.ndarray, ...]:
+    def mean_on_grid(self, bounds: npt.ArrayLike,
+                     resolution: float) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
         """Posterior mean on the regular grid covering ``bounds``.
 
         Parameters
@@ -555,7 +556,8 @@ class GPIS:
             raise ValueError(f"resolution {h} gives {counts.tolist()} grid points: too many")
         axes = tuple(bnd[0, d] + h * np.arange(max(int(counts[d]), 2)) for d in range(3))
         flat = model.mean_on_grid(*axes)
-        return np.asarray(flat).reshape(len(axes[0]), len(axes[1]), len(axes[2])), axes
+        grid = np.asarray(flat).reshape(len(axes[0]), len(axes[1]), len(axes[2]))
+        return grid, axes
 
     def surface(self, resolution: float = 0.005, bounds: npt.ArrayLike | None = None):
         """Mesh of the zero level set of the posterior mean, with per-vertex variance.
@@ -714,6 +716,6 @@ class GPIS:
                 np.array(z["points_in_world"]),
                 np.ascontiguousarray(z["training_points"]),
                 np.array(z["training_values"]),
-                tuple(float(v) for v in fitted),
+                (float(fitted[0]), float(fitted[1]), float(fitted[2])),
             )
         return gp

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -296,7 +297,7 @@ def segment_object(
     settings: PerceptionSettings | None = None,
     *,
     work_area_centre: np.ndarray | None = None,
-    up: np.ndarray = (0.0, 0.0, 1.0),
+    up: npt.ArrayLike = (0.0, 0.0, 1.0),
     seed: int = 0,
 ) -> Segmentation:
     """Segment the single object resting on the table from a world-frame point cloud.

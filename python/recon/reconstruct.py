@@ -1,6 +1,6 @@
 """Fuse depth frames of a manipulated object into one cloud and mesh it (screened Poisson).
 
-Data flow (issue 6, item 1; the paper's Section V uses Co-Fusion + Poisson, we use the known
+Data flow (the paper's Section V uses Co-Fusion + Poisson, we use the known
 gripper pose instead of tracking, optionally refined by ICP)::
 
     depth frames + masks ──backproject──> points_in_camera
@@ -598,7 +598,8 @@ def trim_surface(
         density = np.asarray(density, dtype=np.float64)
         low = density < np.quantile(density, s.trim_density_quantile)
         faces = faces[~low[faces].any(axis=1)]
-    attrs = {} if density is None else {"density": np.asarray(density, dtype=np.float64)}
+    attrs: dict[str, Any] = {} if density is None else {
+        "density": np.asarray(density, dtype=np.float64)}
     out = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_attributes=attrs,
                           process=False)
     out.remove_unreferenced_vertices()

@@ -155,7 +155,7 @@ def _markdown(summary: list[dict[str, Any]], objects: list[str], planners: list[
                 cells.append(f"{_fmt(m, s[f'{metric}_std'], digits)} "
                              f"({s['n_success']}/{s['n_runs']})")
             if better is not None and means:
-                best = better(means, key=means.get)
+                best = better(means, key=lambda name: means[name])
                 wins[best] += 1
                 cells[planners.index(best)] = f"**{cells[planners.index(best)]}**"
             lines.append(f"| {obj} | " + " | ".join(cells) + " |")
@@ -359,7 +359,7 @@ def write_report(
 
     run_rows = []
     for r in rows:
-        timings = r.get("timings_s") if isinstance(r.get("timings_s"), dict) else {}
+        timings: dict[str, Any] = r["timings_s"] if isinstance(r.get("timings_s"), dict) else {}
         values = {**r, "time_total_s": timings.get("total")}
         run_rows.append(["" if values.get(c) is None else values.get(c) for c in RUN_COLUMNS])
     outputs["runs_csv"] = out / "results_runs.csv"

@@ -157,6 +157,6 @@ def damped_least_squares(jacobian: np.ndarray, error: np.ndarray, damping: float
     jjt = jac @ np.swapaxes(jac, -1, -2) + damping * np.eye(m)
     e = np.asarray(error, dtype=np.float64)
     if jac.ndim == 2:
-        return jac.T @ np.linalg.solve(jjt, e)
+        return np.asarray(jac.T @ np.linalg.solve(jjt, e))
     y = np.linalg.solve(jjt, e[..., None])[..., 0]
-    return np.einsum("...ji,...j->...i", jac, y)
+    return np.asarray(np.einsum("...ji,...j->...i", jac, y))

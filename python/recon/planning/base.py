@@ -1,6 +1,6 @@
 """Planner interface, result types and the kinematic helpers shared by all planners.
 
-Frames follow ``CONTRACTS.md``: ``world`` is the Baxter base frame, ``gripper`` sits at the
+Frames (ARCHITECTURE.md): ``world`` is the Baxter base frame, ``gripper`` sits at the
 centre between the jaw tips (z = approach, x = closing direction), and ``object`` is the world
 frame at the moment of grasp, rigidly carried by the gripper::
 
@@ -222,7 +222,7 @@ class TransitionProblem:
     @property
     def gripper_from_object(self) -> np.ndarray:
         """(4, 4) pose of the object frame in the gripper frame (constant while carried)."""
-        return np.linalg.inv(self.world_from_gripper_at_grasp)
+        return np.linalg.inv(np.asarray(self.world_from_gripper_at_grasp, dtype=np.float64))
 
     @property
     def centroid_in_gripper(self) -> np.ndarray:
@@ -317,12 +317,12 @@ class KinCache:
         except TypeError:  # not weak-referenceable / hashable: identify every time
             pass
         try:
-            model = PoeModel(kin)
+            model: PoeModel | None = PoeModel(kin)
             rng = np.random.default_rng(12345)
             lower = np.asarray(kin.lower, dtype=np.float64)
             upper = np.asarray(kin.upper, dtype=np.float64)
             qs = rng.uniform(lower, upper, size=(3, len(lower)))
-            if model.max_error(kin, qs) > 1e-6:
+            if model is not None and model.max_error(kin, qs) > 1e-6:
                 model = None
         except (ValueError, AttributeError, np.linalg.LinAlgError):
             model = None

@@ -18,7 +18,7 @@ DART arm tracker.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -171,3 +171,10 @@ class SimWorld:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+if TYPE_CHECKING:  # mypy checks here that the adapters satisfy the pipeline's protocols
+    from recon.interfaces import DepthCamera, Robot
+
+    def _conforms(robot: SimRobot, camera: SimCamera) -> tuple[Robot, DepthCamera]:
+        return robot, camera

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from recon.spatial import backproject, transform_points
 from recon.validation import as_points, invalid
@@ -184,7 +185,7 @@ def project_points(
     return np.stack([u, v], axis=1), z.copy()
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(eye: np.ndarray, target: np.ndarray, up: npt.ArrayLike = (0.0, 0.0, 1.0)) -> np.ndarray:
     """``world_from_camera`` (4, 4) of an OpenCV camera at ``eye`` looking at ``target``."""
     eye = np.asarray(eye, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)

@@ -1,6 +1,6 @@
 """Kinematics of Baxter's right arm and electric gripper (forward kinematics, Jacobians, IK).
 
-The ``gripper`` frame (see CONTRACTS) sits at the centre between the two jaw pads, z pointing
+The ``gripper`` frame (see ARCHITECTURE.md) sits at the centre between the two jaw pads, z pointing
 out of the gripper (approach direction), x along the jaw closing direction. It is a fixed offset
 of the URDF link ``right_gripper_base_link``: origin at ``(0, 0, GRIPPER_DEPTH)`` in that link,
 x = link y (the finger travel axis), z = link z.
@@ -12,6 +12,8 @@ never the simulated robot's.
 """
 
 from __future__ import annotations
+
+from typing import Any, cast
 
 import numpy as np
 import pybullet as p
@@ -99,8 +101,9 @@ def _parse_chain(urdf_text: str, tip_link: str) -> list[tuple[str, np.ndarray, s
     """Joints from the root to ``tip_link``: (joint name, parent_from_joint (4, 4), type, child)."""
     import xml.etree.ElementTree as ET
 
-    root = ET.fromstring(urdf_text)
-    by_child = {}
+    root: Any = ET.fromstring(urdf_text)
+    by_child: dict[str, Any] = {}
+    joint: Any
     for joint in root.findall("joint"):
         child = joint.find("child").get("link")
         origin = joint.find("origin")
@@ -461,8 +464,7 @@ class BaxterKinematics:
             parts.append(tip)
             # slide block joining the finger to the housing
             parts.append(_box((0.05, 0.01, 0.017), (sign * (h - 0.00775), 0.0, -d + 0.0283)))
-        mesh = trimesh.util.concatenate(parts)
-        return mesh
+        return cast(trimesh.Trimesh, trimesh.util.concatenate(parts))
 
     def ik(
         self,
@@ -499,8 +501,8 @@ class BaxterKinematics:
         q_seed = self.q_home if q_seed is None else self.check_q(q_seed, "q_seed")
         rng = np.random.default_rng(seed)
         world_from_base = target @ np.linalg.inv(self.base_from_gripper)
-        best_q, best_cost, best_pos = None, np.inf, np.inf
         seeds = [np.clip(q_seed, self.lower, self.upper)]
+        best_q, best_cost, best_pos = seeds[0], np.inf, np.inf
         seeds += [rng.uniform(self.lower, self.upper) for _ in range(restarts)]
         for start in seeds:
             q = self._pybullet_ik(world_from_base, start)

@@ -612,7 +612,7 @@ class Workcell:
                 finger_position=finger,
             )
         self._attach()
-        gripper_from_ycb = self._gripper_from_ycb.copy()
+        gripper_from_ycb = np.array(self._gripper_from_ycb, dtype=np.float64)
         lift_path, err = self._cartesian_lift(q_grasp, float(lift_height))
         if err > 0.01:
             return GraspResult(
