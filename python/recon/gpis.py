@@ -42,6 +42,7 @@ import numpy as np
 import numpy.typing as npt
 
 from recon.settings import check_choice, check_positive
+from recon.validation import as_array, invalid, positive
 
 __all__ = ["GPIS", "EntropyContext", "GPISSettings", "KERNELS", "PRIOR_MEANS"]
 
@@ -97,39 +98,15 @@ def _core() -> Any:
 
 def _as_points(name: str, a: npt.ArrayLike, *, min_rows: int = 1) -> np.ndarray:
     """Validate an (m, 3) real array and return it as C-contiguous float64."""
-    arr = np.asarray(a)
-    if arr.dtype.kind not in "fiu" or arr.dtype == np.bool_:
-        raise ValueError(f"{name} must be a real numeric array, got dtype {arr.dtype}")
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (m, 3), got {arr.shape}")
-    if arr.shape[0] < min_rows:
-        raise ValueError(f"{name} needs at least {min_rows} point(s), got {arr.shape[0]}")
-    arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} contains NaN or infinite values")
-    return arr
+    return as_array(a, name, (None, 3), min_rows=min_rows)
 
 
 def _as_values(name: str, a: npt.ArrayLike, n: int) -> np.ndarray:
-    arr = np.asarray(a)
-    if arr.dtype.kind not in "fiu" or arr.dtype == np.bool_:
-        raise ValueError(f"{name} must be a real numeric array, got dtype {arr.dtype}")
-    if arr.shape != (n,):
-        raise ValueError(f"{name} must have shape ({n},) to match points, got {arr.shape}")
-    arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} contains NaN or infinite values")
-    return arr
+    return as_array(a, name, (n,))
 
 
 def _positive(name: str, v: float) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a positive number, got {v!r}") from exc
-    if not (np.isfinite(f) and f > 0.0):
-        raise ValueError(f"{name} must be finite and > 0, got {v!r}")
-    return f
+    return positive(v, name)
 
 
 def _as_indices(name: str, a: npt.ArrayLike) -> np.ndarray:
@@ -137,9 +114,9 @@ def _as_indices(name: str, a: npt.ArrayLike) -> np.ndarray:
     if arr.size == 0:
         return np.zeros(0, dtype=np.int64)
     if arr.dtype.kind not in "iu":
-        raise ValueError(f"{name} must be an integer array, got dtype {arr.dtype}")
+        raise invalid(name, f"must be an integer array, got dtype {arr.dtype}")
     if arr.ndim != 1:
-        raise ValueError(f"{name} must be 1-D, got shape {arr.shape}")
+        raise invalid(name, f"must be 1-D, got shape {arr.shape}")
     return np.ascontiguousarray(arr, dtype=np.int64)
 
 
@@ -264,9 +241,9 @@ class GPIS:
         exterior_margin: float = 0.05,
     ) -> None:
         if kernel not in KERNELS:
-            raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+            raise invalid("kernel", f"must be one of {KERNELS}, got {kernel!r}")
         if prior_mean not in PRIOR_MEANS:
-            raise ValueError(f"prior_mean must be one of {PRIOR_MEANS}, got {prior_mean!r}")
+            raise invalid("prior_mean", f"must be one of {PRIOR_MEANS}, got {prior_mean!r}")
         self.kernel = kernel
         self.length_scale = _positive("length_scale", length_scale)
         self.variance = _positive("variance", variance)
@@ -550,10 +527,10 @@ class GPIS:
         h = _positive("resolution", resolution)
         bnd = np.asarray(bounds, dtype=np.float64)
         if bnd.shape != (2, 3) or not np.isfinite(bnd).all() or np.any(bnd[1] <= bnd[0]):
-            raise ValueError(f"bounds must be a finite (2, 3) array with max > min, got {bounds!r}")
+            raise invalid("bounds", f"must be a finite (2, 3) array with max > min, got {bounds!r}")
         counts = np.floor((bnd[1] - bnd[0]) / h + 1e-9).astype(np.int64) + 1
         if np.prod(counts) > 200_000_000:
-            raise ValueError(f"resolution {h} gives {counts.tolist()} grid points: too many")
+            raise invalid("resolution", f"{h} gives {counts.tolist()} grid points: too many")
         axes = tuple(bnd[0, d] + h * np.arange(max(int(counts[d]), 2)) for d in range(3))
         flat = model.mean_on_grid(*axes)
         grid = np.asarray(flat).reshape(len(axes[0]), len(axes[1]), len(axes[2]))
@@ -628,7 +605,7 @@ class GPIS:
         for c in range(3):
             np.add.at(area, faces[:, c], fa / 3.0)
         if area.sum() <= 0:
-            raise ValueError("mesh has no area: cannot compute a centroid pose")
+            raise invalid("mesh", "has no area: cannot compute a centroid pose")
         centre, axes, _ = _pca_frame(verts, area)
         pose = np.eye(4)
         pose[:3, :3] = axes

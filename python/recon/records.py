@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "HEADLINE_METRICS",
     "REQUIRED_METRIC_KEYS",
     "RunSpec",
     "failure_metrics",
@@ -25,13 +26,8 @@ __all__ = [
     "write_json_atomic",
 ]
 
-#: Keys every metrics.json holds; missing values are null.
-REQUIRED_METRIC_KEYS: tuple[str, ...] = (
-    "object",
-    "planner",
-    "seed",
-    "success",
-    "failure_reason",
+#: The metrics a run reports first and sweeps aggregate (lower is better except completeness).
+HEADLINE_METRICS: tuple[str, ...] = (
     "hausdorff_mean_mm",
     "hausdorff_std_mm",
     "hausdorff_max_mm",
@@ -40,7 +36,11 @@ REQUIRED_METRIC_KEYS: tuple[str, ...] = (
     "completeness_5mm",
     "entropy_planned",
     "n_frames",
-    "timings_s",
+)
+
+#: Keys every metrics.json holds; missing values are null.
+REQUIRED_METRIC_KEYS: tuple[str, ...] = (
+    "object", "planner", "seed", "success", "failure_reason", *HEADLINE_METRICS, "timings_s",
 )
 
 

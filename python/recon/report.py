@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from recon.records import HEADLINE_METRICS
+
 __all__ = [
     "SUMMARY_METRICS",
     "plot_bars",
@@ -28,16 +30,7 @@ __all__ = [
 ]
 
 #: Metrics aggregated in the tables (lower is better except completeness).
-SUMMARY_METRICS: tuple[str, ...] = (
-    "hausdorff_mean_mm",
-    "hausdorff_std_mm",
-    "hausdorff_max_mm",
-    "reverse_hausdorff_mean_mm",
-    "chamfer_mm",
-    "completeness_5mm",
-    "entropy_planned",
-    "n_frames",
-)
+SUMMARY_METRICS: tuple[str, ...] = HEADLINE_METRICS
 
 RUN_COLUMNS: tuple[str, ...] = (
     "object",

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["as_array", "as_points", "as_transform", "invalid"]
+__all__ = ["as_array", "as_points", "as_transform", "invalid", "positive"]
 
 
 def invalid(name: str, message: str) -> ValueError:
@@ -34,8 +34,11 @@ def as_array(
         Naming ``name``: not numeric, wrong shape, fewer than ``min_rows`` rows, or (with
         ``finite``) NaN / inf entries.
     """
+    raw = np.asarray(value) if not isinstance(value, np.ndarray) else value
+    if raw.dtype.kind not in "fiu" and raw.size:
+        raise invalid(name, f"must be a real numeric array, got dtype {raw.dtype}")
     try:
-        arr = np.asarray(value, dtype=np.float64)
+        arr = np.ascontiguousarray(raw, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise invalid(name, f"must be a float array of shape {_shape_text(shape)}") from exc
     if arr.ndim != len(shape) or any(
@@ -67,6 +70,17 @@ def as_transform(value: Any, name: str, *, rigid: bool = True, atol: float = 1e-
     ):
         raise invalid(name, "must be a rigid transform (orthonormal rotation, det +1)")
     return pose
+
+
+def positive(value: Any, name: str) -> float:
+    """``value`` as a finite float > 0."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise invalid(name, f"must be a positive number, got {value!r}") from exc
+    if not (np.isfinite(v) and v > 0.0):
+        raise invalid(name, f"must be finite and > 0, got {value!r}")
+    return v
 
 
 def _shape_text(shape: tuple[int | None, ...]) -> str:
