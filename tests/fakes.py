@@ -160,10 +160,10 @@ class FakeRobot:
         sc.world_from_ycb = lifted @ sc.gripper_from_ycb
         return GraspOutcome(True, "ok", np.zeros(7), sc.grasp_pose.copy(), 0.02)
 
-    def execute(self, trajectory, camera, frames_between):
+    def execute(self, trajectory, camera, capture):
         sc, frames = self._scene, []
         lifted = sc.world_from_gripper.copy()
-        for k in range(len(trajectory)):
+        for k in np.nonzero(capture)[0]:
             turn = np.eye(4)
             turn[:3, :3] = Rotation.from_euler(
                 "zx", [k * 45.0, 35.0 * np.sin(k)], degrees=True).as_matrix()

@@ -203,7 +203,7 @@ def test_failed_run_exits_nonzero(tmp_path, capsys):
     [
         (["run", "--object", "999_unicorn", "--planner", "direct"], "055_baseball"),
         (["run", "--object", "003_cracker_box", "--planner", "greedy"],
-         "Available planners: recon-aware, rotate-180, direct"),
+         "Available planners: recon-aware, best-seed, rotate-180, direct"),
         (["experiment", "--objects", "003_cracker_box", "999_unicorn"], "999_unicorn"),
         (["experiment", "--planners", "greedy"], "recon-aware"),
         (["run", "--object", "003_cracker_box", "--planner", "direct", "--set",

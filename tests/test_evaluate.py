@@ -76,3 +76,54 @@ def test_bad_input_names_the_argument():
         evaluate_reconstruction(sphere(0.05), sphere(0.05), EvaluationSettings(threshold_mm=-1.0))
     with pytest.raises(ValueError, match="sampling"):
         directional_distances(sphere(0.05), sphere(0.05), sampling="edges")
+
+
+def test_fscore_analytic_concentric_spheres():
+    """Spheres 3 mm apart: nothing lies within 2 mm of the other surface, everything within 5."""
+    m = evaluate_reconstruction(sphere(0.05), sphere(0.053), EvaluationSettings(n_samples=4000))
+    assert m["precision_2mm"] == m["recall_2mm"] == m["fscore_2mm"] == 0.0
+    assert m["precision_5mm"] == m["recall_5mm"] == m["fscore_5mm"] == 1.0
+    assert m["fscore_10mm"] == 1.0
+
+
+def test_fscore_matches_an_independent_kdtree_computation():
+    """A cap of a sphere against the whole sphere shifted 3 mm, against dense samples and a
+    KD-tree (point-to-point on 200k samples approximates point-to-surface to ~0.2 mm)."""
+    from scipy.spatial import cKDTree
+
+    gt = sphere(0.05)
+    cap = sphere(0.05)
+    cap.update_faces(cap.triangles_center[:, 2] > 0.01)
+    cap.remove_unreferenced_vertices()
+    cap.apply_translation([0.003, 0.0, 0.0])
+    m = evaluate_reconstruction(cap, gt, EvaluationSettings(n_samples=20000))
+    dense_gt = trimesh.sample.sample_surface(gt, 200000, seed=3)[0]
+    dense_rec = trimesh.sample.sample_surface(cap, 200000, seed=4)[0]
+    fwd = cKDTree(dense_gt).query(trimesh.sample.sample_surface(cap, 20000, seed=5)[0])[0]
+    bwd = cKDTree(dense_rec).query(trimesh.sample.sample_surface(gt, 20000, seed=6)[0])[0]
+    for t in (2.0, 5.0, 10.0):
+        p, r = np.mean(fwd * 1e3 <= t), np.mean(bwd * 1e3 <= t)
+        f = 0.0 if p + r == 0 else 2 * p * r / (p + r)
+        assert m[f"precision_{t:g}mm"] == pytest.approx(p, abs=0.03), t
+        assert m[f"recall_{t:g}mm"] == pytest.approx(r, abs=0.03), t
+        assert m[f"fscore_{t:g}mm"] == pytest.approx(f, abs=0.03), t
+    assert 0.1 < m["recall_5mm"] < 0.6  # the cap covers a part of the sphere only
+
+
+def test_alignment_removes_a_rigid_offset():
+    from scipy.spatial.transform import Rotation
+
+    from recon.evaluate import align_to_ground_truth
+
+    box = trimesh.creation.box((0.10, 0.07, 0.05))
+    offset = np.eye(4)
+    offset[:3, :3] = Rotation.from_euler("z", 2.0, degrees=True).as_matrix()
+    offset[:3, 3] = [0.004, -0.003, 0.002]
+    moved = box.copy().apply_transform(offset)
+    settings = EvaluationSettings(n_samples=5000)
+    aligned, correction = align_to_ground_truth(moved, box, settings)
+    assert np.allclose(correction @ offset, np.eye(4), atol=3e-4)
+    before = evaluate_reconstruction(moved, box, settings)
+    after = evaluate_reconstruction(aligned, box, settings)
+    assert before["fscore_2mm"] < 0.8 and after["fscore_2mm"] > 0.99
+    assert after["hausdorff_mean_mm"] < 0.3 < before["hausdorff_mean_mm"]

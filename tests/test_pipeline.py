@@ -139,7 +139,7 @@ def test_pipeline_on_a_fake_world_fuses_in_the_gripper_frame(fake_setup, tmp_pat
     assert metrics["closed_mesh_watertight"]
     assert metrics["completeness_5mm"] > 0.6  # the jaws hide the top, the table the bottom
     assert metrics["first_view_used"]
-    assert metrics["n_frames"] == 11  # after-grasp view + 9 waypoints + first view
+    assert metrics["n_frames"] == 22  # after-grasp view + 20 transport frames + first view
     assert metrics["entropy_planned"] == -12.5
     assert {"fusion", "meshing", "evaluation", "total"} <= set(metrics["timings_s"])
     for name in ("reconstruction.ply", "gpis_surface.ply", "fused_points.ply",
@@ -159,7 +159,7 @@ def test_pipeline_drops_a_first_view_the_grasp_displaced(fake_setup, tmp_path):
     _, closed = fake_setup
     metrics = _run_fake(tmp_path / "gated", closed, push=0.03)
     assert metrics["success"], metrics["failure_reason"]
-    assert not metrics["first_view_used"] and metrics["n_frames"] == 10
+    assert not metrics["first_view_used"] and metrics["n_frames"] == 21
     assert metrics["hausdorff_mean_mm"] < 1.5
     kept = _run_fake(tmp_path / "kept", closed, push=0.03,
                      overrides=["fusion.icp_gate_share=0.0"])

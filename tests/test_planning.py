@@ -490,3 +490,13 @@ def test_box_sdf_matches_trimesh_and_its_gradient_finite_differences():
                     - _box_sdf(pts - eps * e, centre, rot, half)[0]) / (2 * eps)
                    for e in np.eye(3)], axis=1)
     np.testing.assert_allclose(grad, fd, atol=1e-4)
+
+
+def test_best_seed_is_the_cem_without_iterations(results):
+    """The ablation starts from the same seeds under the same cost: the CEM keeps its
+    incumbent, so recon-aware's entropy is never below best-seed's."""
+    best, cem = results["best-seed"], results["recon-aware"]
+    assert best.success and best.planner == "best-seed"
+    assert len(best.history) == 1  # the seeds only, no CEM iteration
+    assert cem.entropy >= best.entropy - 1e-9
+    assert best.extras["n_seeds"] == cem.extras["n_seeds"]

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from recon.artifacts import OutputSettings
+from recon.capture import CaptureSettings
 from recon.evaluate import EvaluationSettings
 from recon.experiment import ExperimentSettings
 from recon.gpis import GPISSettings
@@ -46,7 +47,7 @@ from recon.planning.transition import TransitionSettings
 from recon.reconstruct import FusionSettings, MeshingSettings
 from recon.settings import settings_from_mapping, tree_to_dict
 from recon.sim.assets import PAPER_OBJECTS
-from recon.sim.settings import CaptureSettings, WorldSettings
+from recon.sim.settings import WorldSettings
 
 __all__ = [
     "PAPER_OBJECTS",
@@ -117,7 +118,7 @@ REMOVED_KEYS: dict[str, str] = {
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "coarse": {
-        "capture.steps_between": 0,
+        "capture.n_frames": 12,
         "gpis.surface_resolution": 0.01,
         "search.n_orientations": 6,
         "search.n_samples": 8,

@@ -14,6 +14,14 @@ Definitions (``R`` reconstruction, ``G`` ground truth, ``d(x, M)`` distance from
   (mean_{x in R} d(x, G) + mean_{y in G} d(y, R)) / 2.
 * ``completeness_5mm``: share of samples on G with d(y, R) <= 5 mm (area-weighted when sampling
   faces); ``completeness`` uses ``threshold_mm`` instead of 5 mm.
+* ``precision_Tmm``, ``recall_Tmm``, ``fscore_Tmm`` for T in ``fscore_thresholds_mm`` (2, 5,
+  10 mm): precision is the share of samples on R within T of G, recall the share of samples on
+  G within T of R, F = 2 P R / (P + R) (Tanks and Temples, Knapitsch et al. 2017; F@5 mm is
+  what in-hand reconstruction papers report). Samples are area-uniform, ``n_samples`` per mesh.
+
+:func:`align_to_ground_truth` removes a global rigid offset first (point-to-plane ICP of R onto
+G), so that metrics of the shape alone (``aligned_*``) can be reported beside those in the
+frame placed by the true pose, which include the pose error (calibration, tracking).
 """
 
 from __future__ import annotations
@@ -25,7 +33,13 @@ import trimesh
 
 from recon.settings import check_choice, check_positive
 
-__all__ = ["EvaluationSettings", "directional_distances", "evaluate_reconstruction"]
+__all__ = [
+    "EvaluationSettings",
+    "align_to_ground_truth",
+    "directional_distances",
+    "evaluate_reconstruction",
+    "fscores",
+]
 
 
 @dataclass(frozen=True)
@@ -38,15 +52,27 @@ class EvaluationSettings:
     n_samples : int, surface samples per direction
     sampling : {"face", "vertex"}
         Area-uniform surface samples, or mesh vertices (MeshLab's default).
+    fscore_thresholds_mm : tuple of float, precision / recall / F-score thresholds, millimetres
+    align : bool
+        Also report ``aligned_*`` metrics after a rigid ICP alignment to the ground truth.
+    align_max_distance : float, metres, ICP correspondence distance
+    align_iterations : int, ICP iterations
     """
 
     threshold_mm: float = 5.0
     n_samples: int = 20000
     sampling: str = "face"
+    fscore_thresholds_mm: tuple[float, ...] = (2.0, 5.0, 10.0)
+    align: bool = True
+    align_max_distance: float = 0.02
+    align_iterations: int = 50
 
     def __post_init__(self) -> None:
-        check_positive(self, "threshold_mm", "n_samples")
+        check_positive(self, "threshold_mm", "n_samples", "align_max_distance",
+                       "align_iterations")
         check_choice(self, "sampling", ("face", "vertex"))
+        if not self.fscore_thresholds_mm or min(self.fscore_thresholds_mm) <= 0:
+            raise ValueError("invalid setting `fscore_thresholds_mm`: must be positive values")
 
 
 def _check_mesh(mesh: trimesh.Trimesh, name: str) -> trimesh.Trimesh:
@@ -143,6 +169,7 @@ def evaluate_reconstruction(
     forward = directional_distances(reconstruction, ground_truth, n_samples, sampling) * 1e3
     backward = directional_distances(ground_truth, reconstruction, n_samples, sampling) * 1e3
     return {
+        **fscores(forward, backward, s.fscore_thresholds_mm),
         "hausdorff_mean_mm": float(forward.mean()),
         "hausdorff_std_mm": float(forward.std()),
         "hausdorff_max_mm": float(forward.max()),
@@ -158,3 +185,63 @@ def evaluate_reconstruction(
         "gt_area_m2": float(ground_truth.area),
         "recon_watertight": float(reconstruction.is_watertight),
     }
+
+
+def fscores(forward_mm: np.ndarray, backward_mm: np.ndarray,
+            thresholds_mm: tuple[float, ...] = (2.0, 5.0, 10.0)) -> dict[str, float]:
+    """Precision, recall and F-score at each threshold from directional distances (mm).
+
+    Parameters
+    ----------
+    forward_mm : (k,) distances of reconstruction samples to the ground truth, mm
+    backward_mm : (l,) distances of ground-truth samples to the reconstruction, mm
+
+    Returns
+    -------
+    dict with ``precision_Tmm``, ``recall_Tmm``, ``fscore_Tmm`` per threshold T (``%g`` mm)
+    """
+    out: dict[str, float] = {}
+    for t in thresholds_mm:
+        p = float(np.mean(np.asarray(forward_mm) <= t))
+        r = float(np.mean(np.asarray(backward_mm) <= t))
+        key = f"{t:g}mm"
+        out[f"precision_{key}"], out[f"recall_{key}"] = p, r
+        out[f"fscore_{key}"] = 0.0 if p + r == 0 else 2.0 * p * r / (p + r)
+    return out
+
+
+def align_to_ground_truth(
+    reconstruction: trimesh.Trimesh,
+    ground_truth: trimesh.Trimesh,
+    settings: EvaluationSettings | None = None,
+) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """Rigidly align ``reconstruction`` to ``ground_truth`` (point-to-plane ICP, samples).
+
+    The correction is kept only if it lowers the mean distance of the reconstruction's samples
+    to the ground truth; otherwise the identity is returned.
+
+    Returns
+    -------
+    aligned : trimesh.Trimesh, the reconstruction moved by the correction
+    gt_from_reconstruction : (4, 4) float64, the correction
+    """
+    from scipy.spatial import cKDTree
+
+    from recon.reconstruct import icp_point_to_plane
+
+    s = settings or EvaluationSettings()
+    _check_mesh(reconstruction, "reconstruction")
+    _check_mesh(ground_truth, "ground_truth")
+    n = min(s.n_samples, 20000)
+    src = trimesh.sample.sample_surface(reconstruction, n, seed=1)[0]
+    dst, faces = trimesh.sample.sample_surface(ground_truth, 2 * n, seed=2)
+    normals = np.asarray(ground_truth.face_normals)[faces]
+    res = icp_point_to_plane(src, dst, normals, max_iterations=s.align_iterations,
+                             max_distance=s.align_max_distance)
+    tree = cKDTree(dst)
+    moved = src @ res.target_from_source[:3, :3].T + res.target_from_source[:3, 3]
+    if tree.query(moved)[0].mean() >= tree.query(src)[0].mean():
+        return reconstruction.copy(), np.eye(4)
+    aligned = reconstruction.copy()
+    aligned.apply_transform(res.target_from_source)
+    return aligned, res.target_from_source

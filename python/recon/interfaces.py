@@ -154,9 +154,10 @@ class Robot(Protocol):
         ...
 
     def execute(self, trajectory: np.ndarray, camera: DepthCamera,
-                frames_between: int) -> MotionOutcome:
-        """Follow ``trajectory`` (M, 7) carrying the object; ``camera`` records a frame at
-        every waypoint and at ``frames_between`` configurations between waypoints."""
+                capture: np.ndarray) -> MotionOutcome:
+        """Follow ``trajectory`` (M, 7) carrying the object; ``camera`` records a frame after
+        reaching waypoint m wherever ``capture[m]`` (M,) bool is set (see
+        :func:`recon.capture.capture_schedule`)."""
         ...
 
 

@@ -214,9 +214,12 @@ def stage_transition_plan(run: RunState) -> None:
 
 
 def stage_execution(run: RunState) -> None:
-    """Carry the object along the plan while the camera records."""
-    motion = run.robot.execute(run.data["plan"].trajectory, run.camera,
-                               run.config.capture.steps_between)
+    """Carry the object along the plan while the camera records (the capture policy)."""
+    from recon.capture import capture_schedule
+
+    path, capture = capture_schedule(np.asarray(run.data["frame_lifted"].q),
+                                     run.data["plan"].trajectory, run.config.capture)
+    motion = run.robot.execute(path, run.camera, capture)
     run.metrics["execution_success"] = bool(motion.success)
     run.metrics["execution_reason"] = str(motion.reason)
     run.data["frames"] = [run.data["frame_lifted"], *motion.frames]
@@ -286,11 +289,35 @@ def _posed(mesh: Any, ycb_from_frame: np.ndarray) -> Any:
     return out
 
 
+def _prefixed(metrics: dict[str, float], prefix: str) -> dict[str, float]:
+    """The headline subset of ``metrics`` (distances, completeness, F-scores) with a prefix."""
+    keep = ("hausdorff_mean_mm", "hausdorff_std_mm", "reverse_hausdorff_mean_mm", "chamfer_mm",
+            "completeness_5mm")
+    return {f"{prefix}{k}": v for k, v in metrics.items()
+            if k in keep or k.startswith(("precision_", "recall_", "fscore_"))}
+
+
+def _aligned_metrics(run: RunState, mesh: Any, closed: Any, ground_truth: Any) -> None:
+    """Shape-only metrics: both meshes after the rigid ICP alignment of the trimmed one."""
+    from recon.evaluate import align_to_ground_truth
+
+    e = run.config.evaluation
+    aligned, correction = align_to_ground_truth(mesh, ground_truth, e)
+    closed_aligned = _posed(closed, correction)
+    run.metrics["alignment_translation_mm"] = float(np.linalg.norm(correction[:3, 3]) * 1e3)
+    cos = np.clip((np.trace(correction[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    run.metrics["alignment_rotation_deg"] = float(np.degrees(np.arccos(cos)))
+    run.metrics.update(_prefixed(evaluate_reconstruction(aligned, ground_truth, e), "aligned_"))
+    run.metrics.update(_prefixed(evaluate_reconstruction(closed_aligned, ground_truth, e),
+                                 "aligned_closed_"))
+
+
 def stage_evaluation(run: RunState) -> None:
     """Metrics against the ground truth posed with the TRUE object pose after the lift.
 
     The reconstruction lives in the believed gripper frame of the lifted frame; the ground
-    truth is placed there with the true object pose logged at that frame.
+    truth is placed there with the true object pose logged at that frame. With
+    ``evaluation.align`` the shape-only ``aligned_*`` metrics follow a rigid ICP alignment.
     """
     lifted = run.data["frame_lifted"]
     gripper_from_ycb = np.linalg.inv(np.asarray(lifted.world_from_gripper)) @ (
@@ -300,9 +327,9 @@ def stage_evaluation(run: RunState) -> None:
     mesh = _posed(run.data["mesh_in_gripper"], ycb_from_gripper)
     closed = _posed(run.data["closed_in_gripper"], ycb_from_gripper)
     run.metrics.update(evaluate_reconstruction(mesh, ground_truth, e))
-    closed_metrics = evaluate_reconstruction(closed, ground_truth, e)
-    for key in ("hausdorff_mean_mm", "hausdorff_std_mm", "chamfer_mm", "completeness_5mm"):
-        run.metrics[f"closed_{key}"] = closed_metrics[key]
+    run.metrics.update(_prefixed(evaluate_reconstruction(closed, ground_truth, e), "closed_"))
+    if e.align:
+        _aligned_metrics(run, mesh, closed, ground_truth)
     gpis_mesh = _posed(run.data["surface_in_object"],
                        ycb_from_gripper @ np.linalg.inv(run.data["world_from_gripper_at_grasp"]))
     try:

@@ -25,6 +25,7 @@ Algorithm 2 as implemented by :class:`ReconAwarePlanner`:
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -43,6 +44,7 @@ if TYPE_CHECKING:
     from sklearn.mixture import GaussianMixture
 
 __all__ = [
+    "BestSeedPlanner",
     "CEMResult",
     "ReconAwarePlanner",
     "SearchSettings",
@@ -401,3 +403,16 @@ class ReconAwarePlanner(Planner):
                     "seed_failures": reasons, "stop_reason": cem.stop_reason,
                     "n_visible_candidates": len(final.candidate_sets[0])},
         )
+
+
+class BestSeedPlanner(ReconAwarePlanner):
+    """Ablation of Algorithm 2 (name ``"best-seed"``): the best of the N_o SQP seeds under the
+    same cost J = -H(S_c | S_t), without cross-entropy iterations. What recon-aware gains over
+    it is what the CEM adds."""
+
+    name = "best-seed"
+
+    def __init__(self, transition: TransitionSettings | None = None,
+                 search: SearchSettings | None = None, cost: CostSettings | None = None) -> None:
+        super().__init__(transition, dataclasses.replace(search or SearchSettings(),
+                                                         max_iterations=0), cost)

@@ -22,7 +22,7 @@ from importlib.metadata import entry_points
 
 from .base import Planner
 from .baselines import BaselineSettings, DirectPlanner, Rotate180Planner
-from .cem import ReconAwarePlanner, SearchSettings
+from .cem import BestSeedPlanner, ReconAwarePlanner, SearchSettings
 from .cost import CostSettings
 from .transition import TransitionSettings
 
@@ -54,11 +54,12 @@ PlannerFactory = Callable[[PlanningSettings], Planner]
 
 _BUILTIN: dict[str, PlannerFactory] = {
     "recon-aware": lambda s: ReconAwarePlanner(s.transition, s.search, s.cost),
+    "best-seed": lambda s: BestSeedPlanner(s.transition, s.search, s.cost),
     "rotate-180": lambda s: Rotate180Planner(s.transition, s.cost, s.baselines),
     "direct": lambda s: DirectPlanner(s.transition, s.cost),
 }
 
-#: The paper's planners: ours and the two baselines, in the report's order.
+#: Ours, its CEM ablation and the paper's two baselines, in the report's order.
 BUILTIN_PLANNERS: tuple[str, ...] = tuple(_BUILTIN)
 
 _registered: dict[str, PlannerFactory] = {}

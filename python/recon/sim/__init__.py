@@ -2,7 +2,7 @@
 
 Public names: :class:`Workcell`, :class:`CameraIntrinsics`, :class:`ViewCone`,
 :class:`TableBox`, :class:`BaxterKinematics`, :class:`Frame`, :class:`GraspResult`,
-:class:`ExecutionResult`, :class:`WorldSettings`, :class:`CaptureSettings`, and the adapters
+:class:`ExecutionResult`, :class:`WorldSettings`, and the adapters
 :class:`SimRobot`, :class:`SimCamera` (what the pipeline sees) and :class:`SimTruth` (what only
 the simulator and evaluation see). Names are imported on first use, so ``import recon.sim``
 (and :mod:`recon.config`) does not load PyBullet.
@@ -27,7 +27,6 @@ _WHERE = {
     "Frame": "workcell",
     "GraspResult": "workcell",
     "Workcell": "workcell",
-    "CaptureSettings": "settings",
     "WorldSettings": "settings",
     "SimCamera": "adapters",
     "SimRobot": "adapters",

@@ -127,13 +127,13 @@ class SimRobot:
         return GraspOutcome(res.success, res.reason, res.q_grasp,
                             res.world_from_gripper_at_grasp, float(res.finger_position))
 
-    def execute(self, trajectory: np.ndarray, camera: Any, frames_between: int) -> MotionOutcome:
+    def execute(self, trajectory: np.ndarray, camera: Any, capture: np.ndarray) -> MotionOutcome:
         """Carry the object along ``trajectory`` (M, 7); ``camera`` (a :class:`SimCamera` of
-        the same world) records the frames."""
+        the same world) records a frame after waypoint m where ``capture[m]``."""
         if not isinstance(camera, SimCamera) or camera._wc is not self._wc:
             raise ValueError("invalid argument `camera`: a SimRobot records with the SimCamera "
                              "of its own world")
-        res = self._wc.execute_transition(trajectory, steps_between=frames_between)
+        res = self._wc.execute_transition(trajectory, capture=capture)
         return MotionOutcome(res.success, res.reason, [camera.record(f) for f in res.frames])
 
 

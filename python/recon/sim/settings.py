@@ -4,9 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from recon.settings import check_non_negative
-
-__all__ = ["CaptureSettings", "WorldSettings"]
+__all__ = ["WorldSettings"]
 
 
 @dataclass(frozen=True)
@@ -23,20 +21,3 @@ class WorldSettings:
 
     gui: bool = False
     depth_noise: bool = True
-
-
-@dataclass(frozen=True)
-class CaptureSettings:
-    """Which frames the camera records while the object is carried (config ``[capture]``).
-
-    Attributes
-    ----------
-    steps_between : int
-        Extra frames captured between consecutive transition waypoints (0 = one frame per
-        waypoint).
-    """
-
-    steps_between: int = 1
-
-    def __post_init__(self) -> None:
-        check_non_negative(self, "steps_between")

@@ -478,8 +478,10 @@ class Workcell:
         capture_every: int | None = None,
         steps_between: int = 0,
         snap: bool = False,
+        capture_mask: np.ndarray | None = None,
     ) -> list[Frame]:
-        """Move through the waypoints; optionally capture at each waypoint and in between.
+        """Move through the waypoints; optionally capture at each waypoint and in between
+        (or, with ``capture_mask``, after the waypoints it marks, and nowhere else).
 
         ``snap``: keep an attached object exactly at its grasp-time pose in the gripper
         (rigid attachment) by resetting its pose after every physics step.
@@ -490,7 +492,7 @@ class Workcell:
             delta = q - q_prev
             n = max(1, int(np.ceil(np.max(np.abs(delta)) / _MAX_JOINT_STEP)))
             marks = set()
-            if capture_every is not None and steps_between > 0 and i > 0:
+            if capture_every is not None and steps_between > 0 and i > 0 and capture_mask is None:
                 marks = {
                     int(round(n * k / (steps_between + 1))) for k in range(1, steps_between + 1)
                 }
@@ -503,7 +505,7 @@ class Workcell:
                     frames.append(self.capture())
             q_prev = q
             self._q_target = q.copy()
-            if capture_every is not None:
+            if capture_every is not None and (capture_mask is None or capture_mask[i]):
                 frames.append(self.capture())
         return frames
 
@@ -720,20 +722,28 @@ class Workcell:
         )
         p.resetBaseVelocity(self.object_id, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
 
-    def execute_transition(self, trajectory: np.ndarray, steps_between: int = 0) -> ExecutionResult:
+    def execute_transition(self, trajectory: np.ndarray, steps_between: int = 0,
+                           capture: np.ndarray | None = None) -> ExecutionResult:
         """Carry the attached object along ``trajectory`` (M, 7), capturing frames.
 
-        A frame is captured at every waypoint (after reaching it) and at ``steps_between``
-        evenly spaced configurations between consecutive waypoints.
+        With ``capture`` ((M,) bool) a frame is captured after reaching waypoint m wherever
+        ``capture[m]``; without it, at every waypoint and at ``steps_between`` evenly spaced
+        configurations between consecutive waypoints.
         """
         traj = _check_trajectory("trajectory", trajectory)
         if int(steps_between) < 0:
             raise ValueError(f"steps_between must be >= 0, got {steps_between}")
+        if capture is not None:
+            capture = np.asarray(capture, dtype=bool)
+            if capture.shape != (len(traj),):
+                raise ValueError(f"invalid argument `capture`: must have shape ({len(traj)},), "
+                                 f"got {capture.shape}")
         if not self.attached:
             return ExecutionResult(False, "no object attached (grasp first)")
         if not all(self.kin.within_limits(q) for q in traj):
             return ExecutionResult(False, "trajectory violates the joint limits")
-        frames = self._follow(traj, capture_every=1, steps_between=int(steps_between), snap=True)
+        frames = self._follow(traj, capture_every=1, steps_between=int(steps_between), snap=True,
+                              capture_mask=capture)
         drift = np.linalg.norm(
             (self.world_from_gripper() @ self._gripper_from_ycb)[:3, 3]
             - self.world_from_object_true()[:3, 3]
