@@ -58,3 +58,8 @@ def test_bad_capture_settings_and_input():
         capture_schedule(np.zeros(7), np.full((3, 7), np.nan))
     with pytest.raises(ValueError, match="`q_start`"):
         capture_schedule(np.zeros(6), np.zeros((3, 7)))
+
+
+def test_a_path_of_zero_length_still_gets_every_frame():
+    path, capture = capture_schedule(np.zeros(7), np.zeros((3, 7)), CaptureSettings(n_frames=5))
+    assert capture.sum() == 5 and np.all(path == 0.0)

@@ -233,3 +233,27 @@ def test_summarise_and_render_mesh():
     # an orthographic sphere fills a disc: ~pi/4 of its bounding square (fit with 5 % margin)
     assert covered.mean() == pytest.approx(np.pi / 4 / 1.05**2, abs=0.05)
     assert covered[32, 32] and not covered[0, 0]
+
+
+def test_resuming_with_another_config_is_refused_naming_the_keys(tmp_path):
+    kw = dict(objects=["003_cracker_box"], planners=["direct"], seeds=1, run_fn=fake_run,
+              progress=False, report=False)
+    run_sweep(Config(), tmp_path, jobs=1, **kw)
+    changed = apply_overrides(Config(), ["gpis.noise=0.2", "search.n_samples=9"])
+    with pytest.raises(ValueError, match=r"differing keys: gpis\.noise, search\.n_samples"):
+        run_sweep(changed, tmp_path, jobs=1, **kw)
+    # the object list may grow; an explicit flag allows a changed config
+    more = apply_overrides(Config(), ["experiment.seeds=2"])
+    assert len(run_sweep(more, tmp_path, jobs=1, **{**kw, "seeds": 2}).executed) == 1
+    res = run_sweep(changed, tmp_path, jobs=1, allow_config_change=True,
+                    **{**kw, "seeds": 3})
+    assert len(res.executed) == 1
+
+
+def test_config_hash_and_differences():
+    from recon.config import config_to_dict
+    from recon.records import config_differences, config_hash
+
+    a, b = config_to_dict(Config()), config_to_dict(apply_overrides(Config(), ["gpis.noise=0.2"]))
+    assert config_hash(a) == config_hash(config_to_dict(Config())) != config_hash(b)
+    assert config_differences(a, b) == ["gpis.noise"] and config_differences(a, a) == []

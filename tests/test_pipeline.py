@@ -142,6 +142,14 @@ def test_pipeline_on_a_fake_world_fuses_in_the_gripper_frame(fake_setup, tmp_pat
     assert metrics["n_frames"] == 22  # after-grasp view + 20 transport frames + first view
     assert metrics["entropy_planned"] == -12.5
     assert {"fusion", "meshing", "evaluation", "total"} <= set(metrics["timings_s"])
+    from recon import __version__
+    from recon.records import config_hash
+
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert metrics["config_hash"] == config_hash(config)
+    assert metrics["code_version"].startswith(__version__)
+    assert metrics["fscore_5mm"] > 0.6 and metrics["aligned_fscore_5mm"] > 0.6  # as completeness
+    assert metrics["alignment_translation_mm"] < 2.0  # the fake world has exact poses
     for name in ("reconstruction.ply", "gpis_surface.ply", "fused_points.ply",
                  "trajectory.json", "frame_00.png", "strip.png", "config.json"):
         assert (tmp_path / name).exists(), name

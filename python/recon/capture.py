@@ -64,10 +64,14 @@ def _insert(q_start: np.ndarray, trajectory: np.ndarray,
             path.append(points[i] + f * (q - points[i]))
             mask.append(True)
             k += 1
-        at_end = k < len(times) and abs(times[k] - ends[i]) <= 1e-12
         path.append(q)
-        mask.append(bool(at_end))
-        k += int(at_end)
+        mask.append(False)
+        while k < len(times) and abs(times[k] - ends[i]) <= 1e-12:
+            if mask[-1]:  # several frames at one configuration (a path of zero length)
+                path.append(q)
+                mask.append(True)
+            mask[-1] = True
+            k += 1
     return np.array(path), np.array(mask, dtype=bool)
 
 

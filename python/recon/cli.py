@@ -142,6 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="worker processes (default experiment.jobs = 1)")
     exp.add_argument("--out", required=True, help="sweep folder")
     exp.add_argument("--retry-failed", action="store_true", help="re-run failed runs")
+    exp.add_argument("--allow-config-change", action="store_true",
+                     help="resume a sweep folder whose runs were made with another config")
     exp.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     rep = sub.add_parser("report", help="rewrite the tables and figures of a sweep folder",
@@ -246,9 +248,13 @@ def main(argv: Sequence[str] | None = None,
             out = _writable(args.out)
             from recon.experiment import run_sweep
 
-            res = run_sweep(config, out, objects=objects, planners=planners, seeds=seeds,
-                            jobs=jobs, run_fn=run_fn, retry_failed=args.retry_failed,
-                            progress=not args.no_progress)
+            try:
+                res = run_sweep(config, out, objects=objects, planners=planners, seeds=seeds,
+                                jobs=jobs, run_fn=run_fn, retry_failed=args.retry_failed,
+                                progress=not args.no_progress,
+                                allow_config_change=args.allow_config_change)
+            except ValueError as exc:
+                raise CLIError(str(exc)) from exc
             n_ok = sum(bool(r.get("success")) for r in res.rows)
             print(f"{len(res.rows)} runs ({len(res.executed)} now, {len(res.skipped)} "
                   f"finished before), {n_ok} successful")

@@ -41,7 +41,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from recon.planning.registry import BUILTIN_PLANNERS
-from recon.records import RunSpec, failure_metrics, normalise_metrics, write_json_atomic
+from recon.records import (
+    RunSpec,
+    config_differences,
+    failure_metrics,
+    normalise_metrics,
+    write_json_atomic,
+)
 from recon.settings import check_positive, tree_to_dict
 from recon.sim.assets import PAPER_OBJECTS
 
@@ -210,6 +216,43 @@ def _is_finished(runs_dir: Path, spec: RunSpec, retry_failed: bool) -> bool:
         return False
 
 
+def _resolve(config: Config, objects: Sequence[str] | None, planners: Sequence[str] | None,
+             seeds: int | Sequence[int] | None,
+             jobs: int | None) -> tuple[list[str], list[str], list[int], int]:
+    """The sweep's lists and job count: the arguments, else ``config.experiment``'s."""
+    e = config.experiment
+    objects = list(e.objects if objects is None else objects)
+    planners = list(e.planners if planners is None else planners)
+    seeds = e.seeds if seeds is None else seeds
+    seed_list = list(range(int(seeds))) if isinstance(seeds, int) else [int(s) for s in seeds]
+    jobs = int(e.jobs if jobs is None else jobs)
+    if jobs < 1:
+        raise ValueError(f"invalid argument `jobs`: must be >= 1, got {jobs}")
+    if not objects or not planners or not seed_list:
+        raise ValueError("objects, planners and seeds must each hold at least one entry")
+    return objects, list(planners), seed_list, jobs
+
+
+def _check_same_config(out: Path, config: Config) -> None:
+    """Refuse to resume a sweep folder made with another config (``experiment.*`` aside)."""
+    path = out / "config.json"
+    if not path.exists():
+        return
+    try:
+        before = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"sweep folder {str(out)!r} has an unreadable config.json: {exc}"
+                         ) from exc
+    now = tree_to_dict(config)
+    before.pop("experiment", None)
+    now.pop("experiment", None)
+    diff = config_differences(before, now)
+    if diff:
+        raise ValueError(
+            f"sweep folder {str(out)!r} was run with another config (differing keys: "
+            f"{', '.join(diff)}); use another --out, or --allow-config-change to resume anyway")
+
+
 def _prepare_sweep_dir(out: Path, config: Config, objects: list[str], planners: list[str],
                        seeds: list[int]) -> Path:
     """Create ``out/runs``, drop runs left in flight by a dead sweep, record the sweep."""
@@ -235,6 +278,7 @@ def run_sweep(
     retry_failed: bool = False,
     progress: bool = True,
     report: bool = True,
+    allow_config_change: bool = False,
 ) -> SweepResult:
     """Run (or resume) the sweep objects x planners x seeds into ``out_dir``.
 
@@ -251,22 +295,18 @@ def run_sweep(
     retry_failed : re-run runs recorded as failed
     progress : show a tqdm progress bar
     report : write the tables and figures at the end
+    allow_config_change : resume a sweep folder whose runs were made with another config
+        (otherwise refused with a ValueError naming the differing keys; ``experiment.*`` keys
+        such as the object list may always change)
 
     Returns
     -------
     SweepResult
     """
     out = ensure_writable_dir(out_dir)
-    e = config.experiment
-    objects = list(e.objects if objects is None else objects)
-    planners = list(e.planners if planners is None else planners)
-    seeds = e.seeds if seeds is None else seeds
-    seed_list = list(range(int(seeds))) if isinstance(seeds, int) else [int(s) for s in seeds]
-    jobs = int(e.jobs if jobs is None else jobs)
-    if jobs < 1:
-        raise ValueError(f"invalid argument `jobs`: must be >= 1, got {jobs}")
-    if not objects or not planners or not seed_list:
-        raise ValueError("objects, planners and seeds must each hold at least one entry")
+    objects, planners, seed_list, jobs = _resolve(config, objects, planners, seeds, jobs)
+    if not allow_config_change:
+        _check_same_config(out, config)
     runs_dir = _prepare_sweep_dir(out, config, objects, planners, seed_list)
 
     specs = _specs(objects, planners, seed_list)

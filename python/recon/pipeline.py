@@ -43,7 +43,13 @@ import numpy as np
 
 from recon.artifacts import save_frames, write_ply_points
 from recon.evaluate import evaluate_reconstruction
-from recon.records import REQUIRED_METRIC_KEYS, jsonable, write_json_atomic
+from recon.records import (
+    REQUIRED_METRIC_KEYS,
+    code_version,
+    config_hash,
+    jsonable,
+    write_json_atomic,
+)
 from recon.settings import tree_to_dict
 from recon.spatial import backproject, transform_points, voxel_downsample
 
@@ -432,7 +438,8 @@ def run_pipeline(
                    world_factory or _sim_world)
     run.out.mkdir(parents=True, exist_ok=True)
     run.metrics.update({key: None for key in REQUIRED_METRIC_KEYS})
-    run.metrics.update(object=object_name, planner=planner, seed=int(seed), success=False)
+    run.metrics.update(object=object_name, planner=planner, seed=int(seed), success=False,
+                       code_version=code_version(), config_hash=config_hash(tree_to_dict(config)))
     timings: dict[str, float] = {}
     stage, start = "setup", time.perf_counter()
     try:

@@ -7,8 +7,11 @@ a temporary file in the same folder and ``os.replace``, so a reader never sees h
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import os
+import subprocess
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +21,9 @@ import numpy as np
 
 __all__ = [
     "HEADLINE_METRICS",
+    "code_version",
+    "config_hash",
+    "config_differences",
     "REQUIRED_METRIC_KEYS",
     "RunSpec",
     "failure_metrics",
@@ -113,3 +119,38 @@ def normalise_metrics(spec: RunSpec, metrics: Any) -> dict[str, Any]:
     if not out["success"] and not out.get("failure_reason"):
         out["failure_reason"] = "run reported success=false without a reason"
     return out
+
+
+@functools.cache
+def code_version() -> str:
+    """The package version, plus the git commit (``+g<sha>``, ``-dirty``) of a source checkout."""
+    from recon import __version__
+
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(["git", "-C", str(here), "rev-parse", "--short=12", "HEAD"],
+                             capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--", "."],
+                               capture_output=True, text=True, timeout=5, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return str(__version__)
+    return f"{__version__}+g{sha}{'-dirty' if dirty.strip() else ''}"
+
+
+def _canonical(config_dict: dict[str, Any]) -> str:
+    return json.dumps(jsonable(config_dict), sort_keys=True, separators=(",", ":"))
+
+
+def config_hash(config_dict: dict[str, Any]) -> str:
+    """SHA-256 (first 16 hex digits) of the resolved config's canonical JSON."""
+    return hashlib.sha256(_canonical(config_dict).encode()).hexdigest()[:16]
+
+
+def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """Dotted keys whose values differ between two config dicts (``section.key``)."""
+    a, b = jsonable(a), jsonable(b)
+    keys = set()
+    for section in set(a) | set(b):
+        sa, sb = a.get(section) or {}, b.get(section) or {}
+        keys |= {f"{section}.{k}" for k in set(sa) | set(sb) if sa.get(k) != sb.get(k)}
+    return sorted(keys)
