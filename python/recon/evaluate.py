@@ -233,15 +233,22 @@ def align_to_ground_truth(
     _check_mesh(reconstruction, "reconstruction")
     _check_mesh(ground_truth, "ground_truth")
     n = min(s.n_samples, 20000)
-    src = trimesh.sample.sample_surface(reconstruction, n, seed=1)[0]
+    src, src_faces = trimesh.sample.sample_surface(reconstruction, n, seed=1)
     dst, faces = trimesh.sample.sample_surface(ground_truth, 2 * n, seed=2)
     normals = np.asarray(ground_truth.face_normals)[faces]
-    res = icp_point_to_plane(src, dst, normals, max_iterations=s.align_iterations,
-                             max_distance=s.align_max_distance)
+    src_normals = np.asarray(reconstruction.face_normals)[src_faces]
+    correction = np.eye(4)
+    # coarse to fine; pairs whose normals differ by > 30 degrees are rejected, so the border of
+    # a partial reconstruction is not pulled onto the faces it never saw
+    for max_distance in (s.align_max_distance, s.align_max_distance / 4):
+        res = icp_point_to_plane(src, dst, normals, init=correction,
+                                 max_iterations=s.align_iterations, max_distance=max_distance,
+                                 source_normals=src_normals)
+        correction = res.target_from_source
     tree = cKDTree(dst)
-    moved = src @ res.target_from_source[:3, :3].T + res.target_from_source[:3, 3]
+    moved = src @ correction[:3, :3].T + correction[:3, 3]
     if tree.query(moved)[0].mean() >= tree.query(src)[0].mean():
         return reconstruction.copy(), np.eye(4)
     aligned = reconstruction.copy()
-    aligned.apply_transform(res.target_from_source)
-    return aligned, res.target_from_source
+    aligned.apply_transform(correction)
+    return aligned, correction
