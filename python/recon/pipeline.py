@@ -458,6 +458,7 @@ def run_pipeline(
         run.metrics["failure_reason"] = f"{stage}: {type(exc).__name__}: {exc}"
         (run.out / "traceback.txt").write_text(traceback.format_exc())
     finally:
+        _record_world(run)
         _close(run.world)
     timings["total"] = time.perf_counter() - start
     run.metrics.update(timings_s=timings, artifacts=run.artifacts,
@@ -465,6 +466,16 @@ def run_pipeline(
     write_json_atomic(run.out / "config.json", tree_to_dict(config))
     write_json_atomic(run.out / "metrics.json", run.metrics)
     return jsonable(run.metrics)  # type: ignore[no-any-return]
+
+
+def _record_world(run: RunState) -> None:
+    """The world's drawn errors and the object's slip (truth: for metrics.json only)."""
+    truth = run.truth
+    if truth is None:
+        return
+    run.metrics.update(getattr(truth, "drawn_errors", {}))
+    slip_m, slip_rad = getattr(truth, "slip", (float("nan"), float("nan")))
+    run.metrics.update(slip_mm=slip_m * 1e3, slip_deg=float(np.degrees(slip_rad)))
 
 
 def _close(world: Any) -> None:

@@ -1,10 +1,35 @@
-"""Settings of the simulated world and of frame capture (no PyBullet import here)."""
+"""Settings of the simulated world (no PyBullet import here).
+
+Two presets: ``ideal`` (exact calibration and encoders, the object held rigidly: the control)
+and ``realistic`` (a calibration error of the camera drawn per seed, encoder offsets drawn per
+seed plus read noise, the object held by a friction-limited grasp that can slip). Every knob is
+its own setting (``None`` = the preset's value), so one error source can be swept alone, and
+``error_scale`` multiplies all of them at once.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
-__all__ = ["WorldSettings"]
+from recon.settings import check_choice, check_non_negative, check_positive
+
+__all__ = ["GRASP_MODELS", "WORLD_PRESETS", "WorldSettings"]
+
+GRASP_MODELS = ("rigid", "friction")
+
+#: Values of the knobs left ``None`` in :class:`WorldSettings`, per preset.
+WORLD_PRESETS: dict[str, dict[str, Any]] = {
+    "ideal": {"camera_translation_sigma": 0.0, "camera_rotation_sigma_deg": 0.0,
+              "encoder_offset_sigma": 0.0, "encoder_noise_sigma": 0.0, "grasp_model": "rigid",
+              "object_mass": 0.25},
+    "realistic": {"camera_translation_sigma": 0.005, "camera_rotation_sigma_deg": 0.5,
+                  "encoder_offset_sigma": 0.003, "encoder_noise_sigma": 0.0005,
+                  "grasp_model": "friction", "object_mass": "ycb"},
+}
+
+_SCALED = ("camera_translation_sigma", "camera_rotation_sigma_deg", "encoder_offset_sigma",
+           "encoder_noise_sigma")
 
 
 @dataclass(frozen=True)
@@ -13,11 +38,52 @@ class WorldSettings:
 
     Attributes
     ----------
-    gui : bool
-        Open PyBullet's GUI instead of running headless.
-    depth_noise : bool
-        Seeded Kinect-like depth noise on every capture (the paper used a real sensor).
+    preset : {"ideal", "realistic"}
+    gui : bool, open PyBullet's GUI instead of running headless
+    depth_noise : bool, seeded Kinect-like axial noise on every depth frame
+    error_scale : float
+        Multiplies every calibration and encoder sigma (0 = exact, 2 = twice the preset's).
+    camera_translation_sigma : float or None, metres per axis of the believed camera position
+    camera_rotation_sigma_deg : float or None, degrees per axis of the believed orientation
+    encoder_offset_sigma : float or None, radians: a fixed offset per joint, drawn per seed
+    encoder_noise_sigma : float or None, radians: read noise of every joint reading
+    grasp_model : {"rigid", "friction"} or None
+        "rigid": the object is kept at its grasp pose in the gripper (no slip);
+        "friction": held by a constraint whose force is limited by ``finger_friction`` times
+        the jaws' ``grip_force`` (x2 jaws); a larger load makes it slip, and the slip stays.
+    finger_friction : float, friction coefficient of the finger pads
+    grip_force : float, newtons per jaw
+    object_mass : float or None, kilograms; the preset's: 0.25 (ideal) or the object's YCB
+        mass (realistic, :data:`recon.sim.assets.YCB_MASSES_KG`; 0.25 where not listed)
+    joint_speed : float, rad/s, the arm's top joint speed when following trajectories
     """
 
+    preset: str = "ideal"
     gui: bool = False
     depth_noise: bool = True
+    error_scale: float = 1.0
+    camera_translation_sigma: float | None = None
+    camera_rotation_sigma_deg: float | None = None
+    encoder_offset_sigma: float | None = None
+    encoder_noise_sigma: float | None = None
+    grasp_model: str | None = None
+    finger_friction: float = 0.8
+    grip_force: float = 60.0
+    object_mass: float | None = None
+    joint_speed: float = 2.4
+
+    def __post_init__(self) -> None:
+        check_choice(self, "preset", tuple(WORLD_PRESETS))
+        check_non_negative(self, "error_scale", *(n for n in _SCALED
+                                                  if getattr(self, n) is not None))
+        check_positive(self, "finger_friction", "grip_force", "joint_speed")
+        if self.object_mass is not None:
+            check_positive(self, "object_mass")
+        if self.grasp_model is not None:
+            check_choice(self, "grasp_model", GRASP_MODELS)
+
+    def value(self, name: str) -> Any:
+        """The effective value of a knob: its own, else the preset's (sigmas x error_scale)."""
+        own = getattr(self, name)
+        value = WORLD_PRESETS[self.preset][name] if own is None else own
+        return value * self.error_scale if name in _SCALED else value

@@ -53,6 +53,7 @@ from .kinematics import ARM_JOINTS, FINGER_JOINTS, LEFT_ARM_PARK, BaxterKinemati
 
 __all__ = [
     "CAMERA_EYE",
+    "GraspPhysics",
     "CAMERA_TARGET",
     "PLACEMENT_REGION",
     "ExecutionResult",
@@ -72,9 +73,37 @@ PLACEMENT_REGION = (0.58, 0.74, -0.45, -0.05)
 CAMERA_EYE = (1.6, -0.25, 0.5)
 CAMERA_TARGET = (0.66, -0.25, 0.0)
 
-_OBJECT_MASS = 0.25
 _DT = 1.0 / 240.0
-_MAX_JOINT_STEP = 0.01  # rad per physics step when following trajectories
+
+
+@dataclass(frozen=True)
+class GraspPhysics:
+    """How the carried object is held, and how fast the arm moves.
+
+    Attributes
+    ----------
+    model : {"rigid", "friction"}
+        While the object is carried: "rigid" resets it to its pose in the gripper after every
+        physics step (the paper's rigid-attachment assumption; no slip); "friction" does the
+        same at a pose that slips where the load exceeds the pads' friction (see
+        ``Workcell._hold_object``). The arm moves kinematically, so contact forces between pads
+        and object are not physical; the load is computed from the motion instead: a compliant
+        grasp whose slip follows from gravity and inertia against a friction limit.
+    finger_friction : float, friction coefficient of the pads
+    grip_force : float, newtons per jaw (also the finger motors' force)
+    object_mass : float, kilograms
+    joint_speed : float, rad/s, top joint speed along trajectories (2.4 = 0.01 rad per step)
+    pad_radius : float, metres: lever arm of the pads' friction against pivoting
+    smoothing_s : float, seconds over which the arm's speed changes (acceleration estimate)
+    """
+
+    model: str = "rigid"
+    finger_friction: float = 0.8
+    grip_force: float = 60.0
+    object_mass: float = 0.25
+    joint_speed: float = 2.4
+    pad_radius: float = 0.01
+    smoothing_s: float = 0.05
 
 
 @dataclass
@@ -171,6 +200,8 @@ class Workcell:
         ``None``: seeded random pose in :data:`PLACEMENT_REGION`; ``(x, y, yaw)``: the object's
         xy bounding-box centre and yaw (m, rad), resting in its mesh's upright pose;
         ``(4, 4)``: ``world_from_ycb`` directly.
+    grasp : GraspPhysics, optional
+        How the object is held (rigid or friction-limited), its mass and the arm's speed.
     depth_noise : bool
         Apply seeded Kinect-like noise (:func:`recon.sim.camera.add_kinect_noise`).
     image_size : (int, int)
@@ -188,8 +219,10 @@ class Workcell:
         depth_noise: bool = False,
         image_size: tuple[int, int] = (640, 480),
         settle_steps: int = 60,
+        grasp: GraspPhysics | None = None,
     ) -> None:
         mesh = object_mesh(object_name)  # validates the name first
+        self.grasp_physics = grasp or GraspPhysics()
         self.object_name = object_name
         self.seed = int(seed)
         self._rng = np.random.default_rng(seed)
@@ -249,25 +282,13 @@ class Workcell:
                 self.robot_id, j, lateralFriction=1.5, spinningFriction=0.01, physicsClientId=cid
             )
 
-        # table
-        half = np.array([TABLE_HALF_XY[0], TABLE_HALF_XY[1], 0.0])
-        floor_z = -0.93
-        half[2] = (TABLE_TOP - floor_z) / 2.0
-        centre = np.array([TABLE_CENTRE_XY[0], TABLE_CENTRE_XY[1], TABLE_TOP - half[2]])
-        self.table = TableBox(centre=centre, half_extents=half)
-        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half.tolist(), physicsClientId=cid)
-        vis = p.createVisualShape(
-            p.GEOM_BOX,
-            halfExtents=half.tolist(),
-            rgbaColor=[0.62, 0.48, 0.34, 1.0],
-            physicsClientId=cid,
-        )
-        self.table_id = p.createMultiBody(0, col, vis, centre.tolist(), physicsClientId=cid)
-        p.changeDynamics(self.table_id, -1, lateralFriction=0.8, physicsClientId=cid)
+        self._build_table()
 
         self.object_id: int | None = None
         self._attachment: int | None = None
         self._gripper_from_ycb: np.ndarray | None = None
+        self._gripper_from_ycb_now: np.ndarray | None = None
+        self._com_history: list[np.ndarray] = []  # gripper poses (slip model)
         self._time = 0.0
         self._load_object(mesh, object_pose, settle_steps)
 
@@ -286,6 +307,24 @@ class Workcell:
         self._view = opengl_view(self.world_from_camera)
         self._proj = opengl_projection(self.camera_intrinsics)
 
+    def _build_table(self) -> None:
+        """The table: a box from the floor to TABLE_TOP."""
+        cid = self.client_id
+        half = np.array([TABLE_HALF_XY[0], TABLE_HALF_XY[1], 0.0])
+        floor_z = -0.93
+        half[2] = (TABLE_TOP - floor_z) / 2.0
+        centre = np.array([TABLE_CENTRE_XY[0], TABLE_CENTRE_XY[1], TABLE_TOP - half[2]])
+        self.table = TableBox(centre=centre, half_extents=half)
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half.tolist(), physicsClientId=cid)
+        vis = p.createVisualShape(
+            p.GEOM_BOX,
+            halfExtents=half.tolist(),
+            rgbaColor=[0.62, 0.48, 0.34, 1.0],
+            physicsClientId=cid,
+        )
+        self.table_id = p.createMultiBody(0, col, vis, centre.tolist(), physicsClientId=cid)
+        p.changeDynamics(self.table_id, -1, lateralFriction=0.8, physicsClientId=cid)
+
     def _load_object(self, mesh, object_pose, settle_steps: int) -> None:
         cid = self.client_id
         self.object_mesh_ycb = mesh
@@ -303,7 +342,7 @@ class Workcell:
         # the body's base frame is its inertial frame, at the mesh's bounding-box centre
         centre = mesh.bounds.mean(axis=0)
         self.object_id = p.createMultiBody(
-            _OBJECT_MASS,
+            self.grasp_physics.object_mass,
             col,
             vis,
             world_from_ycb[:3, 3].tolist(),
@@ -404,8 +443,10 @@ class Workcell:
             physicsClientId=cid,
         )
 
-    def _set_fingers(self, position: float, reset: bool = False, force: float = 60.0) -> None:
+    def _set_fingers(self, position: float, reset: bool = False,
+                     force: float | None = None) -> None:
         cid = self.client_id
+        force = self.grasp_physics.grip_force if force is None else force
         targets = [float(position), -float(position)]
         if reset:
             for j, v in zip(self._fingers, targets, strict=True):
@@ -490,7 +531,8 @@ class Workcell:
         q_prev = self._q_target
         for i, q in enumerate(trajectory):
             delta = q - q_prev
-            n = max(1, int(np.ceil(np.max(np.abs(delta)) / _MAX_JOINT_STEP)))
+            step = self.grasp_physics.joint_speed * _DT  # rad per physics step
+            n = max(1, int(np.ceil(np.max(np.abs(delta)) / step)))
             marks = set()
             if capture_every is not None and steps_between > 0 and i > 0 and capture_mask is None:
                 marks = {
@@ -500,7 +542,7 @@ class Workcell:
                 self._set_arm(q_prev + delta * (s / n))
                 self._step(1)
                 if snap and self._attachment is not None:
-                    self._snap_object()
+                    self._hold_object()
                 if s in marks and s < n:
                     frames.append(self.capture())
             q_prev = q
@@ -628,10 +670,12 @@ class Workcell:
         self._follow(lift_path)
         self._step(10)
         lift = float(self._object_centre()[2] - z_before)
-        # from here on the object is carried rigidly at the pose it settled to in the gripper
+        # from here on the object is carried at the pose it settled to in the gripper (the
+        # reference of the slip measurement; the friction model moves a copy of it)
         self._gripper_from_ycb = np.linalg.inv(self.world_from_gripper()) @ (
             self.world_from_object_true()
         )
+        self._gripper_from_ycb_now = self._gripper_from_ycb.copy()
         gripper_from_ycb = self._gripper_from_ycb.copy()
         if lift < min_lift:
             return GraspResult(
@@ -686,6 +730,7 @@ class Workcell:
         return np.array(path), pos_err
 
     def _attach(self) -> None:
+        """Fix the object to the gripper at their current relative pose (grasp and lift)."""
         cid = self.client_id
         link = p.getLinkState(
             self.robot_id, self._gripper_base, computeForwardKinematics=True, physicsClientId=cid
@@ -709,11 +754,63 @@ class Workcell:
         )
         p.changeConstraint(self._attachment, maxForce=2000.0, physicsClientId=cid)
         self._gripper_from_ycb = np.linalg.inv(self.world_from_gripper()) @ (
-            self.world_from_object_true()
-        )
+            self.world_from_object_true())
+
+    def _hold_object(self) -> None:
+        """Keep the carried object in the hand after a physics step.
+
+        ``rigid``: at its grasp pose in the gripper. ``friction``: the pads hold it by friction;
+        the load on them (gravity plus the inertia of the motion, from the finite-difference
+        acceleration of the object's centre) is compared with the friction limits, and the
+        excess makes the object slide (force beyond ``mu * 2 * grip_force``) and pivot about
+        the jaw axis (torque beyond ``mu * 2 * grip_force * pad_radius``). The slip stays.
+        """
+        if self.grasp_physics.model == "friction":
+            self._slip_step()
+        self._snap_object()
+
+    def _rest_history(self) -> list[np.ndarray]:
+        """Gripper poses of an arm at rest, as many as the acceleration estimate uses."""
+        k = max(1, int(round(self.grasp_physics.smoothing_s / _DT)))
+        return [self.world_from_gripper()] * (k + 1)
+
+    def _slip_step(self) -> None:
+        from scipy.spatial.transform import Rotation
+
+        g = self.grasp_physics
+        world_from_gripper = self.world_from_gripper()
+        k = max(1, int(round(g.smoothing_s / _DT)))
+        hist = self._com_history  # gripper poses of the last k + 2 steps
+        hist.append(world_from_gripper)
+        if len(hist) < k + 2:
+            return
+        del hist[:-(k + 2)]
+        rel = np.asarray(self._gripper_from_ycb_now, dtype=np.float64)
+        centre = rel[:3, :3] @ self.object_mesh_ycb.bounds.mean(axis=0) + rel[:3, 3]
+        c = [h[:3, :3] @ centre + h[:3, 3] for h in (hist[0], hist[1], hist[-2], hist[-1])]
+        # velocity change over k steps: the arm's controller spreads a change of speed over
+        # ``smoothing_s`` (its acceleration limit), which the kinematic interpolation does not
+        accel = ((c[3] - c[2]) - (c[1] - c[0])) / (k * _DT**2)
+        load = g.object_mass * (accel + np.array([0.0, 0.0, 9.81]))  # force the pads must give
+        limit = g.finger_friction * 2.0 * g.grip_force
+        excess = float(np.linalg.norm(load)) - limit
+        slip_in_gripper = np.eye(4)
+        if excess > 0:  # slide along the load, by what the excess accelerates in one step
+            push = -load / np.linalg.norm(load) * excess / g.object_mass * _DT**2
+            slip_in_gripper[:3, 3] = world_from_gripper[:3, :3].T @ push
+        arm = c[3] - world_from_gripper[:3, 3]
+        torque = float(np.dot(np.cross(arm, -load), world_from_gripper[:3, 0]))  # jaw axis
+        t_excess = abs(torque) - limit * g.pad_radius
+        if t_excess > 0:
+            angle = np.sign(torque) * t_excess / (g.object_mass * max(float(arm @ arm), 1e-4))
+            slip_in_gripper[:3, :3] = Rotation.from_rotvec([angle * _DT**2, 0.0, 0.0]).as_matrix()
+        if excess > 0 or t_excess > 0:
+            self._gripper_from_ycb_now = slip_in_gripper @ rel
 
     def _snap_object(self) -> None:
-        world_from_ycb = self.world_from_gripper() @ self._gripper_from_ycb
+        rel = self._gripper_from_ycb if self.grasp_physics.model == "rigid" else (
+            self._gripper_from_ycb_now)
+        world_from_ycb = self.world_from_gripper() @ np.asarray(rel, dtype=np.float64)
         centre = self.object_mesh_ycb.bounds.mean(axis=0)
         pos = world_from_ycb[:3, :3] @ centre + world_from_ycb[:3, 3]
         cid = self.client_id
@@ -742,17 +839,24 @@ class Workcell:
             return ExecutionResult(False, "no object attached (grasp first)")
         if not all(self.kin.within_limits(q) for q in traj):
             return ExecutionResult(False, "trajectory violates the joint limits")
+        self._com_history = self._rest_history()  # the arm starts from rest
         frames = self._follow(traj, capture_every=1, steps_between=int(steps_between), snap=True,
                               capture_mask=capture)
-        drift = np.linalg.norm(
-            (self.world_from_gripper() @ self._gripper_from_ycb)[:3, 3]
-            - self.world_from_object_true()[:3, 3]
-        )
-        if drift > 0.02:
+        drift, _ = self.slip()
+        if drift > (0.02 if self.grasp_physics.model == "rigid" else 0.05):
             return ExecutionResult(
-                False, f"object slipped {drift * 100:.1f} cm in the gripper", frames
+                False, f"object_dropped: it slipped {drift * 100:.1f} cm in the gripper", frames
             )
         return ExecutionResult(True, "ok", frames)
+
+    def slip(self) -> tuple[float, float]:
+        """(metres, radians) the object moved in the gripper since the lift (truth)."""
+        if self._gripper_from_ycb is None:
+            return 0.0, 0.0
+        now = np.linalg.inv(self.world_from_gripper()) @ self.world_from_object_true()
+        ref = self._gripper_from_ycb
+        angle = np.arccos(np.clip((np.trace(ref[:3, :3].T @ now[:3, :3]) - 1) / 2, -1.0, 1.0))
+        return float(np.linalg.norm(now[:3, 3] - ref[:3, 3])), float(angle)
 
     def place(
         self, goal_position: np.ndarray | None = None, clearance: float = 0.01

@@ -1,0 +1,81 @@
+"""The realistic world: believed vs true calibration and encoders, a grasp that can slip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from recon.sim.settings import WorldSettings
+
+
+def test_presets_and_knobs_resolve():
+    ideal, real = WorldSettings(), WorldSettings(preset="realistic")
+    assert ideal.value("camera_translation_sigma") == 0.0
+    assert real.value("camera_translation_sigma") == 0.005
+    assert real.value("grasp_model") == "friction"
+    one = WorldSettings(preset="realistic", encoder_offset_sigma=0.01, error_scale=2.0)
+    assert one.value("encoder_offset_sigma") == 0.02  # its own value, scaled
+    assert one.value("camera_rotation_sigma_deg") == 1.0  # the preset's, scaled
+    with pytest.raises(ValueError, match="`preset`: must be one of 'ideal', 'realistic'"):
+        WorldSettings(preset="noisy")
+    with pytest.raises(ValueError, match="`camera_translation_sigma`: must be >= 0"):
+        WorldSettings(camera_translation_sigma=-0.1)
+    with pytest.raises(ValueError, match="`grasp_model`"):
+        WorldSettings(grasp_model="glue")
+
+
+def test_believed_values_differ_from_the_truth_by_the_drawn_errors():
+    from recon.sim.adapters import SimWorld
+
+    with SimWorld("003_cracker_box", 3, WorldSettings(preset="realistic")) as world:
+        true_camera = world.workcell.world_from_camera
+        believed = world.camera.world_from_camera
+        err = world.truth.drawn_errors
+        assert err["world"] == "realistic" and 0.0 < err["camera_error_mm"] < 30.0
+        assert np.linalg.norm(believed[:3, 3] - true_camera[:3, 3]) * 1e3 == pytest.approx(
+            np.linalg.norm((np.linalg.inv(true_camera) @ believed)[:3, 3]) * 1e3)
+        offsets = np.array(err["encoder_offsets_rad"])
+        readings = np.array([world.robot.joint_state() for _ in range(200)])
+        q_true = world.workcell.measured_q()
+        assert np.allclose(readings.mean(axis=0) - q_true, offsets, atol=2e-4)
+        assert np.allclose(readings.std(axis=0), 0.0005, rtol=0.25)
+        frame = world.camera.capture()
+        assert np.allclose(frame.world_from_camera, believed)
+        assert np.allclose(frame.world_from_gripper, world.robot.kinematics.gripper_pose(frame.q))
+    with SimWorld("003_cracker_box", 3, WorldSettings()) as ideal:
+        assert np.array_equal(ideal.camera.world_from_camera, ideal.workcell.world_from_camera)
+        assert np.array_equal(ideal.robot.joint_state(), ideal.workcell.measured_q())
+
+
+def _turn_slip(mass: float, friction: float, speed: float, joint: int = 5) -> float:
+    """Grasp the cracker box top-down and lift it slowly, then turn wrist joint ``joint`` (w1
+    pitches the object about the wrist) by up to 180 degrees at ``speed`` rad/s: the slip in
+    mm."""
+    import dataclasses
+
+    from recon.sim.testing import scripted_top_grasp
+    from recon.sim.workcell import GraspPhysics, Workcell
+
+    physics = GraspPhysics(model="friction", finger_friction=friction, object_mass=mass,
+                           joint_speed=1.2)
+    with Workcell("003_cracker_box", seed=0, grasp=physics) as wc:
+        traj, reason = scripted_top_grasp(wc)
+        assert traj is not None, reason
+        grasp = wc.execute_grasp(traj)
+        assert grasp.success, grasp.reason
+        wc.grasp_physics = dataclasses.replace(physics, joint_speed=speed)
+        q = wc.commanded_q
+        room = wc.kin.upper[joint] - q[joint], q[joint] - wc.kin.lower[joint]
+        sign = 1.0 if room[0] >= room[1] else -1.0
+        turn = np.linspace(0.0, min(np.pi, max(room) - 0.01), 5)[1:]
+        path = np.repeat(q[None], len(turn), axis=0)
+        path[:, joint] = q[joint] + sign * turn
+        res = wc.execute_transition(path, capture=np.zeros(len(path), dtype=bool))
+        return wc.slip()[0] * 1e3 if res.success else np.inf
+
+
+def test_a_fast_turn_of_a_heavy_object_slips_and_a_slow_light_one_does_not():
+    heavy_fast = _turn_slip(mass=1.5, friction=0.5, speed=8.0)
+    light_slow = _turn_slip(mass=0.2, friction=0.8, speed=0.6)
+    assert heavy_fast > 2.0, heavy_fast
+    assert light_slow < 0.01, light_slow
