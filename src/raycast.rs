@@ -142,12 +142,6 @@ impl PyRayMesh {
         self.inner.n_degenerate()
     }
 
-    /// Number of BVH nodes.
-    #[getter]
-    fn n_bvh_nodes(&self) -> usize {
-        self.inner.n_bvh_nodes()
-    }
-
     /// Bounds of the non-degenerate triangles: (min (3,), max (3,)).
     #[getter]
     fn bounds(&self) -> ([f64; 3], [f64; 3]) {
@@ -297,7 +291,7 @@ fn ray_visible<'py>(
         footprint,
         keep_points,
     };
-    let vis = py
+    let c = py
         .detach(|| {
             let kd = pts.map(KdTree::new).transpose()?;
             let target = kd.as_ref().map_or(Target::FaceVertex, Target::NearestPoint);
@@ -310,50 +304,21 @@ fn ray_visible<'py>(
                 })
                 .collect();
             raycast::visible(&m, &cam, &obj_poses, n_trajectories, &occ, target, opts)
+                .map(|v| v.to_csr())
         })
         .map_err(raycast_err)?;
-    let n = vis.waypoints.len();
-    let mut off_f = Vec::with_capacity(n + 1);
-    let mut off_i = Vec::with_capacity(n + 1);
-    let mut off_p = Vec::with_capacity(n + 1);
-    let (mut faces, mut idx, mut pts_out) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut rays, mut hits, mut occl) = (
-        Vec::with_capacity(n),
-        Vec::with_capacity(n),
-        Vec::with_capacity(n),
-    );
-    off_f.push(0i64);
-    off_i.push(0i64);
-    off_p.push(0i64);
-    for w in vis.waypoints {
-        faces.extend(w.faces.iter().map(|&x| x as i64));
-        idx.extend(w.indices.iter().map(|&x| x as i64));
-        pts_out.extend(w.points.iter().flatten());
-        off_f.push(faces.len() as i64);
-        off_i.push(idx.len() as i64);
-        off_p.push((pts_out.len() / 3) as i64);
-        rays.push(w.rays as i64);
-        hits.push(w.hits as i64);
-        occl.push(w.occluded as i64);
-    }
-    let mut off_u = vec![0i64];
-    let mut uni = Vec::new();
-    for u in vis.unions {
-        uni.extend(u.iter().map(|&x| x as i64));
-        off_u.push(uni.len() as i64);
-    }
     let d = pyo3::types::PyDict::new(py);
-    d.set_item("face_offsets", off_f.into_pyarray(py))?;
-    d.set_item("faces", faces.into_pyarray(py))?;
-    d.set_item("index_offsets", off_i.into_pyarray(py))?;
-    d.set_item("indices", idx.into_pyarray(py))?;
-    d.set_item("point_offsets", off_p.into_pyarray(py))?;
-    d.set_item("points", mat(py, pts_out, 3)?)?;
-    d.set_item("union_offsets", off_u.into_pyarray(py))?;
-    d.set_item("unions", uni.into_pyarray(py))?;
-    d.set_item("rays", rays.into_pyarray(py))?;
-    d.set_item("hits", hits.into_pyarray(py))?;
-    d.set_item("occluded", occl.into_pyarray(py))?;
+    d.set_item("face_offsets", c.face_offsets.into_pyarray(py))?;
+    d.set_item("faces", c.faces.into_pyarray(py))?;
+    d.set_item("index_offsets", c.index_offsets.into_pyarray(py))?;
+    d.set_item("indices", c.indices.into_pyarray(py))?;
+    d.set_item("point_offsets", c.point_offsets.into_pyarray(py))?;
+    d.set_item("points", mat(py, c.points, 3)?)?;
+    d.set_item("union_offsets", c.union_offsets.into_pyarray(py))?;
+    d.set_item("unions", c.unions.into_pyarray(py))?;
+    d.set_item("rays", c.rays.into_pyarray(py))?;
+    d.set_item("hits", c.hits.into_pyarray(py))?;
+    d.set_item("occluded", c.occluded.into_pyarray(py))?;
     Ok(d)
 }
 

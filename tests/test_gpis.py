@@ -326,7 +326,7 @@ def test_non_positive_definite_escalates_jitter_then_raises_arithmetic_error():
     rng = np.random.default_rng(7)
     x = rng.uniform(-0.2, 0.2, (60, 3))
     # thin-plate with a radius far below the data's diameter: K is indefinite
-    with pytest.raises(ArithmeticError, match="jitter"):
+    with pytest.raises(ArithmeticError, match="jitter.*raise `noise`"):
         GPIS("thin_plate", length_scale=0.01, noise=1e-9).fit(x, values=np.zeros(60))
     # duplicated points with tiny noise: K is singular up to rounding; the factorisation (with
     # jitter if a pivot goes non-positive; the Rust tests cover the escalation itself) succeeds

@@ -145,11 +145,6 @@ impl Gp {
         self.x.len()
     }
 
-    /// Refit with new hyperparameters on the same data.
-    pub fn refit(&self, kernel: Kernel, noise: f64) -> Result<Self> {
-        Self::fit(kernel, noise, self.prior, self.x.clone(), self.y.clone())
-    }
-
     /// Fill column `j` of `kt` (n x b) with `k(X, q_j)`.
     fn cross_block(&self, q: &[[f64; 3]], kt: &mut Mat<f64>) {
         for (j, qj) in q.iter().enumerate() {

@@ -104,14 +104,6 @@ impl Kernel {
         }
     }
 
-    /// Gradient of `k(x, y)` with respect to `x`.
-    #[inline(always)]
-    pub fn grad_x(&self, x: &[f64; 3], y: &[f64; 3]) -> [f64; 3] {
-        let d = [x[0] - y[0], x[1] - y[1], x[2] - y[2]];
-        let g = self.grad_factor_r2(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
-        [g * d[0], g * d[1], g * d[2]]
-    }
-
     /// Derivatives of `k` with respect to `(log length_scale, log variance)`.
     #[inline(always)]
     pub fn grad_log_hyper_r2(&self, r2: f64) -> [f64; 2] {
@@ -255,7 +247,9 @@ mod tests {
         let y = [0.03, 0.02, 0.11];
         let h = 1e-6;
         for k in kernels() {
-            let g = k.grad_x(&x, &y);
+            // d k / d x = grad_factor_r2(|x - y|^2) (x - y), as `Gp::mean_gradient` uses it.
+            let f = k.grad_factor_r2(dist2(&x, &y));
+            let g = [0, 1, 2].map(|d| f * (x[d] - y[d]));
             for d in 0..3 {
                 let mut xp = x;
                 let mut xm = x;

@@ -91,12 +91,6 @@ pub fn logdet_from_chol(l: MatRef<'_, f64>) -> f64 {
     2.0 * (0..l.nrows()).map(|i| l[(i, i)].ln()).sum::<f64>()
 }
 
-/// `log det(A)` of a symmetric positive definite matrix via Cholesky (with jitter escalation).
-pub fn logdet_spd(a: MatRef<'_, f64>, par: Par) -> Result<f64> {
-    let (l, _) = cholesky_jitter(a, par)?;
-    Ok(logdet_from_chol(l.as_ref()))
-}
-
 /// Solve `L X = B` in place (`L` lower triangular).
 pub fn solve_lower_in_place(l: MatRef<'_, f64>, b: MatMut<'_, f64>, par: Par) {
     faer::linalg::triangular_solve::solve_lower_triangular_in_place(l, b, par);
@@ -115,7 +109,9 @@ mod tests {
     fn cholesky_logdet_matches_closed_form() {
         // A = [[4, 2], [2, 3]]: det = 8.
         let a = Mat::from_fn(2, 2, |i, j| [[4.0, 2.0], [2.0, 3.0]][i][j]);
-        let ld = logdet_spd(a.as_ref(), Par::Seq).unwrap();
+        let (l, jitter) = cholesky_jitter(a.as_ref(), Par::Seq).unwrap();
+        assert_eq!(jitter, 0.0);
+        let ld = logdet_from_chol(l.as_ref());
         assert!((ld - 8f64.ln()).abs() < 1e-14);
     }
 
@@ -129,7 +125,10 @@ mod tests {
         // Indefinite: eigenvalues 3 and -1.
         let b = Mat::from_fn(2, 2, |i, j| if i == j { 1.0 } else { 2.0 });
         match cholesky_jitter(b.as_ref(), Par::Seq) {
-            Err(GpisError::NotPositiveDefinite { max_jitter }) => assert!(max_jitter > 0.0),
+            Err(e @ GpisError::NotPositiveDefinite { max_jitter }) => {
+                assert!(max_jitter > 0.0);
+                assert!(e.to_string().contains("raise `noise`"), "{e}");
+            }
             other => panic!("expected NotPositiveDefinite, got {other:?}"),
         }
     }

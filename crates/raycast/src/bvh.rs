@@ -4,7 +4,7 @@
 //! two siblings share a cache line; every test is computed in `f64`, so the boxes are strictly
 //! conservative and hit distances carry full double precision.
 
-use std::mem::MaybeUninit;
+use std::ops::{ControlFlow, Range};
 
 use crate::geom::{cross, dot, norm, sub, Aabb, Vec3};
 
@@ -336,219 +336,116 @@ impl Bvh {
         }
     }
 
-    /// Number of nodes (for diagnostics).
-    pub fn n_nodes(&self) -> usize {
-        self.nodes.len()
+    /// The one traversal every query runs on (the shape of parry's `Bvh::find_best`): front to
+    /// back along the ray, skipping every subtree whose box the ray enters at or beyond `*tlim`.
+    ///
+    /// `leaf` is the query: it gets the range of [`Bvh::tris`] in a leaf the ray reaches and
+    /// the current limit, which it lowers when it finds a nearer hit (so later boxes are pruned
+    /// against it); it returns [`ControlFlow::Break`] to end the traversal early (any-hit),
+    /// whose value is returned.
+    #[inline(always)]
+    pub fn traverse<B>(
+        &self,
+        r: &RayInv,
+        tmin: f64,
+        tlim: &mut f64,
+        mut leaf: impl FnMut(Range<usize>, &mut f64) -> ControlFlow<B>,
+    ) -> Option<B> {
+        if hit_box(&self.nodes[0], r, tmin, *tlim) == f64::INFINITY {
+            return None;
+        }
+        // Far children still to visit, with the ray parameter where the ray enters them.
+        let mut stack = [(0u32, 0.0f64); STACK];
+        let mut sp = 0usize;
+        let mut node = 0usize;
+        loop {
+            let nd = &self.nodes[node];
+            if nd.count > 0 {
+                let s = nd.start as usize;
+                if let ControlFlow::Break(b) = leaf(s..s + nd.count as usize, tlim) {
+                    return Some(b);
+                }
+            } else {
+                let l = nd.start as usize;
+                let tl = hit_box(&self.nodes[l], r, tmin, *tlim);
+                let tr = hit_box(&self.nodes[l + 1], r, tmin, *tlim);
+                match (tl < f64::INFINITY, tr < f64::INFINITY) {
+                    (true, true) => {
+                        let (near, far, tfar) = if tl <= tr {
+                            (l, l + 1, tr)
+                        } else {
+                            (l + 1, l, tl)
+                        };
+                        stack[sp] = (far as u32, tfar);
+                        sp += 1;
+                        node = near;
+                        continue;
+                    }
+                    (true, false) => {
+                        node = l;
+                        continue;
+                    }
+                    (false, true) => {
+                        node = l + 1;
+                        continue;
+                    }
+                    (false, false) => {}
+                }
+            }
+            // Pop the next subtree the ray enters before the current limit.
+            loop {
+                if sp == 0 {
+                    return None;
+                }
+                sp -= 1;
+                let (n, t) = stack[sp];
+                if t < *tlim {
+                    node = n as usize;
+                    break;
+                }
+            }
+        }
     }
 
     /// Closest hit with `tmin <= t < tlim`.
     #[inline]
     pub fn closest(&self, r: &RayInv, tmin: f64, tlim: f64) -> Option<RawHit> {
         let mut best_t = tlim;
-        let mut best: Option<(usize, f64, f64)> = None;
-        if hit_box(&self.nodes[0], r, tmin, best_t) == f64::INFINITY {
-            return None;
-        }
-        // Uninitialised: only slots below `sp` are ever read (and all of those were written).
-        let mut stack: [MaybeUninit<(u32, f64)>; STACK] = [const { MaybeUninit::uninit() }; STACK];
-        let mut sp = 0usize;
-        let mut node = 0usize;
-        loop {
-            let nd = &self.nodes[node];
-            if nd.count > 0 {
-                let s = nd.start as usize;
-                for i in s..s + nd.count as usize {
-                    if let Some((t, u, v)) = self.tris[i].intersect(r.o, r.d, r.dlen, tmin, best_t)
-                    {
-                        best_t = t;
-                        best = Some((i, u, v));
-                    }
-                }
-            } else {
-                let l = nd.start as usize;
-                let tl = hit_box(&self.nodes[l], r, tmin, best_t);
-                let tr = hit_box(&self.nodes[l + 1], r, tmin, best_t);
-                let hl = tl < f64::INFINITY;
-                let hr = tr < f64::INFINITY;
-                if hl && hr {
-                    let (near, far, tfar) = if tl <= tr {
-                        (l, l + 1, tr)
-                    } else {
-                        (l + 1, l, tl)
-                    };
-                    stack[sp].write((far as u32, tfar));
-                    sp += 1;
-                    node = near;
-                    continue;
-                } else if hl {
-                    node = l;
-                    continue;
-                } else if hr {
-                    node = l + 1;
-                    continue;
+        let mut best = None;
+        self.traverse::<()>(r, tmin, &mut best_t, |tris, lim| {
+            for i in tris {
+                if let Some((t, u, v)) = self.tris[i].intersect(r.o, r.d, r.dlen, tmin, *lim) {
+                    *lim = t;
+                    best = Some((i, u, v));
                 }
             }
-            // Pop the next subtree that may still hold a nearer hit.
-            loop {
-                if sp == 0 {
-                    return best.map(|(i, u, v)| RawHit {
-                        t: best_t,
-                        u,
-                        v,
-                        face: self.tri_face[i],
-                    });
-                }
-                sp -= 1;
-                // SAFETY: slot `sp` was written by the push that raised `sp` above it.
-                let (n, t) = unsafe { stack[sp].assume_init() };
-                if t < best_t {
-                    node = n as usize;
-                    break;
-                }
-            }
-        }
+            ControlFlow::Continue(())
+        });
+        best.map(|(i, u, v)| RawHit {
+            t: best_t,
+            u,
+            v,
+            face: self.tri_face[i],
+        })
     }
 
-    /// [`Bvh::closest`] counting visited nodes and tested triangles (diagnostics).
-    #[inline]
-    pub fn closest_counted(
-        &self,
-        r: &RayInv,
-        tmin: f64,
-        tlim: f64,
-        nodes_visited: &mut usize,
-        tris_tested: &mut usize,
-    ) -> Option<RawHit> {
-        let mut best_t = tlim;
-        let mut best: Option<(usize, f64, f64)> = None;
-        if hit_box(&self.nodes[0], r, tmin, best_t) == f64::INFINITY {
-            return None;
-        }
-        // Uninitialised: only slots below `sp` are ever read (and all of those were written).
-        let mut stack: [MaybeUninit<(u32, f64)>; STACK] = [const { MaybeUninit::uninit() }; STACK];
-        let mut sp = 0usize;
-        let mut node = 0usize;
-        loop {
-            let nd = &self.nodes[node];
-            *nodes_visited += 1;
-            if nd.count > 0 {
-                let s = nd.start as usize;
-                for i in s..s + nd.count as usize {
-                    *tris_tested += 1;
-                    if let Some((t, u, v)) = self.tris[i].intersect(r.o, r.d, r.dlen, tmin, best_t)
-                    {
-                        best_t = t;
-                        best = Some((i, u, v));
-                    }
-                }
-            } else {
-                let l = nd.start as usize;
-                let tl = hit_box(&self.nodes[l], r, tmin, best_t);
-                let tr = hit_box(&self.nodes[l + 1], r, tmin, best_t);
-                let hl = tl < f64::INFINITY;
-                let hr = tr < f64::INFINITY;
-                if hl && hr {
-                    let (near, far, tfar) = if tl <= tr {
-                        (l, l + 1, tr)
-                    } else {
-                        (l + 1, l, tl)
-                    };
-                    stack[sp].write((far as u32, tfar));
-                    sp += 1;
-                    node = near;
-                    continue;
-                } else if hl {
-                    node = l;
-                    continue;
-                } else if hr {
-                    node = l + 1;
-                    continue;
-                }
-            }
-            // Pop the next subtree that may still hold a nearer hit.
-            loop {
-                if sp == 0 {
-                    return best.map(|(i, u, v)| RawHit {
-                        t: best_t,
-                        u,
-                        v,
-                        face: self.tri_face[i],
-                    });
-                }
-                sp -= 1;
-                // SAFETY: slot `sp` was written by the push that raised `sp` above it.
-                let (n, t) = unsafe { stack[sp].assume_init() };
-                if t < best_t {
-                    node = n as usize;
-                    break;
-                }
-            }
-        }
-    }
-
-    /// Diagnostics: (max leaf size, max depth, number of leaves).
-    pub fn shape_stats(&self) -> (usize, usize, usize) {
-        let mut st = vec![(0usize, 0usize)];
-        let (mut ml, mut md, mut nl) = (0, 0, 0);
-        while let Some((n, d)) = st.pop() {
-            let nd = &self.nodes[n];
-            md = md.max(d);
-            if nd.count > 0 {
-                ml = ml.max(nd.count as usize);
-                nl += 1;
-            } else {
-                st.push((nd.start as usize, d + 1));
-                st.push((nd.start as usize + 1, d + 1));
-            }
-        }
-        (ml, md, nl)
-    }
-
-    /// Whether any triangle is hit with `tmin <= t < tlim`.
+    /// Whether any triangle is hit with `tmin <= t < tlim` (stops at the first one found).
     #[inline]
     pub fn any(&self, r: &RayInv, tmin: f64, tlim: f64) -> bool {
-        if hit_box(&self.nodes[0], r, tmin, tlim) == f64::INFINITY {
-            return false;
-        }
-        let mut stack: [MaybeUninit<u32>; STACK] = [const { MaybeUninit::uninit() }; STACK];
-        let mut sp = 0usize;
-        let mut node = 0usize;
-        loop {
-            let nd = &self.nodes[node];
-            if nd.count > 0 {
-                let s = nd.start as usize;
-                for i in s..s + nd.count as usize {
-                    if self.tris[i]
-                        .intersect(r.o, r.d, r.dlen, tmin, tlim)
-                        .is_some()
-                    {
-                        return true;
-                    }
-                }
+        let mut lim = tlim;
+        self.traverse(r, tmin, &mut lim, |tris, lim| {
+            let hit = tris.into_iter().any(|i| {
+                self.tris[i]
+                    .intersect(r.o, r.d, r.dlen, tmin, *lim)
+                    .is_some()
+            });
+            if hit {
+                ControlFlow::Break(())
             } else {
-                let l = nd.start as usize;
-                let hl = hit_box(&self.nodes[l], r, tmin, tlim) < f64::INFINITY;
-                let hr = hit_box(&self.nodes[l + 1], r, tmin, tlim) < f64::INFINITY;
-                if hl && hr {
-                    stack[sp].write((l + 1) as u32);
-                    sp += 1;
-                    node = l;
-                    continue;
-                } else if hl {
-                    node = l;
-                    continue;
-                } else if hr {
-                    node = l + 1;
-                    continue;
-                }
+                ControlFlow::Continue(())
             }
-            if sp == 0 {
-                return false;
-            }
-            sp -= 1;
-            // SAFETY: slot `sp` was written by the push that raised `sp` above it.
-            node = unsafe { stack[sp].assume_init() } as usize;
-        }
+        })
+        .is_some()
     }
 }
 

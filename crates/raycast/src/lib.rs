@@ -32,5 +32,5 @@ pub use kdtree::KdTree;
 pub use mesh::{Hit, RayHits, TriMesh};
 pub use render::{render, DepthImage};
 pub use visibility::{
-    visible, Occluder, Target, Visibility, VisibilityOptions, WaypointVisibility,
+    visible, Occluder, Target, Visibility, VisibilityCsr, VisibilityOptions, WaypointVisibility,
 };

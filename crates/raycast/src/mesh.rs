@@ -193,27 +193,6 @@ impl TriMesh {
         self.bounds
     }
 
-    /// Number of BVH nodes (diagnostics).
-    pub fn n_bvh_nodes(&self) -> usize {
-        self.bvh.n_nodes()
-    }
-
-    /// BVH diagnostics: (max leaf size, max depth, number of leaves).
-    #[doc(hidden)]
-    pub fn bvh_shape(&self) -> (usize, usize, usize) {
-        self.bvh.shape_stats()
-    }
-
-    /// Diagnostics: (nodes visited, triangles tested) by one closest-hit query.
-    #[doc(hidden)]
-    pub fn traversal_cost(&self, origin: Vec3, direction: Vec3) -> (usize, usize) {
-        let (mut n, mut t) = (0, 0);
-        let r = RayInv::new(origin, direction);
-        self.bvh
-            .closest_counted(&r, 0.0, f64::INFINITY, &mut n, &mut t);
-        (n, t)
-    }
-
     /// Closest hit along `origin + t * direction` with `tmin <= t <= tmax`. `direction` need not
     /// be unit length (then `t` is not a distance); it must be finite and non-zero.
     #[inline]

@@ -95,6 +95,75 @@ impl Visibility {
     }
 }
 
+/// [`Visibility`] packed as compressed sparse rows: each ragged list of the T * M waypoints (or
+/// the T unions) is one flat array plus an offset array, so waypoint `w`'s faces are
+/// `faces[face_offsets[w]..face_offsets[w + 1]]`. `i64` throughout, numpy's index type.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct VisibilityCsr {
+    /// `T * M + 1` offsets into `faces`.
+    pub face_offsets: Vec<i64>,
+    /// [`WaypointVisibility::faces`] of every waypoint, concatenated.
+    pub faces: Vec<i64>,
+    /// `T * M + 1` offsets into `indices`.
+    pub index_offsets: Vec<i64>,
+    /// [`WaypointVisibility::indices`] of every waypoint, concatenated.
+    pub indices: Vec<i64>,
+    /// `T * M + 1` offsets into the rows of `points`.
+    pub point_offsets: Vec<i64>,
+    /// [`WaypointVisibility::points`] of every waypoint, concatenated, `(k, 3)` row-major.
+    pub points: Vec<f64>,
+    /// `T + 1` offsets into `unions`.
+    pub union_offsets: Vec<i64>,
+    /// [`Visibility::unions`] concatenated.
+    pub unions: Vec<i64>,
+    /// [`WaypointVisibility::rays`] per waypoint, `(T * M,)`.
+    pub rays: Vec<i64>,
+    /// [`WaypointVisibility::hits`] per waypoint, `(T * M,)`.
+    pub hits: Vec<i64>,
+    /// [`WaypointVisibility::occluded`] per waypoint, `(T * M,)`.
+    pub occluded: Vec<i64>,
+}
+
+/// Append `items` to `flat` and its end to `offsets`.
+fn push_row<T: Copy>(flat: &mut Vec<i64>, offsets: &mut Vec<i64>, items: &[T])
+where
+    i64: From<T>,
+{
+    flat.extend(items.iter().map(|&x| i64::from(x)));
+    offsets.push(flat.len() as i64);
+}
+
+impl Visibility {
+    /// Pack into [`VisibilityCsr`] (the layout the Python bindings hand to numpy).
+    pub fn to_csr(&self) -> VisibilityCsr {
+        let n = self.waypoints.len();
+        let mut c = VisibilityCsr {
+            face_offsets: Vec::with_capacity(n + 1),
+            index_offsets: Vec::with_capacity(n + 1),
+            point_offsets: Vec::with_capacity(n + 1),
+            union_offsets: Vec::with_capacity(self.unions.len() + 1),
+            ..Default::default()
+        };
+        c.face_offsets.push(0);
+        c.index_offsets.push(0);
+        c.point_offsets.push(0);
+        c.union_offsets.push(0);
+        for w in &self.waypoints {
+            push_row(&mut c.faces, &mut c.face_offsets, &w.faces);
+            push_row(&mut c.indices, &mut c.index_offsets, &w.indices);
+            c.points.extend(w.points.iter().flatten());
+            c.point_offsets.push((c.points.len() / 3) as i64);
+        }
+        c.rays = self.waypoints.iter().map(|w| w.rays as i64).collect();
+        c.hits = self.waypoints.iter().map(|w| w.hits as i64).collect();
+        c.occluded = self.waypoints.iter().map(|w| w.occluded as i64).collect();
+        for u in &self.unions {
+            push_row(&mut c.unions, &mut c.union_offsets, u);
+        }
+        c
+    }
+}
+
 fn nearest_face_vertex(mesh: &TriMesh, face: u32, p: Vec3) -> u32 {
     let f = mesh.faces()[face as usize];
     let v = mesh.vertices();
