@@ -6,6 +6,8 @@
 
 use std::ops::{ControlFlow, Range};
 
+use arrayvec::ArrayVec;
+
 use crate::geom::{cross, dot, norm, sub, Aabb, Vec3};
 
 /// Bins per axis for the SAH sweep.
@@ -354,9 +356,10 @@ impl Bvh {
         if hit_box(&self.nodes[0], r, tmin, *tlim) == f64::INFINITY {
             return None;
         }
-        // Far children still to visit, with the ray parameter where the ray enters them.
-        let mut stack = [(0u32, 0.0f64); STACK];
-        let mut sp = 0usize;
+        // Far children still to visit, with the ray parameter where the ray enters them. An
+        // ArrayVec is not filled per ray: a zero-filled [(u32, f64); 128] (2 KiB per ray) measured
+        // ~0.8x on the planner workload of benches/bench_raycast.py (noisy, load 13).
+        let mut stack = ArrayVec::<(u32, f64), STACK>::new();
         let mut node = 0usize;
         loop {
             let nd = &self.nodes[node];
@@ -376,8 +379,7 @@ impl Bvh {
                         } else {
                             (l + 1, l, tl)
                         };
-                        stack[sp] = (far as u32, tfar);
-                        sp += 1;
+                        stack.push((far as u32, tfar));
                         node = near;
                         continue;
                     }
@@ -394,11 +396,7 @@ impl Bvh {
             }
             // Pop the next subtree the ray enters before the current limit.
             loop {
-                if sp == 0 {
-                    return None;
-                }
-                sp -= 1;
-                let (n, t) = stack[sp];
+                let (n, t) = stack.pop()?;
                 if t < *tlim {
                     node = n as usize;
                     break;
