@@ -1,0 +1,359 @@
+//! Point-to-plane ICP of a depth frame against the TSDF model (KinectFusion Sec. 3.5).
+//!
+//! Coarse to fine over a pyramid of pixel strides (`2^(levels-1)`, ..., 2, 1): at each level the
+//! model is ray cast at the current estimate with the subsampled camera, every valid observed
+//! pixel is moved into the object frame with the current estimate and associated projectively
+//! with the model pixel it falls on; pairs farther apart than `max_distance` are rejected. The
+//! point-to-plane residual `r = n . (X q - p)` (X = object_from_camera) is minimised by
+//! Gauss-Newton with Huber weights, with a left-multiplied increment `X <- exp(xi) X`,
+//! `xi = (omega, v)`, Jacobian `[(X q) x n, n]`.
+
+use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
+use rayon::prelude::*;
+
+use crate::camera::Pinhole;
+use crate::error::{FusionError, Result};
+use crate::volume::{Prediction, TsdfVolume};
+
+/// Settings of [`track`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct IcpOptions {
+    /// Gauss-Newton iterations per pyramid level, coarsest first (its length = number of levels).
+    pub iterations: Vec<usize>,
+    /// Correspondences farther apart than this are rejected, metres.
+    pub max_distance: f64,
+    /// Huber threshold of the point-to-plane residual, metres.
+    pub huber_delta: f64,
+    /// Fewer inliers than this at the finest level: [`IcpStatus::TooFewCorrespondences`].
+    pub min_inliers: usize,
+    /// Inlier residual RMS above this: [`IcpStatus::ResidualTooLarge`], metres.
+    pub max_rms: f64,
+    /// Correspondences whose normals differ by more than `acos(min_normal_cos)` are rejected.
+    pub min_normal_cos: f64,
+    /// Converged when the increment is below this (rotation radians and translation metres).
+    pub tolerance: f64,
+}
+
+impl Default for IcpOptions {
+    fn default() -> Self {
+        IcpOptions {
+            iterations: vec![10, 6, 4],
+            max_distance: 0.02,
+            huber_delta: 0.002,
+            min_inliers: 200,
+            max_rms: 0.004,
+            min_normal_cos: 0.8,
+            tolerance: 1e-6,
+        }
+    }
+}
+
+/// Outcome of [`track`]; only `Converged` and `MaxIterations` are usable poses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IcpStatus {
+    /// The last increment was below the tolerance.
+    Converged,
+    /// The finest level ran out of iterations; inliers and residual are within bounds.
+    MaxIterations,
+    /// Fewer than `min_inliers` correspondences (at any level, or at the end).
+    TooFewCorrespondences,
+    /// The inlier residual RMS exceeds `max_rms`.
+    ResidualTooLarge,
+    /// The normal equations are singular (e.g. a single plane).
+    Degenerate,
+}
+
+impl IcpStatus {
+    /// Stable lower-case name (`"converged"`, `"too_few_correspondences"`, ...).
+    pub fn name(&self) -> &'static str {
+        match self {
+            IcpStatus::Converged => "converged",
+            IcpStatus::MaxIterations => "max_iterations",
+            IcpStatus::TooFewCorrespondences => "too_few_correspondences",
+            IcpStatus::ResidualTooLarge => "residual_too_large",
+            IcpStatus::Degenerate => "degenerate",
+        }
+    }
+    /// Whether the pose may be used.
+    pub fn ok(&self) -> bool {
+        matches!(self, IcpStatus::Converged | IcpStatus::MaxIterations)
+    }
+}
+
+/// Result of [`track`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct IcpResult {
+    /// Estimated pose (the prior when the status is a failure is NOT substituted: it is the last
+    /// iterate; check `status`).
+    pub camera_from_object: Isometry3<f64>,
+    pub status: IcpStatus,
+    /// Inlier correspondences at the finest level with the final pose.
+    pub n_inliers: usize,
+    /// RMS of the inlier point-to-plane residuals with the final pose, metres.
+    pub rms: f64,
+    /// Gauss-Newton iterations run over all levels.
+    pub iterations: usize,
+}
+
+/// Normal equations of one pass: `H`, `g`, count, sum of squared residuals.
+#[derive(Clone, Copy)]
+struct Normal {
+    h: Matrix6<f64>,
+    g: Vector6<f64>,
+    n: usize,
+    sse: f64,
+}
+
+impl Normal {
+    fn zero() -> Self {
+        Normal {
+            h: Matrix6::zeros(),
+            g: Vector6::zeros(),
+            n: 0,
+            sse: 0.0,
+        }
+    }
+    fn add(mut self, o: Normal) -> Normal {
+        self.h += o.h;
+        self.g += o.g;
+        self.n += o.n;
+        self.sse += o.sse;
+        self
+    }
+}
+
+/// Observed points and unit normals (camera frame) of every `stride`-th valid pixel whose right
+/// and lower neighbours at the same stride are valid and on the same surface (no depth jump).
+fn observed(depth: &[f64], cam: &Pinhole, stride: usize) -> Vec<(Vector3<f64>, Vector3<f64>)> {
+    let rows: Vec<usize> = (0..cam.height.saturating_sub(stride)).step_by(stride).collect();
+    let point = move |u: usize, v: usize| {
+        let d = depth[v * cam.width + u];
+        (d.is_finite() && d > 0.0).then(|| cam.ray(u as f64, v as f64) * d)
+    };
+    rows.par_iter()
+        .flat_map_iter(|&v| {
+            (0..cam.width.saturating_sub(stride)).step_by(stride).filter_map(move |u| {
+                let p = point(u, v)?;
+                let (a, b) = (point(u + stride, v)? - p, point(u, v + stride)? - p);
+                // A jump over 5 pixel footprints is an occlusion edge, not a surface.
+                let foot = 5.0 * stride as f64 * p.z / cam.fx.min(cam.fy);
+                if a.norm() > foot.max(0.005) || b.norm() > foot.max(0.005) {
+                    return None;
+                }
+                let n = a.cross(&b);
+                let len = n.norm();
+                if !(len > 0.0) {
+                    return None;
+                }
+                let n = n / len;
+                Some((p, if n.dot(&p) > 0.0 { -n } else { n }))
+            })
+        })
+        .collect()
+}
+
+/// One association + linearisation pass.
+fn linearise(
+    pts: &[(Vector3<f64>, Vector3<f64>)],
+    pred: &Prediction,
+    level_cam: &Pinhole,
+    camera_from_object_pred: &Isometry3<f64>,
+    object_from_camera: &Isometry3<f64>,
+    opts: &IcpOptions,
+) -> Normal {
+    pts.par_iter()
+        .fold(Normal::zero, |mut acc, (q, nq)| {
+            let s = (object_from_camera * Point3::from(*q)).coords;
+            let c = camera_from_object_pred * Point3::from(s);
+            let Some((u, v)) = level_cam.project(&c.coords) else {
+                return acc;
+            };
+            let i = v * level_cam.width + u;
+            if !pred.depth[i].is_finite() {
+                return acc;
+            }
+            let (p, n) = (pred.points_in_object[i], pred.normals_in_object[i]);
+            let e = s - p;
+            if !(e.norm() < opts.max_distance) || !(n.dot(&(object_from_camera.rotation * nq)) > opts.min_normal_cos) {
+                return acc;
+            }
+            let r = n.dot(&e);
+            let w = if r.abs() <= opts.huber_delta {
+                1.0
+            } else {
+                opts.huber_delta / r.abs()
+            };
+            let sxn = s.cross(&n);
+            let j = Vector6::new(sxn.x, sxn.y, sxn.z, n.x, n.y, n.z);
+            acc.h += j * j.transpose() * w;
+            acc.g += j * (w * r);
+            acc.n += 1;
+            acc.sse += r * r;
+            acc
+        })
+        .reduce(Normal::zero, Normal::add)
+}
+
+/// Track a depth frame against the model, starting from `prior_camera_from_object`.
+///
+/// `depth` is row-major `cam.height x cam.width`, z-depth metres, invalid = non-finite or <= 0
+/// (the caller masks non-object pixels to NaN). Errors only for malformed arguments; a failed
+/// registration is a status.
+pub fn track(
+    volume: &TsdfVolume,
+    depth: &[f64],
+    cam: &Pinhole,
+    prior_camera_from_object: &Isometry3<f64>,
+    opts: &IcpOptions,
+) -> Result<IcpResult> {
+    cam.check_depth(depth, "depth")?;
+    if opts.iterations.is_empty() || opts.iterations.len() > 6 {
+        return Err(FusionError::invalid(
+            "iterations",
+            "need 1 to 6 pyramid levels",
+        ));
+    }
+    for (name, x) in [
+        ("max_distance", opts.max_distance),
+        ("huber_delta", opts.huber_delta),
+        ("max_rms", opts.max_rms),
+    ] {
+        if !(x > 0.0 && x.is_finite()) {
+            return Err(FusionError::invalid(name, format!("must be finite and > 0, got {x}")));
+        }
+    }
+    let mut object_from_camera = prior_camera_from_object.inverse();
+    let mut total_iters = 0;
+    let mut converged = false;
+    let levels = opts.iterations.len();
+    let mut last = Normal::zero();
+    for (l, &iters) in opts.iterations.iter().enumerate() {
+        let stride = 1usize << (levels - 1 - l);
+        let level_cam = cam.subsampled(stride);
+        let pts = observed(depth, cam, stride);
+        let pose_pred = object_from_camera.inverse();
+        let pred = volume.raycast(&level_cam, &pose_pred);
+        let min_n = (opts.min_inliers / (stride * stride)).max(6);
+        converged = false;
+        for _ in 0..iters {
+            let ne = linearise(&pts, &pred, &level_cam, &pose_pred, &object_from_camera, opts);
+            last = ne;
+            if ne.n < min_n {
+                return Ok(fail(object_from_camera, IcpStatus::TooFewCorrespondences, ne, total_iters));
+            }
+            total_iters += 1;
+            // Tiny Levenberg damping keeps unobservable directions (symmetries) at zero.
+            let damp = 1e-9 * ne.h.trace().max(1e-30);
+            let h = ne.h + Matrix6::identity() * damp;
+            let Some(chol) = h.cholesky() else {
+                return Ok(fail(object_from_camera, IcpStatus::Degenerate, ne, total_iters));
+            };
+            let xi = -chol.solve(&ne.g);
+            let (w, t) = (xi.fixed_rows::<3>(0).into_owned(), xi.fixed_rows::<3>(3).into_owned());
+            let inc = Isometry3::from_parts(
+                Translation3::from(t),
+                UnitQuaternion::from_scaled_axis(w),
+            );
+            object_from_camera = inc * object_from_camera;
+            if w.norm() < opts.tolerance && t.norm() < opts.tolerance {
+                converged = true;
+                break;
+            }
+        }
+        if l + 1 == levels {
+            // Final evaluation with the final pose against the finest prediction.
+            last = linearise(&pts, &pred, &level_cam, &pose_pred, &object_from_camera, opts);
+        }
+    }
+    let rms = if last.n > 0 { (last.sse / last.n as f64).sqrt() } else { f64::INFINITY };
+    let status = if last.n < opts.min_inliers {
+        IcpStatus::TooFewCorrespondences
+    } else if !(rms <= opts.max_rms) {
+        IcpStatus::ResidualTooLarge
+    } else if converged {
+        IcpStatus::Converged
+    } else {
+        IcpStatus::MaxIterations
+    };
+    Ok(IcpResult {
+        camera_from_object: object_from_camera.inverse(),
+        status,
+        n_inliers: last.n,
+        rms,
+        iterations: total_iters,
+    })
+}
+
+fn fail(object_from_camera: Isometry3<f64>, status: IcpStatus, ne: Normal, iterations: usize) -> IcpResult {
+    IcpResult {
+        camera_from_object: object_from_camera.inverse(),
+        status,
+        n_inliers: ne.n,
+        rms: if ne.n > 0 { (ne.sse / ne.n as f64).sqrt() } else { f64::INFINITY },
+        iterations,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::volume::VolumeOptions;
+
+    /// Depth of an axis-aligned box [-a, a] seen from `camera_from_object` (analytic slabs).
+    pub(super) fn box_depth(cam: &Pinhole, camera_from_object: &Isometry3<f64>, a: Vector3<f64>) -> Vec<f64> {
+        let inv = camera_from_object.inverse();
+        let o = inv.translation.vector;
+        let mut out = vec![f64::INFINITY; cam.width * cam.height];
+        for v in 0..cam.height {
+            for u in 0..cam.width {
+                let d = inv.rotation * cam.ray(u as f64, v as f64);
+                let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+                for k in 0..3 {
+                    let (ta, tb) = ((-a[k] - o[k]) / d[k], (a[k] - o[k]) / d[k]);
+                    t0 = t0.max(ta.min(tb));
+                    t1 = t1.min(ta.max(tb));
+                }
+                if t0 < t1 {
+                    out[v * cam.width + u] = t0;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn recovers_a_perturbation_of_a_box() {
+        let cam = Pinhole::new(260.0, 260.0, 80.0, 60.0, 160, 120).unwrap();
+        let a = Vector3::new(0.05, 0.035, 0.025);
+        let mut vol = TsdfVolume::new([-0.07; 3], [0.07; 3], VolumeOptions::default()).unwrap();
+        // Views around a corner, so that three faces constrain every direction.
+        let views = [
+            Vector3::new(0.6, 0.6, 0.0),
+            Vector3::new(0.4, 0.8, 0.2),
+            Vector3::new(0.8, 0.4, -0.2),
+            Vector3::new(0.5, 0.5, 0.4),
+        ];
+        for w in views.iter() {
+            let pose = Isometry3::new(Vector3::new(0.0, 0.0, 0.5), *w);
+            vol.integrate(&box_depth(&cam, &pose, a), &cam, &pose).unwrap();
+        }
+        let truth = Isometry3::new(Vector3::new(0.0, 0.0, 0.5), Vector3::new(0.55, 0.65, 0.1));
+        let depth = box_depth(&cam, &truth, a);
+        let delta = Isometry3::new(Vector3::new(0.003, -0.004, 0.0), Vector3::new(0.0, 0.04, -0.03));
+        let prior = delta * truth;
+        let res = track(&vol, &depth, &cam, &prior, &IcpOptions::default()).unwrap();
+        assert!(res.status.ok(), "{res:?}");
+        let err = res.camera_from_object.inverse() * truth;
+        assert!(err.translation.vector.norm() < 1e-3, "{err:?}");
+        assert!(err.rotation.angle().to_degrees() < 0.2, "{err:?}");
+    }
+
+    #[test]
+    fn empty_frame_is_a_status() {
+        let cam = Pinhole::new(100.0, 100.0, 20.0, 20.0, 40, 40).unwrap();
+        let vol = TsdfVolume::new([-0.05; 3], [0.05; 3], VolumeOptions::default()).unwrap();
+        let depth = vec![f64::NAN; 1600];
+        let r = track(&vol, &depth, &cam, &Isometry3::translation(0.0, 0.0, 0.5), &IcpOptions::default()).unwrap();
+        assert_eq!(r.status, IcpStatus::TooFewCorrespondences);
+    }
+}

@@ -1,0 +1,416 @@
+//! The dense TSDF volume: integration (KinectFusion Eq. 6-11) and ray casting (Sec. 3.4).
+//!
+//! Dense rather than voxel-hashed: an in-hand object is bounded by its estimated box (GPIS box
+//! plus a margin, at most ~30 cm on a side), so a dense grid at 2 mm is at most a few tens of MB,
+//! gives O(1) lookups without hashing, and lets integration run over contiguous x-slices in
+//! parallel. The memory bound ([`VolumeOptions::max_bytes`]) turns a mis-sized box into an error.
+
+use nalgebra::{Isometry3, Point3, Vector3};
+use rayon::prelude::*;
+
+use crate::camera::Pinhole;
+use crate::error::{FusionError, Result};
+
+/// Bytes per voxel: an `f32` TSDF value and an `f32` weight.
+pub const BYTES_PER_VOXEL: u128 = 8;
+
+/// Settings of a [`TsdfVolume`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VolumeOptions {
+    /// Voxel edge, metres.
+    pub voxel_size: f64,
+    /// Truncation distance, metres (a few voxels).
+    pub truncation: f64,
+    /// Cap of the per-voxel weight (running average over at most this many frames).
+    pub max_weight: f32,
+    /// Memory bound of the grid, bytes; a bigger volume fails at construction.
+    pub max_bytes: u64,
+}
+
+impl Default for VolumeOptions {
+    fn default() -> Self {
+        VolumeOptions {
+            voxel_size: 0.002,
+            truncation: 0.008,
+            max_weight: 64.0,
+            max_bytes: 256 << 20,
+        }
+    }
+}
+
+/// A dense TSDF grid in the object frame. Voxel `(i, j, k)` is centred at
+/// `origin + voxel_size * (i, j, k)`; storage is C order over `(nx, ny, nz)`.
+#[derive(Debug, Clone)]
+pub struct TsdfVolume {
+    origin: Vector3<f64>,
+    dims: [usize; 3],
+    opts: VolumeOptions,
+    /// Signed distance divided by the truncation, in [-1, 1]; 1 where never observed.
+    tsdf: Vec<f32>,
+    /// Integration weight; 0 = never observed.
+    weight: Vec<f32>,
+}
+
+/// Predicted model surface seen from a camera (row-major `height x width`).
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    /// z-depth of the surface, metres; `inf` where a ray misses the model.
+    pub depth: Vec<f64>,
+    /// Surface points in the object frame (valid where `depth` is finite).
+    pub points_in_object: Vec<Vector3<f64>>,
+    /// Outward unit normals in the object frame (valid where `depth` is finite).
+    pub normals_in_object: Vec<Vector3<f64>>,
+}
+
+impl TsdfVolume {
+    /// A volume covering the box `[lower, upper]` (object frame, metres).
+    pub fn new(lower: [f64; 3], upper: [f64; 3], opts: VolumeOptions) -> Result<Self> {
+        let v = opts.voxel_size;
+        if !(v > 0.0 && v.is_finite()) {
+            return Err(FusionError::invalid(
+                "voxel_size",
+                format!("must be finite and > 0, got {v}"),
+            ));
+        }
+        if !(opts.truncation >= v && opts.truncation.is_finite()) {
+            return Err(FusionError::invalid(
+                "truncation",
+                format!("must be finite and >= voxel_size ({v}), got {}", opts.truncation),
+            ));
+        }
+        if !(opts.max_weight >= 1.0) {
+            return Err(FusionError::invalid("max_weight", "must be >= 1"));
+        }
+        let mut dims = [0usize; 3];
+        for a in 0..3 {
+            let ext = upper[a] - lower[a];
+            if !(lower[a].is_finite() && upper[a].is_finite() && ext > 0.0) {
+                return Err(FusionError::invalid(
+                    "bounds",
+                    format!("need finite lower < upper on every axis, got {lower:?}, {upper:?}"),
+                ));
+            }
+            let n = (ext / v).ceil() + 1.0;
+            if n > 1e7 {
+                return Err(Self::too_large([usize::MAX; 3], u128::MAX, opts.max_bytes));
+            }
+            dims[a] = n as usize;
+        }
+        let n = dims.iter().map(|&d| d as u128).product::<u128>();
+        let bytes = n * BYTES_PER_VOXEL;
+        if bytes > opts.max_bytes as u128 {
+            return Err(Self::too_large(dims, bytes, opts.max_bytes));
+        }
+        Ok(TsdfVolume {
+            origin: Vector3::from(lower),
+            dims,
+            opts,
+            tsdf: vec![1.0; n as usize],
+            weight: vec![0.0; n as usize],
+        })
+    }
+
+    fn too_large(dims: [usize; 3], bytes: u128, limit: u64) -> FusionError {
+        FusionError::VolumeTooLarge {
+            dims,
+            bytes,
+            limit,
+            setting: "max_volume_bytes",
+        }
+    }
+
+    /// Grid size `(nx, ny, nz)`.
+    pub fn dims(&self) -> [usize; 3] {
+        self.dims
+    }
+    /// Centre of voxel `(0, 0, 0)` in the object frame.
+    pub fn origin(&self) -> [f64; 3] {
+        self.origin.into()
+    }
+    /// The volume's settings.
+    pub fn options(&self) -> VolumeOptions {
+        self.opts
+    }
+    /// TSDF values (signed distance / truncation, C order over `dims`).
+    pub fn tsdf(&self) -> &[f32] {
+        &self.tsdf
+    }
+    /// Weights (C order over `dims`, 0 = unobserved).
+    pub fn weights(&self) -> &[f32] {
+        &self.weight
+    }
+    /// Number of voxels with weight > 0.
+    pub fn n_observed(&self) -> usize {
+        self.weight.par_iter().filter(|&&w| w > 0.0).count()
+    }
+
+    /// Fuse one z-depth frame (row-major `height x width`, metres; non-finite or <= 0 invalid)
+    /// seen from `camera_from_object`. Returns the number of voxels updated.
+    ///
+    /// Projective TSDF (KinectFusion): each voxel centre is projected to its nearest pixel, its
+    /// signed distance is `depth - z`, voxels more than the truncation behind the surface are
+    /// left alone, and the value is a weight-capped running average.
+    pub fn integrate(
+        &mut self,
+        depth: &[f64],
+        cam: &Pinhole,
+        camera_from_object: &Isometry3<f64>,
+    ) -> Result<usize> {
+        cam.check_depth(depth, "depth")?;
+        if !depth.par_iter().any(|d| d.is_finite() && *d > 0.0) {
+            return Err(FusionError::invalid(
+                "depth",
+                "no valid pixels (all NaN, inf or <= 0)",
+            ));
+        }
+        let [_, ny, nz] = self.dims;
+        let (v, trunc, wmax) = (self.opts.voxel_size, self.opts.truncation, self.opts.max_weight);
+        let rot = camera_from_object.rotation.to_rotation_matrix();
+        let step_k = rot * Vector3::new(0.0, 0.0, v);
+        let origin = self.origin;
+        let updated = self
+            .tsdf
+            .par_chunks_mut(ny * nz)
+            .zip(self.weight.par_chunks_mut(ny * nz))
+            .enumerate()
+            .map(|(i, (ts, ws))| {
+                let mut updated = 0usize;
+                for j in 0..ny {
+                    let p0 = origin + Vector3::new(i as f64 * v, j as f64 * v, 0.0);
+                    let mut pc = camera_from_object * Point3::from(p0);
+                    for k in 0..nz {
+                        if k > 0 {
+                            pc += step_k;
+                        }
+                        let Some((u, r)) = cam.project(&pc.coords) else {
+                            continue;
+                        };
+                        let d = depth[r * cam.width + u];
+                        if !(d.is_finite() && d > 0.0) {
+                            continue;
+                        }
+                        let sdf = d - pc.z;
+                        if sdf < -trunc {
+                            continue;
+                        }
+                        let idx = j * nz + k;
+                        let f = (sdf / trunc).min(1.0) as f32;
+                        let w = ws[idx];
+                        ts[idx] = (ts[idx] * w + f) / (w + 1.0);
+                        ws[idx] = (w + 1.0).min(wmax);
+                        updated += 1;
+                    }
+                }
+                updated
+            })
+            .sum::<usize>();
+        Ok(updated)
+    }
+
+    #[inline]
+    fn index(&self, i: usize, j: usize, k: usize) -> usize {
+        (i * self.dims[1] + j) * self.dims[2] + k
+    }
+
+    /// Nearest-voxel value at a point in grid coordinates; `None` if outside or unobserved.
+    #[inline]
+    fn nearest(&self, g: &Vector3<f64>) -> Option<f32> {
+        let mut c = [0usize; 3];
+        for a in 0..3 {
+            let x = g[a].round();
+            if !(x >= 0.0 && x < self.dims[a] as f64) {
+                return None;
+            }
+            c[a] = x as usize;
+        }
+        let idx = self.index(c[0], c[1], c[2]);
+        (self.weight[idx] > 0.0).then(|| self.tsdf[idx])
+    }
+
+    /// Trilinear value at a point in grid coordinates; `None` unless all 8 corners are observed.
+    #[inline]
+    fn trilinear(&self, g: &Vector3<f64>) -> Option<f64> {
+        let mut c = [0usize; 3];
+        let mut f = [0.0f64; 3];
+        for a in 0..3 {
+            let x = g[a].floor();
+            if !(x >= 0.0 && x + 1.0 < self.dims[a] as f64) {
+                return None;
+            }
+            c[a] = x as usize;
+            f[a] = g[a] - x;
+        }
+        let mut acc = 0.0;
+        for corner in 0..8 {
+            let (di, dj, dk) = (corner >> 2 & 1, corner >> 1 & 1, corner & 1);
+            let idx = self.index(c[0] + di, c[1] + dj, c[2] + dk);
+            if !(self.weight[idx] > 0.0) {
+                return None;
+            }
+            let w = (if di == 1 { f[0] } else { 1.0 - f[0] })
+                * (if dj == 1 { f[1] } else { 1.0 - f[1] })
+                * (if dk == 1 { f[2] } else { 1.0 - f[2] });
+            acc += w * self.tsdf[idx] as f64;
+        }
+        Some(acc)
+    }
+
+    /// Outward unit normal (TSDF gradient) at a point in grid coordinates.
+    fn normal(&self, g: &Vector3<f64>) -> Option<Vector3<f64>> {
+        let mut n = Vector3::zeros();
+        for a in 0..3 {
+            let mut e = Vector3::zeros();
+            e[a] = 0.5;
+            n[a] = self.trilinear(&(g + e))? - self.trilinear(&(g - e))?;
+        }
+        let len = n.norm();
+        (len > 1e-12).then(|| n / len)
+    }
+
+    /// Cast one ray `o + t d` (grid coordinates; `t` in the caller's unit); first `+ -> -`
+    /// zero crossing as `(t, point in grid coordinates)`.
+    fn march(&self, o: &Vector3<f64>, d: &Vector3<f64>, dist_per_t: f64) -> Option<(f64, Vector3<f64>)> {
+        let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+        for a in 0..3 {
+            let hi = self.dims[a] as f64 - 1.0;
+            if d[a].abs() < 1e-15 {
+                if o[a] < 0.0 || o[a] > hi {
+                    return None;
+                }
+                continue;
+            }
+            let (ta, tb) = ((0.0 - o[a]) / d[a], (hi - o[a]) / d[a]);
+            t0 = t0.max(ta.min(tb));
+            t1 = t1.min(ta.max(tb));
+        }
+        if !(t0 < t1) {
+            return None;
+        }
+        // Step lengths in voxels, converted to `t`.
+        let trunc_vox = self.opts.truncation / self.opts.voxel_size;
+        let min_step = 0.5 / dist_per_t;
+        let mut t = t0;
+        let mut prev: Option<(f64, f32)> = None;
+        while t <= t1 {
+            let g = o + d * t;
+            match self.nearest(&g) {
+                None => {
+                    prev = None;
+                    t += min_step;
+                }
+                Some(val) if val <= 0.0 => {
+                    let (tp, vp) = prev?; // entered behind a surface: back face, no hit
+                    let fp = self.trilinear(&(o + d * tp)).unwrap_or(vp as f64);
+                    let fc = self.trilinear(&g).unwrap_or(val as f64);
+                    let th = if fp - fc > 1e-12 {
+                        tp + (t - tp) * fp / (fp - fc)
+                    } else {
+                        t
+                    };
+                    return Some((th, o + d * th));
+                }
+                Some(val) => {
+                    prev = Some((t, val));
+                    let step = (0.8 * val as f64 * trunc_vox).max(0.5);
+                    t += step / dist_per_t;
+                }
+            }
+        }
+        None
+    }
+
+    /// Predict the model's depth and normals in `cam` seen from `camera_from_object`.
+    pub fn raycast(&self, cam: &Pinhole, camera_from_object: &Isometry3<f64>) -> Prediction {
+        let object_from_camera = camera_from_object.inverse();
+        let inv_v = 1.0 / self.opts.voxel_size;
+        // Camera centre in grid coordinates; rays are parameterised by z-depth.
+        let o = (object_from_camera.translation.vector - self.origin) * inv_v;
+        let rot = object_from_camera.rotation;
+        let n = cam.width * cam.height;
+        let mut depth = vec![f64::INFINITY; n];
+        let mut points = vec![Vector3::zeros(); n];
+        let mut normals = vec![Vector3::zeros(); n];
+        depth
+            .par_chunks_mut(cam.width)
+            .zip(points.par_chunks_mut(cam.width))
+            .zip(normals.par_chunks_mut(cam.width))
+            .enumerate()
+            .for_each(|(r, ((dr, pr), nr))| {
+                for u in 0..cam.width {
+                    let ray = cam.ray(u as f64, r as f64);
+                    let d = rot * ray * inv_v; // grid units per metre of z-depth
+                    let Some((t, g)) = self.march(&o, &d, d.norm()) else {
+                        continue;
+                    };
+                    let Some(nrm) = self.normal(&g) else {
+                        continue;
+                    };
+                    dr[u] = t;
+                    pr[u] = self.origin + g * self.opts.voxel_size;
+                    nr[u] = nrm;
+                }
+            });
+        Prediction {
+            depth,
+            points_in_object: points,
+            normals_in_object: normals,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sphere_depth(cam: &Pinhole, centre: Vector3<f64>, radius: f64) -> Vec<f64> {
+        let mut out = vec![f64::INFINITY; cam.width * cam.height];
+        for v in 0..cam.height {
+            for u in 0..cam.width {
+                let ray = cam.ray(u as f64, v as f64);
+                let (a, b, c) = (ray.dot(&ray), -2.0 * ray.dot(&centre), centre.dot(&centre) - radius * radius);
+                let disc = b * b - 4.0 * a * c;
+                if disc >= 0.0 {
+                    out[v * cam.width + u] = (-b - disc.sqrt()) / (2.0 * a);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn sphere_integrate_and_raycast_agree_with_truth() {
+        let cam = Pinhole::new(200.0, 200.0, 80.0, 60.0, 160, 120).unwrap();
+        let mut vol = TsdfVolume::new([-0.06; 3], [0.06; 3], VolumeOptions::default()).unwrap();
+        let pose = Isometry3::translation(0.0, 0.0, 0.5);
+        let depth = sphere_depth(&cam, Vector3::new(0.0, 0.0, 0.5), 0.05);
+        assert!(vol.integrate(&depth, &cam, &pose).unwrap() > 0);
+        let pred = vol.raycast(&cam, &pose);
+        let (mut n, mut bad_depth, mut bad_normal) = (0, 0, 0);
+        for i in 0..depth.len() {
+            if pred.depth[i].is_finite() && depth[i].is_finite() {
+                let p = pred.points_in_object[i];
+                // Only where the surface faces the camera (off the grazing silhouette rim).
+                let view = (p - Vector3::new(0.0, 0.0, -0.5)).normalize();
+                if -view.dot(&p.normalize()) < 0.5 {
+                    continue;
+                }
+                bad_depth += usize::from((pred.depth[i] - depth[i]).abs() > 0.002);
+                bad_depth += usize::from((p.norm() - 0.05).abs() > 0.002);
+                let c = pred.normals_in_object[i].dot(&(p / p.norm()));
+                bad_normal += usize::from(c < 0.9);
+                n += 1;
+            }
+        }
+        assert!(n > 500, "only {n} rays hit");
+        assert!(bad_depth * 50 < n, "{bad_depth} of {n} depths off by > 1 voxel");
+        assert!(bad_normal * 50 < n, "{bad_normal} of {n} normals off by > 25 degrees");
+    }
+
+    #[test]
+    fn memory_bound_is_an_error() {
+        let opts = VolumeOptions { max_bytes: 1000, ..Default::default() };
+        let e = TsdfVolume::new([0.0; 3], [0.1; 3], opts).unwrap_err();
+        assert!(matches!(e, FusionError::VolumeTooLarge { .. }));
+        assert!(e.to_string().contains("max_volume_bytes"));
+    }
+}
