@@ -182,13 +182,9 @@ impl TsdfVolume {
                         if k > 0 {
                             pc += step_k;
                         }
-                        let Some((u, r)) = cam.project(&pc.coords) else {
+                        let Some(d) = cam.sample_depth(depth, &pc.coords, trunc) else {
                             continue;
                         };
-                        let d = depth[r * cam.width + u];
-                        if !(d.is_finite() && d > 0.0) {
-                            continue;
-                        }
                         let sdf = d - pc.z;
                         if sdf < -trunc {
                             continue;
