@@ -24,3 +24,14 @@ pub fn raycast_err(e: raycast::RaycastError) -> PyErr {
         }
     }
 }
+
+/// Convert a `fusion` error into a Python exception (all are caller mistakes or the memory
+/// bound, which is a bad `bounds`/`voxel_size` for the configured `max_volume_bytes`).
+pub fn fusion_err(e: fusion::FusionError) -> PyErr {
+    use fusion::FusionError as E;
+    match e {
+        E::InvalidArgument { .. } | E::VolumeTooLarge { .. } => {
+            PyValueError::new_err(e.to_string())
+        }
+    }
+}

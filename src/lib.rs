@@ -6,12 +6,14 @@
 use pyo3::prelude::*;
 
 mod errors;
+mod fusion;
 mod gpis;
 mod raycast;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    fusion::register(m)?;
     gpis::register(m)?;
     raycast::register(m)?;
     Ok(())

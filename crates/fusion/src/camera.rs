@@ -80,34 +80,36 @@ impl Pinhole {
         }
     }
 
-    /// Depth at a camera-frame point: bilinear between the 4 surrounding pixels when all are
-    /// valid and within `max_jump` of each other (one surface), else the nearest pixel's.
+    /// Depth at a camera-frame point, bilinear between the 4 surrounding pixels. `None` unless
+    /// all 4 are valid and on one surface seen at most ~75 degrees from face-on (their depths
+    /// change by at most `max_slope` pixel footprints per pixel): grazing and silhouette measurements are
+    /// the worst of a depth sensor and would bend the fused surface.
     #[inline]
-    pub fn sample_depth(&self, depth: &[f64], p: &Vector3<f64>, max_jump: f64) -> Option<f64> {
+    pub fn sample_depth(&self, depth: &[f64], p: &Vector3<f64>, max_slope: f64) -> Option<f64> {
         if !(p.z > 1e-9) {
             return None;
         }
         let u = self.fx * p.x / p.z + self.cx;
         let v = self.fy * p.y / p.z + self.cy;
-        if !(u > -0.5 && v > -0.5 && u < self.width as f64 - 0.5 && v < self.height as f64 - 0.5) {
+        let (u0, v0) = (u.floor(), v.floor());
+        if !(u0 >= 0.0 && v0 >= 0.0 && u0 + 1.0 < self.width as f64 && v0 + 1.0 < self.height as f64)
+        {
             return None;
         }
-        let (u0, v0) = (u.floor(), v.floor());
         let (fu, fv) = (u - u0, v - v0);
-        if u0 >= 0.0 && v0 >= 0.0 && u0 + 1.0 < self.width as f64 && v0 + 1.0 < self.height as f64 {
-            let i = v0 as usize * self.width + u0 as usize;
-            let q = [depth[i], depth[i + 1], depth[i + self.width], depth[i + self.width + 1]];
-            if q.iter().all(|d| d.is_finite() && *d > 0.0) {
-                let (lo, hi) = q.iter().fold((f64::MAX, f64::MIN), |(a, b), &d| (a.min(d), b.max(d)));
-                if hi - lo <= max_jump {
-                    let top = q[0] * (1.0 - fu) + q[1] * fu;
-                    let bottom = q[2] * (1.0 - fu) + q[3] * fu;
-                    return Some(top * (1.0 - fv) + bottom * fv);
-                }
-            }
+        let i = v0 as usize * self.width + u0 as usize;
+        let q = [depth[i], depth[i + 1], depth[i + self.width], depth[i + self.width + 1]];
+        if !q.iter().all(|d| d.is_finite() && *d > 0.0) {
+            return None;
         }
-        let d = depth[v.round() as usize * self.width + u.round() as usize];
-        (d.is_finite() && d > 0.0).then_some(d)
+        let gu = (q[1] - q[0]).abs().max((q[3] - q[2]).abs()) * self.fx;
+        let gv = (q[2] - q[0]).abs().max((q[3] - q[1]).abs()) * self.fy;
+        if gu.hypot(gv) > max_slope * q[0] {
+            return None;
+        }
+        let top = q[0] * (1.0 - fu) + q[1] * fu;
+        let bottom = q[2] * (1.0 - fu) + q[3] * fu;
+        Some(top * (1.0 - fv) + bottom * fv)
     }
 
     pub(crate) fn check_depth(&self, depth: &[f64], name: &'static str) -> Result<()> {

@@ -340,7 +340,7 @@ mod tests {
         let truth = Isometry3::new(Vector3::new(0.0, 0.0, 0.5), Vector3::new(0.55, 0.65, 0.1));
         let depth = box_depth(&cam, &truth, a);
         let delta = Isometry3::new(Vector3::new(0.003, -0.004, 0.0), Vector3::new(0.0, 0.04, -0.03));
-        let prior = delta * truth;
+        let prior = truth * delta; // 5 mm, 2.9 degrees about the object's origin
         let res = track(&vol, &depth, &cam, &prior, &IcpOptions::default()).unwrap();
         assert!(res.status.ok(), "{res:?}");
         let err = res.camera_from_object.inverse() * truth;

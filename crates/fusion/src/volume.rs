@@ -14,6 +14,10 @@ use crate::error::{FusionError, Result};
 /// Bytes per voxel: an `f32` TSDF value and an `f32` weight.
 pub const BYTES_PER_VOXEL: u128 = 8;
 
+/// Largest depth step between neighbouring pixels, in pixel footprints, that integration
+/// accepts as one surface (tan 80 degrees: steeper is grazing or an occlusion edge).
+const MAX_SLOPE: f64 = 5.7;
+
 /// Settings of a [`TsdfVolume`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VolumeOptions {
@@ -182,7 +186,7 @@ impl TsdfVolume {
                         if k > 0 {
                             pc += step_k;
                         }
-                        let Some(d) = cam.sample_depth(depth, &pc.coords, trunc) else {
+                        let Some(d) = cam.sample_depth(depth, &pc.coords, MAX_SLOPE) else {
                             continue;
                         };
                         let sdf = d - pc.z;

@@ -1,0 +1,306 @@
+"""In-hand object tracking and TSDF fusion: the object's pose comes from the depth frames.
+
+KinectFusion (Newcombe et al., ISMAR 2011) in the object frame, as in-hand scanners do: a dense
+truncated signed distance volume (:class:`TSDFVolume`) is the object model; each new depth frame
+is registered against the model by point-to-plane ICP (projective association, a coarse-to-fine
+pyramid, Huber weights, Gauss-Newton on SE(3)), starting from the believed gripper motion since
+the last tracked frame, and then fused at the tracked pose (:func:`track_and_fuse`). A frame
+whose ICP fails is skipped and counted; several failures in a row are the typed failure
+``"tracking_lost"``. Meshes come from marching cubes on the TSDF (scikit-image).
+
+All heavy work runs in the Rust crate ``fusion`` (``recon._core.TsdfVolume``) with the GIL
+released. Frames: cameras are OpenCV's (x right, y down, z forward); poses are 4x4 matrices
+named ``a_from_b``; depth images are z-depth in metres with ``inf``/``NaN``/``<= 0`` invalid.
+Only the caller's masks (from the pipeline's own self-filter or box crop) select object pixels;
+nothing here reads simulator truth.
+
+Examples
+--------
+>>> vol = TSDFVolume(lower=[-0.1] * 3, upper=[0.1] * 3)            # 2 mm voxels
+>>> vol.integrate(depth, (fx, fy, cx, cy), camera_from_object)      # doctest: +SKIP
+>>> res = vol.track(depth2, (fx, fy, cx, cy), prior_camera_from_object)  # doctest: +SKIP
+>>> mesh = vol.extract_mesh()                                        # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import trimesh
+from numpy.typing import ArrayLike, NDArray
+
+from recon import _core
+from recon.raycast import _array, _pose
+
+__all__ = [
+    "FrameStatus",
+    "ICPResult",
+    "ICPSettings",
+    "Prediction",
+    "TSDFVolume",
+    "TrackingResult",
+    "add_error",
+    "track_and_fuse",
+]
+
+#: Default memory bound of one dense volume, bytes (setting ``max_volume_bytes``).
+DEFAULT_MAX_VOLUME_BYTES = 256 * 2**20
+
+
+def _intrinsics(k: Any) -> tuple[float, float, float, float]:
+    """``(fx, fy, cx, cy)`` from a 4-sequence or an object with those attributes."""
+    if all(hasattr(k, a) for a in ("fx", "fy", "cx", "cy")):
+        vals = (k.fx, k.fy, k.cx, k.cy)
+    else:
+        try:
+            vals = tuple(k)
+        except TypeError:
+            vals = ()
+    if len(vals) != 4 or not all(np.isfinite(float(v)) for v in vals):
+        raise ValueError("invalid argument `intrinsics`: expected finite (fx, fy, cx, cy) or an "
+                         f"object with fx, fy, cx, cy attributes, got {k!r}")
+    fx, fy, cx, cy = (float(v) for v in vals)
+    return fx, fy, cx, cy
+
+
+def _depth(depth: ArrayLike, mask: ArrayLike | None, name: str = "depth") -> NDArray[np.float64]:
+    """(h, w) float64 depth with pixels outside ``mask`` set to NaN."""
+    d = _array(depth, name, np.float64, (None, None))
+    if d.shape[0] == 0 or d.shape[1] == 0:
+        raise ValueError(f"invalid argument `{name}`: empty image {d.shape}")
+    if mask is not None:
+        m = np.asarray(mask)
+        if m.shape != d.shape:
+            raise ValueError(f"invalid argument `mask`: shape {m.shape} != depth shape {d.shape}")
+        if m.dtype != np.bool_:
+            raise ValueError(f"invalid argument `mask`: expected bool, got dtype {m.dtype}")
+        d = np.where(m, d, np.nan)
+    return d
+
+
+@dataclass(frozen=True)
+class ICPSettings:
+    """Settings of :meth:`TSDFVolume.track` (a ``[fusion]`` section of the run config).
+
+    Attributes
+    ----------
+    iterations : tuple of int
+        Gauss-Newton iterations per pyramid level, coarsest first (strides 4, 2, 1 for 3 levels).
+    max_distance : float, metres
+        Correspondences farther apart are rejected.
+    huber_delta : float, metres
+        Huber threshold of the point-to-plane residual.
+    min_inliers : int
+        Fewer inliers at the finest level: status ``"too_few_correspondences"``.
+    max_rms : float, metres
+        Inlier residual RMS above this: status ``"residual_too_large"``.
+    min_normal_cos : float
+        Correspondences whose normals differ by more than ``acos(min_normal_cos)`` are rejected.
+    tolerance : float
+        Converged when the increment is below this (radians and metres).
+    """
+
+    iterations: tuple[int, ...] = (10, 6, 4)
+    max_distance: float = 0.02
+    huber_delta: float = 0.002
+    min_inliers: int = 200
+    max_rms: float = 0.004
+    min_normal_cos: float = 0.8
+    tolerance: float = 1e-6
+
+
+@dataclass(frozen=True)
+class ICPResult:
+    """Outcome of one ICP registration.
+
+    Attributes
+    ----------
+    camera_from_object : (4, 4) float64
+        Estimated pose (the last iterate; usable only if :attr:`ok`).
+    status : str
+        ``"converged"``, ``"max_iterations"`` (both usable), ``"too_few_correspondences"``,
+        ``"residual_too_large"`` or ``"degenerate"``.
+    n_inliers : int
+        Inlier correspondences at the finest level.
+    rms : float, metres
+        RMS of the inlier point-to-plane residuals.
+    iterations : int
+        Gauss-Newton iterations over all levels.
+    """
+
+    camera_from_object: NDArray[np.float64]
+    status: str
+    n_inliers: int
+    rms: float
+    iterations: int
+
+    @property
+    def ok(self) -> bool:
+        """Whether the pose may be used."""
+        return self.status in ("converged", "max_iterations")
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The model ray cast into a camera (see :meth:`TSDFVolume.raycast`).
+
+    Attributes
+    ----------
+    depth : (h, w) float64, metres
+        z-depth of the model surface, ``inf`` where a ray misses.
+    points_in_object : (h, w, 3) float64, metres
+        Surface points in the object frame (meaningful where ``depth`` is finite).
+    normals_in_camera : (h, w, 3) float64
+        Outward unit normals in the camera frame (zero where ``depth`` is not finite).
+    """
+
+    depth: NDArray[np.float64]
+    points_in_object: NDArray[np.float64]
+    normals_in_camera: NDArray[np.float64]
+
+
+class TSDFVolume:
+    """A dense TSDF volume over a box in the object frame (the in-hand object model).
+
+    Dense, not voxel-hashed: the object is bounded by its estimated box, so a 2 mm grid over a
+    box of up to ~30 cm is at most tens of MB with O(1) lookups; ``max_volume_bytes`` turns a
+    mis-sized box into an immediate ``ValueError`` naming the size and the setting.
+
+    Parameters
+    ----------
+    lower, upper : (3,) float64, metres
+        Corners of the box in the object frame (include a margin).
+    voxel_size : float, metres
+        Voxel edge (default 2 mm).
+    truncation : float, metres, optional
+        Truncation distance, default 4 voxels.
+    max_weight : float
+        Cap of the per-voxel weight (running average over at most this many frames).
+    max_volume_bytes : int
+        Memory bound; a bigger grid (8 bytes per voxel) raises ``ValueError``.
+    """
+
+    def __init__(self, lower: ArrayLike, upper: ArrayLike, voxel_size: float = 0.002,
+                 truncation: float | None = None, max_weight: float = 64.0,
+                 max_volume_bytes: int = DEFAULT_MAX_VOLUME_BYTES) -> None:
+        lo = _array(lower, "lower", np.float64, (3,))
+        hi = _array(upper, "upper", np.float64, (3,))
+        trunc = 4.0 * float(voxel_size) if truncation is None else float(truncation)
+        if int(max_volume_bytes) < 0:
+            raise ValueError("invalid argument `max_volume_bytes`: must be >= 0")
+        self._core = _core.TsdfVolume([float(x) for x in lo], [float(x) for x in hi],
+                                      float(voxel_size), trunc, float(max_weight),
+                                      int(max_volume_bytes))
+
+    @classmethod
+    def from_bounds(cls, bounds: ArrayLike, margin: float = 0.02, **kwargs: Any) -> TSDFVolume:
+        """Volume over ``bounds`` ((2, 3) float64, metres, object frame: min and max corner, e.g.
+        the GPIS box) grown by ``margin`` metres on every side; ``kwargs`` as the constructor."""
+        b = _array(bounds, "bounds", np.float64, (2, 3))
+        return cls(b[0] - margin, b[1] + margin, **kwargs)
+
+    @property
+    def voxel_size(self) -> float:
+        """Voxel edge, metres."""
+        return float(self._core.voxel_size)
+
+    @property
+    def origin(self) -> NDArray[np.float64]:
+        """(3,) centre of voxel (0, 0, 0) in the object frame, metres."""
+        return np.asarray(self._core.origin)
+
+    @property
+    def tsdf(self) -> NDArray[np.float32]:
+        """(nx, ny, nz) float32 signed distance / truncation; 1 where unobserved."""
+        return self._core.tsdf()
+
+    @property
+    def weights(self) -> NDArray[np.float32]:
+        """(nx, ny, nz) float32 integration weights; 0 = unobserved."""
+        return self._core.weights()
+
+    @property
+    def n_observed(self) -> int:
+        """Number of voxels with weight > 0."""
+        return int(self._core.n_observed)
+
+    def integrate(self, depth: ArrayLike, intrinsics: Any, camera_from_object: ArrayLike,
+                  mask: ArrayLike | None = None) -> int:
+        """Fuse one frame; returns the number of voxels updated.
+
+        Parameters
+        ----------
+        depth : (h, w) float64, metres
+            z-depth; ``inf``/``NaN``/``<= 0`` = invalid.
+        intrinsics : (fx, fy, cx, cy) or an object with those attributes, pixels
+        camera_from_object : (4, 4) float64
+            Pose of the volume's (object) frame in the camera frame.
+        mask : (h, w) bool, optional
+            Object pixels; others are ignored. A frame with no valid pixel raises ``ValueError``.
+        """
+        d = _depth(depth, mask)
+        return int(self._core.integrate(d, _intrinsics(intrinsics),
+                                        _pose(camera_from_object, "camera_from_object")))
+
+    def raycast(self, intrinsics: Any, width: int, height: int,
+                camera_from_object: ArrayLike) -> Prediction:
+        """Predict the model surface seen by a ``height x width`` camera at ``camera_from_object``
+        ((4, 4) float64); see :class:`Prediction`."""
+        pose = _pose(camera_from_object, "camera_from_object")
+        depth, points, normals = self._core.raycast(_intrinsics(intrinsics), int(width),
+                                                    int(height), pose)
+        return Prediction(depth, points, normals @ pose[:3, :3].T)
+
+    def track(self, depth: ArrayLike, intrinsics: Any, prior_camera_from_object: ArrayLike,
+              mask: ArrayLike | None = None, settings: ICPSettings | None = None) -> ICPResult:
+        """Register a frame against the model by point-to-plane ICP.
+
+        Parameters
+        ----------
+        depth : (h, w) float64, metres
+        intrinsics : (fx, fy, cx, cy) or an object with those attributes, pixels
+        prior_camera_from_object : (4, 4) float64
+            Initial pose (e.g. the believed gripper motion applied to the last estimate).
+        mask : (h, w) bool, optional
+            Object pixels.
+        settings : ICPSettings, optional
+
+        Returns
+        -------
+        ICPResult
+            A failed registration is a status, never an exception.
+        """
+        s = settings or ICPSettings()
+        d = _depth(depth, mask)
+        pose, status, n, rms, iters = self._core.track(
+            d, _intrinsics(intrinsics), _pose(prior_camera_from_object, "prior_camera_from_object"),
+            [int(i) for i in s.iterations], s.max_distance, s.huber_delta, int(s.min_inliers),
+            s.max_rms, s.min_normal_cos, s.tolerance)
+        return ICPResult(pose, status, int(n), float(rms), int(iters))
+
+    def extract_mesh(self, min_weight: float = 1.0) -> trimesh.Trimesh:
+        """Zero level set by marching cubes (scikit-image) over cells whose 8 corners all have
+        weight >= ``min_weight``; vertices in the object frame, metres, normals outward."""
+        from skimage.measure import marching_cubes
+
+        tsdf, seen = self.tsdf, self.weights >= min_weight
+        if not (np.any(tsdf[seen] < 0) and np.any(tsdf[seen] > 0)):
+            return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
+        v = self.voxel_size
+        verts, faces, _, _ = marching_cubes(tsdf, level=0.0, gradient_direction="descent")
+        # Each vertex lies on a grid edge; keep it only if both ends were observed (a crossing
+        # between an observed voxel and an unobserved one, still at +1, is no surface).
+        lo = np.clip(np.floor(verts).astype(np.int64), 0, np.array(tsdf.shape) - 1)
+        hi = np.clip(np.ceil(verts).astype(np.int64), 0, np.array(tsdf.shape) - 1)
+        ok = seen[tuple(lo.T)] & seen[tuple(hi.T)]
+        faces = faces[ok[faces].all(axis=1)]
+        mesh = trimesh.Trimesh(verts * v + self.origin, faces, process=False)
+        mesh.remove_unreferenced_vertices()
+        return mesh
+
+    def __repr__(self) -> str:
+        return (f"TSDFVolume(dims={tuple(self._core.dims)}, voxel_size={self.voxel_size}, "
+                f"truncation={self._core.truncation}, observed={self.n_observed})")

@@ -1,0 +1,193 @@
+//! Bindings for `fusion`: borrow the arrays, release the GIL, call the core, convert back.
+//!
+//! Input normalisation (dtype, contiguity, shapes with argument names, masks) is done by
+//! `python/recon/tracking.py`; what reaches here is re-checked only as far as memory safety needs.
+
+use fusion::{
+    isometry_from_rows, isometry_to_rows, track, IcpOptions, Isometry3, Pinhole, TsdfVolume,
+    VolumeOptions,
+};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray2,
+    PyUntypedArrayMethods,
+};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+
+use crate::errors::fusion_err;
+
+type Intrinsics = (f64, f64, f64, f64);
+
+fn pose(a: &PyReadonlyArray2<'_, f64>, name: &'static str) -> PyResult<Isometry3<f64>> {
+    let rows: Option<[f64; 16]> = a.as_slice().ok().and_then(|s| s.try_into().ok());
+    let rows = rows.ok_or_else(|| {
+        PyValueError::new_err(format!(
+            "invalid argument `{name}`: expected a C-contiguous (4, 4) array, got {:?}",
+            a.shape()
+        ))
+    })?;
+    isometry_from_rows(&rows, name).map_err(fusion_err)
+}
+
+fn depth_image<'a>(
+    a: &'a PyReadonlyArray2<'_, f64>,
+    k: Intrinsics,
+) -> PyResult<(&'a [f64], Pinhole)> {
+    let (h, w) = (a.shape()[0], a.shape()[1]);
+    let cam = Pinhole::new(k.0, k.1, k.2, k.3, w, h).map_err(fusion_err)?;
+    let s = a.as_slice().map_err(|_| {
+        PyValueError::new_err("invalid argument `depth`: array must be C-contiguous")
+    })?;
+    Ok((s, cam))
+}
+
+fn grid<'py>(py: Python<'py>, v: &[f32], dims: [usize; 3]) -> PyResult<Bound<'py, PyArray3<f32>>> {
+    PyArray1::from_slice(py, v).reshape(dims)
+}
+
+/// A dense TSDF volume in the object frame (core: `fusion::TsdfVolume`).
+#[pyclass(name = "TsdfVolume", module = "recon._core")]
+pub struct PyTsdfVolume {
+    inner: TsdfVolume,
+}
+
+#[pymethods]
+impl PyTsdfVolume {
+    #[new]
+    fn new(
+        lower: [f64; 3],
+        upper: [f64; 3],
+        voxel_size: f64,
+        truncation: f64,
+        max_weight: f32,
+        max_bytes: u64,
+    ) -> PyResult<Self> {
+        let opts = VolumeOptions {
+            voxel_size,
+            truncation,
+            max_weight,
+            max_bytes,
+        };
+        let inner = TsdfVolume::new(lower, upper, opts).map_err(fusion_err)?;
+        Ok(PyTsdfVolume { inner })
+    }
+
+    /// Fuse a (h, w) z-depth frame; returns the number of voxels updated.
+    fn integrate(
+        &mut self,
+        py: Python<'_>,
+        depth: PyReadonlyArray2<'_, f64>,
+        intrinsics: Intrinsics,
+        camera_from_object: PyReadonlyArray2<'_, f64>,
+    ) -> PyResult<usize> {
+        let (d, cam) = depth_image(&depth, intrinsics)?;
+        let t = pose(&camera_from_object, "camera_from_object")?;
+        let vol = &mut self.inner;
+        py.detach(|| vol.integrate(d, &cam, &t)).map_err(fusion_err)
+    }
+
+    /// Predicted (depth (h, w), points_in_object (h, w, 3), normals_in_object (h, w, 3)).
+    #[allow(clippy::type_complexity)]
+    fn raycast<'py>(
+        &self,
+        py: Python<'py>,
+        intrinsics: Intrinsics,
+        width: usize,
+        height: usize,
+        camera_from_object: PyReadonlyArray2<'_, f64>,
+    ) -> PyResult<(
+        Bound<'py, PyArray2<f64>>,
+        Bound<'py, PyArray3<f64>>,
+        Bound<'py, PyArray3<f64>>,
+    )> {
+        let k = intrinsics;
+        let cam = Pinhole::new(k.0, k.1, k.2, k.3, width, height).map_err(fusion_err)?;
+        let t = pose(&camera_from_object, "camera_from_object")?;
+        let vol = &self.inner;
+        let p = py.detach(|| vol.raycast(&cam, &t));
+        let flat = |v: Vec<nalgebra::Vector3<f64>>| v.into_iter().flat_map(|x| [x.x, x.y, x.z]).collect::<Vec<_>>();
+        Ok((
+            p.depth.into_pyarray(py).reshape([height, width])?,
+            flat(p.points_in_object).into_pyarray(py).reshape([height, width, 3])?,
+            flat(p.normals_in_object).into_pyarray(py).reshape([height, width, 3])?,
+        ))
+    }
+
+    /// ICP of a (h, w) depth frame against the model: (camera_from_object (4, 4), status name,
+    /// n_inliers, rms, iterations).
+    #[allow(clippy::too_many_arguments)]
+    fn track<'py>(
+        &self,
+        py: Python<'py>,
+        depth: PyReadonlyArray2<'_, f64>,
+        intrinsics: Intrinsics,
+        prior_camera_from_object: PyReadonlyArray2<'_, f64>,
+        iterations: Vec<usize>,
+        max_distance: f64,
+        huber_delta: f64,
+        min_inliers: usize,
+        max_rms: f64,
+        min_normal_cos: f64,
+        tolerance: f64,
+    ) -> PyResult<(Bound<'py, PyArray2<f64>>, &'static str, usize, f64, usize)> {
+        let (d, cam) = depth_image(&depth, intrinsics)?;
+        let prior = pose(&prior_camera_from_object, "prior_camera_from_object")?;
+        let opts = IcpOptions {
+            iterations,
+            max_distance,
+            huber_delta,
+            min_inliers,
+            max_rms,
+            min_normal_cos,
+            tolerance,
+        };
+        let vol = &self.inner;
+        let r = py
+            .detach(|| track(vol, d, &cam, &prior, &opts))
+            .map_err(fusion_err)?;
+        let m = isometry_to_rows(&r.camera_from_object).to_vec();
+        Ok((
+            m.into_pyarray(py).reshape([4, 4])?,
+            r.status.name(),
+            r.n_inliers,
+            r.rms,
+            r.iterations,
+        ))
+    }
+
+    /// TSDF values (nx, ny, nz) float32: signed distance / truncation, 1 where unobserved.
+    fn tsdf<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray3<f32>>> {
+        grid(py, self.inner.tsdf(), self.inner.dims())
+    }
+
+    /// Weights (nx, ny, nz) float32, 0 = unobserved.
+    fn weights<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray3<f32>>> {
+        grid(py, self.inner.weights(), self.inner.dims())
+    }
+
+    #[getter]
+    fn dims(&self) -> [usize; 3] {
+        self.inner.dims()
+    }
+    #[getter]
+    fn origin(&self) -> [f64; 3] {
+        self.inner.origin()
+    }
+    #[getter]
+    fn voxel_size(&self) -> f64 {
+        self.inner.options().voxel_size
+    }
+    #[getter]
+    fn truncation(&self) -> f64 {
+        self.inner.options().truncation
+    }
+    #[getter]
+    fn n_observed(&self) -> usize {
+        self.inner.n_observed()
+    }
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyTsdfVolume>()?;
+    Ok(())
+}
