@@ -25,7 +25,7 @@ Examples
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -208,6 +208,11 @@ class TSDFVolume:
         return float(self._core.voxel_size)
 
     @property
+    def truncation(self) -> float:
+        """Truncation distance, metres."""
+        return float(self._core.truncation)
+
+    @property
     def origin(self) -> NDArray[np.float64]:
         """(3,) centre of voxel (0, 0, 0) in the object frame, metres."""
         return np.asarray(self._core.origin)
@@ -304,3 +309,192 @@ class TSDFVolume:
     def __repr__(self) -> str:
         return (f"TSDFVolume(dims={tuple(self._core.dims)}, voxel_size={self.voxel_size}, "
                 f"truncation={self._core.truncation}, observed={self.n_observed})")
+
+
+@dataclass(frozen=True)
+class FrameStatus:
+    """What :func:`track_and_fuse` did with one frame.
+
+    Attributes
+    ----------
+    index : int
+        Frame index.
+    status : str
+        ``"initialised"`` (fused at the believed pose into an empty model), ``"tracked"``,
+        ``"skipped"`` or ``"not_processed"`` (after tracking was lost).
+    reason : str
+        Why it was skipped: ``"no_object_pixels"`` or an ICP status (``"too_few_correspondences"``,
+        ``"residual_too_large"``, ``"degenerate"``); ``""`` otherwise.
+    n_inliers : int
+    rms : float, metres
+    """
+
+    index: int
+    status: str
+    reason: str = ""
+    n_inliers: int = 0
+    rms: float = float("nan")
+
+
+@dataclass
+class TrackingResult:
+    """Output of :func:`track_and_fuse`.
+
+    Attributes
+    ----------
+    world_from_object : (n, 4, 4) float64
+        Estimated object pose per frame (``world_from_camera @ camera_from_object``); for a
+        skipped frame the kinematic prediction from the last tracked frame.
+    camera_from_object : (n, 4, 4) float64
+        The same in the camera frame (what ICP estimates).
+    frames : list of FrameStatus
+    volume : TSDFVolume
+        The fused model (object frame).
+    failure : str or None
+        ``"tracking_lost"`` when ``max_lost_frames`` frames in a row failed, else None.
+    lost_at_frame : int or None
+        Index of the frame at which tracking was declared lost.
+    """
+
+    world_from_object: NDArray[np.float64]
+    camera_from_object: NDArray[np.float64]
+    frames: list[FrameStatus]
+    volume: TSDFVolume
+    failure: str | None = None
+    lost_at_frame: int | None = None
+
+    @property
+    def frames_skipped(self) -> int:
+        """Number of frames skipped (ICP failed or no object pixels)."""
+        return sum(f.status == "skipped" for f in self.frames)
+
+    @property
+    def frames_tracked(self) -> int:
+        """Number of frames registered by ICP (the initialised frame not included)."""
+        return sum(f.status == "tracked" for f in self.frames)
+
+
+def _poses_n(x: ArrayLike, name: str, n: int) -> NDArray[np.float64]:
+    a = _array(x, name, np.float64, (None, 4, 4))
+    if a.shape[0] != n:
+        raise ValueError(f"invalid argument `{name}`: {a.shape[0]} poses for {n} frames")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"invalid argument `{name}`: contains NaN or inf")
+    return a
+
+
+def track_and_fuse(volume: TSDFVolume, depths: Sequence[ArrayLike], intrinsics: Any,
+                   world_from_camera: ArrayLike, world_from_gripper: ArrayLike,
+                   world_from_object_initial: ArrayLike,
+                   masks: Sequence[ArrayLike | None] | None = None,
+                   settings: ICPSettings | None = None,
+                   max_lost_frames: int = 3) -> TrackingResult:
+    """Track the in-hand object frame by frame against its own model and fuse each frame.
+
+    If ``volume`` is empty, frame 0 is fused at ``world_from_object_initial`` (the believed
+    pose: this defines the object frame). Every later frame starts ICP from the believed gripper
+    motion since the last tracked frame, ``world_from_gripper[t] @ inv(world_from_gripper[last])
+    @ world_from_object[last]``; a tracked frame is fused at its estimated pose, a failed one is
+    skipped; ``max_lost_frames`` failures in a row stop with ``failure = "tracking_lost"``.
+
+    Parameters
+    ----------
+    volume : TSDFVolume
+        The model in the object frame (modified in place).
+    depths : sequence of n (h, w) float64, metres
+        z-depth frames (``inf``/``NaN`` invalid).
+    intrinsics : (fx, fy, cx, cy) or an object with those attributes, pixels
+    world_from_camera : (n, 4, 4) float64
+        Believed camera poses.
+    world_from_gripper : (n, 4, 4) float64
+        Believed gripper poses (forward kinematics of the encoder readings).
+    world_from_object_initial : (4, 4) float64
+        Believed object pose at frame 0 (defines the object frame of ``volume``).
+    masks : sequence of n (h, w) bool or None, optional
+        Object pixels per frame from the caller's own segmentation (never simulator truth).
+    settings : ICPSettings, optional
+    max_lost_frames : int
+        Consecutive failed frames that count as losing track (>= 1).
+
+    Returns
+    -------
+    TrackingResult
+    """
+    n = len(depths)
+    if n == 0:
+        raise ValueError("invalid argument `depths`: no frames")
+    if masks is not None and len(masks) != n:
+        raise ValueError(f"invalid argument `masks`: {len(masks)} masks for {n} frames")
+    if int(max_lost_frames) < 1:
+        raise ValueError("invalid argument `max_lost_frames`: must be >= 1")
+    w_c = _poses_n(world_from_camera, "world_from_camera", n)
+    w_g = _poses_n(world_from_gripper, "world_from_gripper", n)
+    w_o = np.repeat(_pose(world_from_object_initial, "world_from_object_initial")[None], n, 0)
+    frames: list[FrameStatus] = []
+    last, lost_in_row = 0, 0
+    result = TrackingResult(w_o, np.linalg.inv(w_c) @ w_o, frames, volume)
+    for t in range(n):
+        mask = None if masks is None else masks[t]
+        depth = _depth(depths[t], mask, f"depths[{t}]")
+        if t > 0:
+            w_o[t] = w_g[t] @ np.linalg.inv(w_g[last]) @ w_o[last]
+        status = _track_one(volume, depth, intrinsics, w_c[t], w_o, t, settings)
+        frames.append(status)
+        if status.status == "skipped":
+            lost_in_row += 1
+            if lost_in_row >= max_lost_frames:
+                result.failure, result.lost_at_frame = "tracking_lost", t
+                frames.extend(FrameStatus(i, "not_processed") for i in range(t + 1, n))
+                break
+        else:
+            last, lost_in_row = t, 0
+    result.camera_from_object = np.linalg.inv(w_c) @ w_o
+    return result
+
+
+def _track_one(volume: TSDFVolume, depth: NDArray[np.float64], intrinsics: Any,
+               world_from_camera: NDArray[np.float64], world_from_object: NDArray[np.float64],
+               t: int, settings: ICPSettings | None) -> FrameStatus:
+    """Register (or, into an empty model, initialise with) frame ``t``; updates
+    ``world_from_object[t]`` in place and fuses the frame when it is usable."""
+    if not np.any(np.isfinite(depth) & (depth > 0)):
+        return FrameStatus(t, "skipped", "no_object_pixels")
+    camera_from_world = np.linalg.inv(world_from_camera)
+    if volume.n_observed == 0:
+        volume.integrate(depth, intrinsics, camera_from_world @ world_from_object[t])
+        return FrameStatus(t, "initialised")
+    res = volume.track(depth, intrinsics, camera_from_world @ world_from_object[t],
+                       settings=settings)
+    if not res.ok:
+        return FrameStatus(t, "skipped", res.status, res.n_inliers, res.rms)
+    world_from_object[t] = world_from_camera @ res.camera_from_object
+    volume.integrate(depth, intrinsics, res.camera_from_object)
+    return FrameStatus(t, "tracked", "", res.n_inliers, res.rms)
+
+
+def add_error(true_pose: ArrayLike, est_pose: ArrayLike,
+              model_points: ArrayLike) -> tuple[float, float]:
+    """ADD and rotation error between two poses of a model.
+
+    Parameters
+    ----------
+    true_pose, est_pose : (4, 4) float64
+        Poses ``frame_from_object`` in the same frame (e.g. world).
+    model_points : (m, 3) float64, metres, object frame
+        Model points (e.g. ground-truth mesh vertices or surface samples).
+
+    Returns
+    -------
+    add : float, metres
+        Mean distance between the model points under the two poses (Hinterstoisser et al. 2012).
+    rotation_error : float, degrees
+        Angle of ``true_rotation^T est_rotation``.
+    """
+    a, b = _pose(true_pose, "true_pose"), _pose(est_pose, "est_pose")
+    p = _array(model_points, "model_points", np.float64, (None, 3))
+    if p.shape[0] == 0:
+        raise ValueError("invalid argument `model_points`: no points")
+    diff = p @ (a[:3, :3] - b[:3, :3]).T + (a[:3, 3] - b[:3, 3])
+    r = a[:3, :3].T @ b[:3, :3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(np.linalg.norm(diff, axis=1).mean()), float(angle)
