@@ -288,15 +288,16 @@ impl TsdfVolume {
         }
         // Step lengths in voxels, converted to `t`.
         let trunc_vox = self.opts.truncation / self.opts.voxel_size;
-        let min_step = 0.5 / dist_per_t;
         let mut t = t0;
         let mut prev: Option<(f64, f32)> = None;
         while t <= t1 {
             let g = o + d * t;
             match self.nearest(&g) {
                 None => {
+                    // Unobserved: any surface ahead has an observed band at least one
+                    // truncation deep in front of it, so a step of 0.8 truncation cannot skip it.
                     prev = None;
-                    t += min_step;
+                    t += (0.8 * trunc_vox).max(0.5) / dist_per_t;
                 }
                 Some(val) if val <= 0.0 => {
                     let (tp, vp) = prev?; // entered behind a surface: back face, no hit
