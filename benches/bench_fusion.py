@@ -83,7 +83,8 @@ def ours(mesh, poses, depths, repeat):
     t_ray = best(lambda: vol.raycast(K, W, H, poses[0]), repeat)
     res = vol.track(depths[0], K, prior)
     t_icp = best(lambda: vol.track(depths[0], K, prior), repeat)
-    err = np.linalg.norm(np.linalg.inv(res.camera_from_object)[:3, 3] - np.linalg.inv(poses[0])[:3, 3])
+    inv = np.linalg.inv
+    err = np.linalg.norm(inv(res.camera_from_object)[:3, 3] - inv(poses[0])[:3, 3])
     print(f"ours: volume {tuple(vol._core.dims)}, ICP {res.status}, {res.n_inliers} inliers, "
           f"camera position error {err * 1e3:.3f} mm")
     return {"integrate": t_int, "raycast": t_ray, "icp": t_icp}
@@ -106,21 +107,23 @@ def open3d_peer(o3d, poses, depths, repeat):
     for i in range(1, len(depths)):
         integrate(i)
     t_int = best(lambda: integrate(0), repeat)
+    prior = poses[0] @ pose(np.radians([3.0, 0, 0]), (0.0, 0.005, 0.0))
     blocks = vbg.compute_unique_block_coordinates(imgs[0], intr, exts[0], 1.0, 3.0, tr)
 
-    def raycast():
-        return vbg.ray_cast(blocks, intr, exts[0], W, H, ["depth", "normal", "vertex"], 1.0, 0.1,
+    def raycast(ext):
+        return vbg.ray_cast(blocks, intr, ext, W, H, ["depth", "normal", "vertex"], 1.0, 0.1,
                             3.0, 1.0)
 
-    t_ray = best(raycast, repeat)
-    res = raycast()
+    t_ray = best(lambda: raycast(exts[0]), repeat)
+    res = raycast(core.Tensor(prior))  # the model seen from the prior, in that camera's frame
     target = o3d.t.geometry.PointCloud(res["vertex"].reshape((-1, 3)))
     target.point.normals = res["normal"].reshape((-1, 3))
-    keep = core.Tensor(np.isfinite(res["depth"].numpy().ravel()) & (res["depth"].numpy().ravel() > 0))
-    target = target.select_by_mask(keep)  # vertices in the volume (object) frame
-    source = o3d.t.geometry.PointCloud.create_from_depth_image(imgs[0], intr, core.Tensor(np.eye(4)),
-                                                              1.0, 3.0)
-    init = core.Tensor(np.linalg.inv(poses[0] @ pose(np.radians([3.0, 0, 0]), (0.0, 0.005, 0.0))))
+    d = res["depth"].numpy().ravel()
+    keep = core.Tensor(np.isfinite(d) & (d > 0))
+    target = target.select_by_mask(keep)
+    source = o3d.t.geometry.PointCloud.create_from_depth_image(
+        imgs[0], intr, core.Tensor(np.eye(4)), 1.0, 3.0)
+    init = core.Tensor(np.eye(4))  # source: the frame's camera; target: the prior's camera
     reg = o3d.t.pipelines.registration
     crit = [reg.ICPConvergenceCriteria(1e-6, 1e-6, n) for n in (10, 6, 4)]
 
@@ -132,7 +135,8 @@ def open3d_peer(o3d, poses, depths, repeat):
 
     t_icp = best(icp, repeat)
     est = icp().transformation.numpy()
-    err = np.linalg.norm(est[:3, 3] - np.linalg.inv(poses[0])[:3, 3])
+    truth = prior @ np.linalg.inv(poses[0])
+    err = np.linalg.norm(np.linalg.inv(est)[:3, 3] - np.linalg.inv(truth)[:3, 3])
     print(f"open3d: ICP camera position error {err * 1e3:.3f} mm")
     return {"integrate": t_int, "raycast": t_ray, "icp": t_icp}
 

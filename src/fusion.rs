@@ -105,11 +105,19 @@ impl PyTsdfVolume {
         let t = pose(&camera_from_object, "camera_from_object")?;
         let vol = &self.inner;
         let p = py.detach(|| vol.raycast(&cam, &t));
-        let flat = |v: Vec<nalgebra::Vector3<f64>>| v.into_iter().flat_map(|x| [x.x, x.y, x.z]).collect::<Vec<_>>();
+        let flat = |v: Vec<nalgebra::Vector3<f64>>| {
+            v.into_iter()
+                .flat_map(|x| [x.x, x.y, x.z])
+                .collect::<Vec<_>>()
+        };
         Ok((
             p.depth.into_pyarray(py).reshape([height, width])?,
-            flat(p.points_in_object).into_pyarray(py).reshape([height, width, 3])?,
-            flat(p.normals_in_object).into_pyarray(py).reshape([height, width, 3])?,
+            flat(p.points_in_object)
+                .into_pyarray(py)
+                .reshape([height, width, 3])?,
+            flat(p.normals_in_object)
+                .into_pyarray(py)
+                .reshape([height, width, 3])?,
         ))
     }
 

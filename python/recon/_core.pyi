@@ -132,3 +132,56 @@ def ray_visible(
     footprint: bool,
     keep_points: bool,
 ) -> dict[str, Any]: ...
+
+# ---- fusion (crates/fusion): dense TSDF volume, model ray casting, point-to-plane ICP ----
+
+class TsdfVolume:
+    """Dense TSDF grid in the object frame; (nx, ny, nz) C order, voxel (0,0,0) at `origin`."""
+
+    def __init__(
+        self,
+        lower: list[float],
+        upper: list[float],
+        voxel_size: float,
+        truncation: float,
+        max_weight: float,
+        max_bytes: int,
+    ) -> None: ...
+    def integrate(
+        self,
+        depth: NDArray[np.float64],
+        intrinsics: tuple[float, float, float, float],
+        camera_from_object: NDArray[np.float64],
+    ) -> int: ...
+    def raycast(
+        self,
+        intrinsics: tuple[float, float, float, float],
+        width: int,
+        height: int,
+        camera_from_object: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]: ...
+    def track(
+        self,
+        depth: NDArray[np.float64],
+        intrinsics: tuple[float, float, float, float],
+        prior_camera_from_object: NDArray[np.float64],
+        iterations: list[int],
+        max_distance: float,
+        huber_delta: float,
+        min_inliers: int,
+        max_rms: float,
+        min_normal_cos: float,
+        tolerance: float,
+    ) -> tuple[NDArray[np.float64], str, int, float, int]: ...
+    def tsdf(self) -> NDArray[np.float32]: ...
+    def weights(self) -> NDArray[np.float32]: ...
+    @property
+    def dims(self) -> list[int]: ...
+    @property
+    def origin(self) -> list[float]: ...
+    @property
+    def voxel_size(self) -> float: ...
+    @property
+    def truncation(self) -> float: ...
+    @property
+    def n_observed(self) -> int: ...

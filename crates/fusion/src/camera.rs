@@ -92,13 +92,21 @@ impl Pinhole {
         let u = self.fx * p.x / p.z + self.cx;
         let v = self.fy * p.y / p.z + self.cy;
         let (u0, v0) = (u.floor(), v.floor());
-        if !(u0 >= 0.0 && v0 >= 0.0 && u0 + 1.0 < self.width as f64 && v0 + 1.0 < self.height as f64)
+        if !(u0 >= 0.0
+            && v0 >= 0.0
+            && u0 + 1.0 < self.width as f64
+            && v0 + 1.0 < self.height as f64)
         {
             return None;
         }
         let (fu, fv) = (u - u0, v - v0);
         let i = v0 as usize * self.width + u0 as usize;
-        let q = [depth[i], depth[i + 1], depth[i + self.width], depth[i + self.width + 1]];
+        let q = [
+            depth[i],
+            depth[i + 1],
+            depth[i + self.width],
+            depth[i + self.width + 1],
+        ];
         if !q.iter().all(|d| d.is_finite() && *d > 0.0) {
             return None;
         }

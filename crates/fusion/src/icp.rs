@@ -125,29 +125,33 @@ impl Normal {
 /// Observed points and unit normals (camera frame) of every `stride`-th valid pixel whose right
 /// and lower neighbours at the same stride are valid and on the same surface (no depth jump).
 fn observed(depth: &[f64], cam: &Pinhole, stride: usize) -> Vec<(Vector3<f64>, Vector3<f64>)> {
-    let rows: Vec<usize> = (0..cam.height.saturating_sub(stride)).step_by(stride).collect();
+    let rows: Vec<usize> = (0..cam.height.saturating_sub(stride))
+        .step_by(stride)
+        .collect();
     let point = move |u: usize, v: usize| {
         let d = depth[v * cam.width + u];
         (d.is_finite() && d > 0.0).then(|| cam.ray(u as f64, v as f64) * d)
     };
     rows.par_iter()
         .flat_map_iter(|&v| {
-            (0..cam.width.saturating_sub(stride)).step_by(stride).filter_map(move |u| {
-                let p = point(u, v)?;
-                let (a, b) = (point(u + stride, v)? - p, point(u, v + stride)? - p);
-                // A jump over 5 pixel footprints is an occlusion edge, not a surface.
-                let foot = 5.0 * stride as f64 * p.z / cam.fx.min(cam.fy);
-                if a.norm() > foot.max(0.005) || b.norm() > foot.max(0.005) {
-                    return None;
-                }
-                let n = a.cross(&b);
-                let len = n.norm();
-                if !(len > 0.0) {
-                    return None;
-                }
-                let n = n / len;
-                Some((p, if n.dot(&p) > 0.0 { -n } else { n }))
-            })
+            (0..cam.width.saturating_sub(stride))
+                .step_by(stride)
+                .filter_map(move |u| {
+                    let p = point(u, v)?;
+                    let (a, b) = (point(u + stride, v)? - p, point(u, v + stride)? - p);
+                    // A jump over 5 pixel footprints is an occlusion edge, not a surface.
+                    let foot = 5.0 * stride as f64 * p.z / cam.fx.min(cam.fy);
+                    if a.norm() > foot.max(0.005) || b.norm() > foot.max(0.005) {
+                        return None;
+                    }
+                    let n = a.cross(&b);
+                    let len = n.norm();
+                    if !(len > 0.0) {
+                        return None;
+                    }
+                    let n = n / len;
+                    Some((p, if n.dot(&p) > 0.0 { -n } else { n }))
+                })
         })
         .collect()
 }
@@ -174,7 +178,9 @@ fn linearise(
             }
             let (p, n) = (pred.points_in_object[i], pred.normals_in_object[i]);
             let e = s - p;
-            if !(e.norm() < opts.max_distance) || !(n.dot(&(object_from_camera.rotation * nq)) > opts.min_normal_cos) {
+            if !(e.norm() < opts.max_distance)
+                || !(n.dot(&(object_from_camera.rotation * nq)) > opts.min_normal_cos)
+            {
                 return acc;
             }
             let r = n.dot(&e);
@@ -219,7 +225,10 @@ pub fn track(
         ("max_rms", opts.max_rms),
     ] {
         if !(x > 0.0 && x.is_finite()) {
-            return Err(FusionError::invalid(name, format!("must be finite and > 0, got {x}")));
+            return Err(FusionError::invalid(
+                name,
+                format!("must be finite and > 0, got {x}"),
+            ));
         }
     }
     let mut object_from_camera = prior_camera_from_object.inverse();
@@ -236,24 +245,42 @@ pub fn track(
         let min_n = (opts.min_inliers / (stride * stride)).max(6);
         converged = false;
         for _ in 0..iters {
-            let ne = linearise(&pts, &pred, &level_cam, &pose_pred, &object_from_camera, opts);
+            let ne = linearise(
+                &pts,
+                &pred,
+                &level_cam,
+                &pose_pred,
+                &object_from_camera,
+                opts,
+            );
             last = ne;
             if ne.n < min_n {
-                return Ok(fail(object_from_camera, IcpStatus::TooFewCorrespondences, ne, total_iters));
+                return Ok(fail(
+                    object_from_camera,
+                    IcpStatus::TooFewCorrespondences,
+                    ne,
+                    total_iters,
+                ));
             }
             total_iters += 1;
             // Tiny Levenberg damping keeps unobservable directions (symmetries) at zero.
             let damp = 1e-9 * ne.h.trace().max(1e-30);
             let h = ne.h + Matrix6::identity() * damp;
             let Some(chol) = h.cholesky() else {
-                return Ok(fail(object_from_camera, IcpStatus::Degenerate, ne, total_iters));
+                return Ok(fail(
+                    object_from_camera,
+                    IcpStatus::Degenerate,
+                    ne,
+                    total_iters,
+                ));
             };
             let xi = -chol.solve(&ne.g);
-            let (w, t) = (xi.fixed_rows::<3>(0).into_owned(), xi.fixed_rows::<3>(3).into_owned());
-            let inc = Isometry3::from_parts(
-                Translation3::from(t),
-                UnitQuaternion::from_scaled_axis(w),
+            let (w, t) = (
+                xi.fixed_rows::<3>(0).into_owned(),
+                xi.fixed_rows::<3>(3).into_owned(),
             );
+            let inc =
+                Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_scaled_axis(w));
             object_from_camera = inc * object_from_camera;
             if w.norm() < opts.tolerance && t.norm() < opts.tolerance {
                 converged = true;
@@ -262,10 +289,21 @@ pub fn track(
         }
         if l + 1 == levels {
             // Final evaluation with the final pose against the finest prediction.
-            last = linearise(&pts, &pred, &level_cam, &pose_pred, &object_from_camera, opts);
+            last = linearise(
+                &pts,
+                &pred,
+                &level_cam,
+                &pose_pred,
+                &object_from_camera,
+                opts,
+            );
         }
     }
-    let rms = if last.n > 0 { (last.sse / last.n as f64).sqrt() } else { f64::INFINITY };
+    let rms = if last.n > 0 {
+        (last.sse / last.n as f64).sqrt()
+    } else {
+        f64::INFINITY
+    };
     let status = if last.n < opts.min_inliers {
         IcpStatus::TooFewCorrespondences
     } else if !(rms <= opts.max_rms) {
@@ -284,12 +322,21 @@ pub fn track(
     })
 }
 
-fn fail(object_from_camera: Isometry3<f64>, status: IcpStatus, ne: Normal, iterations: usize) -> IcpResult {
+fn fail(
+    object_from_camera: Isometry3<f64>,
+    status: IcpStatus,
+    ne: Normal,
+    iterations: usize,
+) -> IcpResult {
     IcpResult {
         camera_from_object: object_from_camera.inverse(),
         status,
         n_inliers: ne.n,
-        rms: if ne.n > 0 { (ne.sse / ne.n as f64).sqrt() } else { f64::INFINITY },
+        rms: if ne.n > 0 {
+            (ne.sse / ne.n as f64).sqrt()
+        } else {
+            f64::INFINITY
+        },
         iterations,
     }
 }
@@ -300,7 +347,11 @@ mod tests {
     use crate::volume::VolumeOptions;
 
     /// Depth of an axis-aligned box [-a, a] seen from `camera_from_object` (analytic slabs).
-    pub(super) fn box_depth(cam: &Pinhole, camera_from_object: &Isometry3<f64>, a: Vector3<f64>) -> Vec<f64> {
+    pub(super) fn box_depth(
+        cam: &Pinhole,
+        camera_from_object: &Isometry3<f64>,
+        a: Vector3<f64>,
+    ) -> Vec<f64> {
         let inv = camera_from_object.inverse();
         let o = inv.translation.vector;
         let mut out = vec![f64::INFINITY; cam.width * cam.height];
@@ -335,11 +386,15 @@ mod tests {
         ];
         for w in views.iter() {
             let pose = Isometry3::new(Vector3::new(0.0, 0.0, 0.5), *w);
-            vol.integrate(&box_depth(&cam, &pose, a), &cam, &pose).unwrap();
+            vol.integrate(&box_depth(&cam, &pose, a), &cam, &pose)
+                .unwrap();
         }
         let truth = Isometry3::new(Vector3::new(0.0, 0.0, 0.5), Vector3::new(0.55, 0.65, 0.1));
         let depth = box_depth(&cam, &truth, a);
-        let delta = Isometry3::new(Vector3::new(0.003, -0.004, 0.0), Vector3::new(0.0, 0.04, -0.03));
+        let delta = Isometry3::new(
+            Vector3::new(0.003, -0.004, 0.0),
+            Vector3::new(0.0, 0.04, -0.03),
+        );
         let prior = truth * delta; // 5 mm, 2.9 degrees about the object's origin
         let res = track(&vol, &depth, &cam, &prior, &IcpOptions::default()).unwrap();
         assert!(res.status.ok(), "{res:?}");
@@ -353,7 +408,14 @@ mod tests {
         let cam = Pinhole::new(100.0, 100.0, 20.0, 20.0, 40, 40).unwrap();
         let vol = TsdfVolume::new([-0.05; 3], [0.05; 3], VolumeOptions::default()).unwrap();
         let depth = vec![f64::NAN; 1600];
-        let r = track(&vol, &depth, &cam, &Isometry3::translation(0.0, 0.0, 0.5), &IcpOptions::default()).unwrap();
+        let r = track(
+            &vol,
+            &depth,
+            &cam,
+            &Isometry3::translation(0.0, 0.0, 0.5),
+            &IcpOptions::default(),
+        )
+        .unwrap();
         assert_eq!(r.status, IcpStatus::TooFewCorrespondences);
     }
 }

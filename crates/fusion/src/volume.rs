@@ -79,7 +79,10 @@ impl TsdfVolume {
         if !(opts.truncation >= v && opts.truncation.is_finite()) {
             return Err(FusionError::invalid(
                 "truncation",
-                format!("must be finite and >= voxel_size ({v}), got {}", opts.truncation),
+                format!(
+                    "must be finite and >= voxel_size ({v}), got {}",
+                    opts.truncation
+                ),
             ));
         }
         if !(opts.max_weight >= 1.0) {
@@ -168,7 +171,11 @@ impl TsdfVolume {
             ));
         }
         let [_, ny, nz] = self.dims;
-        let (v, trunc, wmax) = (self.opts.voxel_size, self.opts.truncation, self.opts.max_weight);
+        let (v, trunc, wmax) = (
+            self.opts.voxel_size,
+            self.opts.truncation,
+            self.opts.max_weight,
+        );
         let rot = camera_from_object.rotation.to_rotation_matrix();
         let step_k = rot * Vector3::new(0.0, 0.0, v);
         let origin = self.origin;
@@ -269,7 +276,12 @@ impl TsdfVolume {
 
     /// Cast one ray `o + t d` (grid coordinates; `t` in the caller's unit); first `+ -> -`
     /// zero crossing as `(t, point in grid coordinates)`.
-    fn march(&self, o: &Vector3<f64>, d: &Vector3<f64>, dist_per_t: f64) -> Option<(f64, Vector3<f64>)> {
+    fn march(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        dist_per_t: f64,
+    ) -> Option<(f64, Vector3<f64>)> {
         let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
         for a in 0..3 {
             let hi = self.dims[a] as f64 - 1.0;
@@ -368,7 +380,11 @@ mod tests {
         for v in 0..cam.height {
             for u in 0..cam.width {
                 let ray = cam.ray(u as f64, v as f64);
-                let (a, b, c) = (ray.dot(&ray), -2.0 * ray.dot(&centre), centre.dot(&centre) - radius * radius);
+                let (a, b, c) = (
+                    ray.dot(&ray),
+                    -2.0 * ray.dot(&centre),
+                    centre.dot(&centre) - radius * radius,
+                );
                 let disc = b * b - 4.0 * a * c;
                 if disc >= 0.0 {
                     out[v * cam.width + u] = (-b - disc.sqrt()) / (2.0 * a);
@@ -403,13 +419,22 @@ mod tests {
             }
         }
         assert!(n > 500, "only {n} rays hit");
-        assert!(bad_depth * 50 < n, "{bad_depth} of {n} depths off by > 1 voxel");
-        assert!(bad_normal * 50 < n, "{bad_normal} of {n} normals off by > 25 degrees");
+        assert!(
+            bad_depth * 50 < n,
+            "{bad_depth} of {n} depths off by > 1 voxel"
+        );
+        assert!(
+            bad_normal * 50 < n,
+            "{bad_normal} of {n} normals off by > 25 degrees"
+        );
     }
 
     #[test]
     fn memory_bound_is_an_error() {
-        let opts = VolumeOptions { max_bytes: 1000, ..Default::default() };
+        let opts = VolumeOptions {
+            max_bytes: 1000,
+            ..Default::default()
+        };
         let e = TsdfVolume::new([0.0; 3], [0.1; 3], opts).unwrap_err();
         assert!(matches!(e, FusionError::VolumeTooLarge { .. }));
         assert!(e.to_string().contains("max_volume_bytes"));
