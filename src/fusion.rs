@@ -123,7 +123,7 @@ impl PyTsdfVolume {
 
     /// ICP of a (h, w) depth frame against the model: (camera_from_object (4, 4), status name,
     /// n_inliers, rms, iterations).
-    #[allow(clippy::too_many_arguments)]
+    #[allow(clippy::too_many_arguments, clippy::type_complexity)]
     fn track<'py>(
         &self,
         py: Python<'py>,

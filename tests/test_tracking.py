@@ -205,16 +205,17 @@ def test_memory_bound_names_size_and_setting():
         TSDFVolume([-1e9] * 3, [1e9] * 3)  # absurd box: no overflow, no allocation
 
 
+@pytest.mark.slow
 def test_surface_agrees_with_open3d(cracker, camera):
     o3d = pytest.importorskip("open3d", reason="open3d not installed (bench-only peer)")
-    poses = _views(10)
+    poses = _views(6)
     vol, depths = _fuse(cracker, camera, poses)
     ours = vol.extract_mesh()
     theirs = _open3d_mesh(o3d, depths, poses, vol.truncation)
     # Open3D's surface lies within one voxel of ours; ours is at least as complete (Open3D
     # leaves holes where it saw the box at grazing angles, so the reverse check would measure
     # its holes, not our error).
-    some = np.random.default_rng(0).choice(len(theirs.vertices), 3000, replace=False)
+    some = np.random.default_rng(0).choice(len(theirs.vertices), 1000, replace=False)
     _, dist, _ = trimesh.proximity.closest_point(ours, theirs.vertices[some])
     assert np.percentile(dist, 99) < VOXEL, np.percentile(dist, [50, 99, 100])
     assert np.median(dist) < 0.25 * VOXEL

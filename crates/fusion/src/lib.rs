@@ -11,8 +11,9 @@
 //! row-major `height x width` z-depths in metres, non-finite or non-positive = invalid. Poses are
 //! nalgebra [`Isometry3`] maps named `a_from_b`.
 
-// `!(a > b)` is deliberate: it also rejects NaN.
-#![allow(clippy::neg_cmp_op_on_partial_ord)]
+// `!(a > b)` is deliberate: it also rejects NaN. Index loops over parallel images read better
+// than zips of four iterators.
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
 
 mod camera;
 mod error;
