@@ -48,6 +48,7 @@ from recon.reconstruct import FusionSettings, MeshingSettings
 from recon.settings import settings_from_mapping, tree_to_dict
 from recon.sim.assets import PAPER_OBJECTS
 from recon.sim.settings import WorldSettings
+from recon.tracking import TrackingSettings
 
 __all__ = [
     "PAPER_OBJECTS",
@@ -79,6 +80,7 @@ class Config:
     cost: CostSettings = field(default_factory=CostSettings)
     baselines: BaselineSettings = field(default_factory=BaselineSettings)
     fusion: FusionSettings = field(default_factory=FusionSettings)
+    tracking: TrackingSettings = field(default_factory=TrackingSettings)
     meshing: MeshingSettings = field(default_factory=MeshingSettings)
     evaluation: EvaluationSettings = field(default_factory=EvaluationSettings)
     experiment: ExperimentSettings = field(default_factory=ExperimentSettings)

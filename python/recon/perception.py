@@ -32,6 +32,7 @@ __all__ = [
     "Segmentation",
     "euclidean_clusters",
     "fit_plane_ransac",
+    "object_pixels_in_hand",
     "object_points_in_hand",
     "segment_object",
 ]
@@ -371,3 +372,38 @@ def object_points_in_hand(
     in_gripper = transform_points(gripper_from_world, pts)
     offset = np.abs(in_gripper - np.asarray(s.gripper_box_centre))
     return in_gripper[np.all(offset <= np.asarray(s.gripper_box_half_extents), axis=1)]
+
+
+def object_pixels_in_hand(
+    depth: np.ndarray,
+    intrinsics: Any,
+    keep: np.ndarray,
+    world_from_camera: np.ndarray,
+    table: Any,
+    gripper_from_world: np.ndarray,
+    settings: PerceptionSettings | None = None,
+) -> np.ndarray:
+    """(H, W) bool: the pixels whose points :func:`object_points_in_hand` keeps.
+
+    Parameters
+    ----------
+    depth : (H, W) float64, metres (inf / NaN / <= 0 invalid)
+    intrinsics : object with fx, fy, cx, cy
+    keep : (H, W) bool, pixels allowed at all (e.g. not the robot)
+    world_from_camera, gripper_from_world : (4, 4) float64, believed poses
+    table : the believed table box, or None
+    """
+    from recon.spatial import backproject
+
+    valid = np.isfinite(depth) & (depth > 0) & np.asarray(keep, dtype=bool)
+    rows, cols = np.nonzero(valid)
+    points = transform_points(world_from_camera, backproject(depth, intrinsics, valid))
+    s = settings or PerceptionSettings()
+    ok = np.ones(len(points), dtype=bool)
+    if table is not None and len(points):
+        ok &= np.asarray(table.signed_distance(points)) > s.table_margin
+    offset = np.abs(transform_points(gripper_from_world, points) - np.asarray(s.gripper_box_centre))
+    ok &= np.all(offset <= np.asarray(s.gripper_box_half_extents), axis=1)
+    mask = np.zeros(np.shape(depth), dtype=bool)
+    mask[rows[ok], cols[ok]] = True
+    return mask

@@ -256,8 +256,9 @@ def _in_hand_clouds(run: RunState) -> tuple[list[np.ndarray], list[np.ndarray]]:
     return clouds, centres
 
 
-def stage_fusion(run: RunState) -> None:
-    """Fuse the frames in the believed gripper frame (ICP-gated first view)."""
+def _point_fusion(run: RunState) -> None:
+    """Kinematic poses: the object points of every frame fused in the believed gripper frame
+    (the ICP-gated first view last), for screened Poisson."""
     from recon.reconstruct import fuse_clouds
 
     s = run.config.fusion
@@ -278,15 +279,97 @@ def stage_fusion(run: RunState) -> None:
     run.data["fused"] = fused
 
 
+def _tsdf_inputs(run: RunState) -> tuple[list[Any], list[np.ndarray], list[np.ndarray]]:
+    """Frames for the TSDF (the first view last), their believed gripper poses and the object
+    pixels of each (robot removed, above the table, in the box around the gripper)."""
+    from scipy.ndimage import binary_dilation
+
+    from recon.perception import object_pixels_in_hand
+
+    p, table = run.config.perception, run.workspace.table
+    frames = list(run.data["frames"])
+    grippers = [np.asarray(f.world_from_gripper) for f in frames]
+    if run.config.fusion.use_first_view:
+        frames.append(run.data["frame0"])
+        grippers.append(run.data["world_from_gripper_at_grasp"])
+    masks = []
+    for frame, world_from_gripper in zip(frames, grippers, strict=True):
+        robot = np.asarray(frame.robot_mask, dtype=bool)
+        if p.robot_mask_dilation > 0 and robot.any():
+            robot = binary_dilation(robot, iterations=p.robot_mask_dilation)
+        masks.append(object_pixels_in_hand(
+            frame.depth, frame.intrinsics, ~robot, np.asarray(frame.world_from_camera),
+            table, np.linalg.inv(world_from_gripper), p))
+    return frames, grippers, masks
+
+
+def _tsdf_fusion(run: RunState) -> None:
+    """A TSDF model in the believed gripper frame of the lifted frame; with
+    ``pose_source = "tracking"`` every frame is registered against it by ICP first."""
+    from recon.tracking import track_and_fuse
+
+    t, track = run.config.tracking, run.config.fusion.pose_source == "tracking"
+    frames, grippers, masks = _tsdf_inputs(run)
+    surface = run.data["surface_in_object"]  # the world at grasp = the gripper there
+    in_gripper = transform_points(np.linalg.inv(run.data["world_from_gripper_at_grasp"]),
+                                  np.asarray(surface.vertices))
+    volume = t.volume(np.stack([in_gripper.min(axis=0), in_gripper.max(axis=0)]))
+    if track:
+        res = track_and_fuse(volume, [f.depth for f in frames], frames[0].intrinsics,
+                             [f.world_from_camera for f in frames], grippers, grippers[0],
+                             masks, t.icp(), t.max_lost_frames)
+        if res.failure:
+            raise StageFailure(f"tracking_lost at frame {res.lost_at_frame}")
+        world_from_object = np.asarray(res.world_from_object)
+        run.metrics["frames_skipped"] = int(res.frames_skipped)
+    else:
+        world_from_object = np.array(grippers)  # the object is rigid in the gripper
+        for f, w_o, mask in zip(frames, world_from_object, masks, strict=True):
+            depth = np.where(mask, f.depth, np.nan)
+            volume.integrate(depth, f.intrinsics, np.linalg.inv(f.world_from_camera) @ w_o)
+        run.metrics["frames_skipped"] = 0
+    run.metrics["n_frames"] = int(sum(m.any() for m in masks)) - run.metrics["frames_skipped"]
+    run.data.update(volume=volume, tsdf_frames=frames, world_from_object_est=world_from_object)
+
+
+def stage_fusion(run: RunState) -> None:
+    """Fuse the frames: points at kinematic poses (for Poisson), or a TSDF model (tracked or
+    at kinematic poses)."""
+    run.metrics["pose_source"] = run.config.fusion.pose_source
+    if run.config.fusion.pose_source == "kinematics" and run.config.meshing.method == "poisson":
+        _point_fusion(run)
+    else:
+        _tsdf_fusion(run)
+
+
 def stage_meshing(run: RunState) -> None:
-    """Screened Poisson of the fused points: the closed surface and its trimmed version."""
+    """The closed and the trimmed mesh: screened Poisson of the fused points (of the TSDF
+    surface's vertices after tracking), or the TSDF's marching-cubes surface (both)."""
     from recon.reconstruct import mesh_surface
 
+    m = run.config.meshing
+    if "volume" in run.data:
+        surface = run.data["volume"].extract_mesh(run.config.tracking.min_weight)
+        if len(surface.faces) == 0:
+            raise StageFailure("the TSDF model has no surface")
+        run.data["fused"] = _points_of(surface)
+        if m.method == "tsdf":
+            run.metrics["closed_mesh_watertight"] = bool(surface.is_watertight)
+            run.data.update(closed_in_gripper=surface, mesh_in_gripper=surface)
+            return
     fused = run.data["fused"]
-    closed, trimmed = mesh_surface(fused.points_in_object, fused.normals_in_object,
-                                   run.config.meshing)
+    closed, trimmed = mesh_surface(fused.points_in_object, fused.normals_in_object, m)
     run.metrics["closed_mesh_watertight"] = bool(closed.is_watertight)
     run.data.update(closed_in_gripper=closed, mesh_in_gripper=trimmed)
+
+
+def _points_of(mesh: Any) -> Any:
+    """A mesh's vertices and normals as a fused cloud."""
+    from recon.reconstruct import FusedCloud
+
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    return FusedCloud(vertices, np.asarray(mesh.vertex_normals, dtype=np.float64),
+                      np.eye(4)[None], np.array([len(vertices)]))
 
 
 def _posed(mesh: Any, ycb_from_frame: np.ndarray) -> Any:
@@ -318,6 +401,32 @@ def _aligned_metrics(run: RunState, mesh: Any, closed: Any, ground_truth: Any) -
                                  "aligned_closed_"))
 
 
+def _tracking_metrics(run: RunState, ground_truth: Any) -> None:
+    """ADD of the ground-truth model between the estimated and the true object pose per frame
+    (relative to the first in-hand frame, so a calibration offset is not counted), in the
+    camera frame; the estimate is the tracked pose or the kinematic one (rigid in the hand)."""
+    import trimesh
+
+    from recon.tracking import add_error
+
+    true_world_from_camera = getattr(run.truth, "world_from_camera", None)
+    if true_world_from_camera is None:
+        return
+    frames = run.data.get("tsdf_frames", run.data["frames"])
+    est = run.data.get("world_from_object_est",
+                       [np.asarray(f.world_from_gripper) for f in frames])
+    points = trimesh.sample.sample_surface(ground_truth, 500, seed=0)[0]
+    est_c = [np.linalg.inv(f.world_from_camera) @ w for f, w in zip(frames, est, strict=True)]
+    true_c = [np.linalg.inv(true_world_from_camera) @ run.truth.world_from_ycb[f.index]
+              for f in frames]
+    object_from_ycb = np.linalg.inv(est_c[0]) @ true_c[0]
+    errors = np.array([add_error(t, e @ object_from_ycb, points)
+                       for t, e in zip(true_c, est_c, strict=True)])
+    run.metrics.update(tracking_error_mean_mm=float(errors[:, 0].mean() * 1e3),
+                       tracking_error_max_mm=float(errors[:, 0].max() * 1e3),
+                       tracking_rot_error_max_deg=float(errors[:, 1].max()))
+
+
 def stage_evaluation(run: RunState) -> None:
     """Metrics against the ground truth posed with the TRUE object pose after the lift.
 
@@ -336,6 +445,7 @@ def stage_evaluation(run: RunState) -> None:
     run.metrics.update(_prefixed(evaluate_reconstruction(closed, ground_truth, e), "closed_"))
     if e.align:
         _aligned_metrics(run, mesh, closed, ground_truth)
+    _tracking_metrics(run, ground_truth)
     gpis_mesh = _posed(run.data["surface_in_object"],
                        ycb_from_gripper @ np.linalg.inv(run.data["world_from_gripper_at_grasp"]))
     try:

@@ -54,6 +54,10 @@ class FusionSettings:
 
     Attributes
     ----------
+    pose_source : {"kinematics", "tracking"}
+        Where each frame's object pose comes from: the believed gripper pose (the object is
+        rigid in the hand), or frame-to-model ICP against the object's own TSDF model
+        (:mod:`recon.tracking`, settings in ``[tracking]``).
     use_first_view : bool
         Fuse the single view taken before grasping too.
     icp : bool
@@ -82,6 +86,7 @@ class FusionSettings:
         Fewer fused points than this is a failed reconstruction.
     """
 
+    pose_source: str = "kinematics"
     use_first_view: bool = True
     icp: bool = False
     icp_first_view: bool = True
@@ -99,6 +104,7 @@ class FusionSettings:
     min_points: int = 200
 
     def __post_init__(self) -> None:
+        check_choice(self, "pose_source", ("kinematics", "tracking"))
         check_positive(self, "icp_gate_distance", "icp_max_distance", "voxel_size", "outlier_k",
                        "normal_k")
         check_non_negative(self, "icp_gate_share", "icp_iterations", "icp_max_translation",
@@ -112,6 +118,10 @@ class MeshingSettings:
 
     Attributes
     ----------
+    method : {"poisson", "tsdf"}
+        Screened Poisson of the fused points (the paper's mesher), or marching cubes on the
+        TSDF model (only the observed surface; used with ``fusion.pose_source = "tracking"``,
+        where Poisson meshes the TSDF surface's vertices instead).
     poisson_depth : int, octree depth (cell ~ scale * extent / 2**depth), 1-14
     poisson_scale : float
         Poisson's bounding cube relative to the points' box: MeshLab's 1.1 clips the surface
@@ -127,6 +137,7 @@ class MeshingSettings:
         Keep only the connected component of largest area after trimming.
     """
 
+    method: str = "poisson"
     poisson_depth: int = 8
     poisson_scale: float = 2.0
     poisson_samples_per_node: float = 1.5
@@ -140,6 +151,7 @@ class MeshingSettings:
         check_positive(self, "poisson_scale", "poisson_samples_per_node", "trim_distance")
         check_non_negative(self, "poisson_point_weight")
         check_choice(self, "trim", TRIM_MODES)
+        check_choice(self, "method", ("poisson", "tsdf"))
         check_fraction(self, "trim_density_quantile", open_low=False)
         if not 1 <= self.poisson_depth <= 14:
             raise ValueError(

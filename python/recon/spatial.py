@@ -51,9 +51,12 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def intrinsics_tuple(intrinsics: Any,
                      name: str = "intrinsics") -> tuple[float, float, float, float]:
-    """(fx, fy, cx, cy) in pixels from an object with those attributes or a (3, 3) matrix K."""
+    """(fx, fy, cx, cy) in pixels from an object with those attributes, a 4-sequence or a
+    (3, 3) matrix K."""
     if all(hasattr(intrinsics, a) for a in ("fx", "fy", "cx", "cy")):
         values = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
+    elif np.shape(intrinsics) == (4,):
+        values = tuple(np.asarray(intrinsics, dtype=np.float64))
     else:
         k = np.asarray(intrinsics, dtype=np.float64)
         if k.shape != (3, 3):

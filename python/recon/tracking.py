@@ -34,8 +34,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from recon import _core
 from recon.raycast import _array, _pose
+from recon.settings import check_non_negative, check_positive
+from recon.spatial import intrinsics_tuple
 
 __all__ = [
+    "TrackingSettings",
     "FrameStatus",
     "ICPResult",
     "ICPSettings",
@@ -48,22 +51,6 @@ __all__ = [
 
 #: Default memory bound of one dense volume, bytes (setting ``max_volume_bytes``).
 DEFAULT_MAX_VOLUME_BYTES = 256 * 2**20
-
-
-def _intrinsics(k: Any) -> tuple[float, float, float, float]:
-    """``(fx, fy, cx, cy)`` from a 4-sequence or an object with those attributes."""
-    if all(hasattr(k, a) for a in ("fx", "fy", "cx", "cy")):
-        vals = (k.fx, k.fy, k.cx, k.cy)
-    else:
-        try:
-            vals = tuple(k)
-        except TypeError:
-            vals = ()
-    if len(vals) != 4 or not all(np.isfinite(float(v)) for v in vals):
-        raise ValueError("invalid argument `intrinsics`: expected finite (fx, fy, cx, cy) or an "
-                         f"object with fx, fy, cx, cy attributes, got {k!r}")
-    fx, fy, cx, cy = (float(v) for v in vals)
-    return fx, fy, cx, cy
 
 
 def _depth(depth: ArrayLike, mask: ArrayLike | None, name: str = "depth") -> NDArray[np.float64]:
@@ -79,6 +66,56 @@ def _depth(depth: ArrayLike, mask: ArrayLike | None, name: str = "depth") -> NDA
             raise ValueError(f"invalid argument `mask`: expected bool, got dtype {m.dtype}")
         d = np.where(m, d, np.nan)
     return d
+
+
+@dataclass(frozen=True)
+class TrackingSettings:
+    """The TSDF model and the frame-to-model ICP of in-hand tracking (config ``[tracking]``).
+
+    Attributes
+    ----------
+    voxel_size, truncation : float, metres (truncation: 4 voxels by default)
+    max_weight : float, cap of the per-voxel weight
+    max_volume_bytes : int, memory bound of the dense volume
+    margin : float, metres, grown around the object's estimated box (its unseen side)
+    max_lost_frames : int, consecutive failed frames that are ``tracking_lost``
+    min_weight : float, marching cubes keeps voxels observed at least this much
+    icp_iterations, icp_max_distance, icp_huber_delta, icp_min_inliers, icp_max_rms,
+    icp_min_normal_cos, icp_tolerance : see :class:`ICPSettings`
+    """
+
+    voxel_size: float = 0.002
+    truncation: float = 0.008
+    max_weight: float = 64.0
+    max_volume_bytes: int = DEFAULT_MAX_VOLUME_BYTES
+    margin: float = 0.04
+    max_lost_frames: int = 3
+    min_weight: float = 1.0
+    icp_iterations: tuple[int, ...] = (10, 6, 4)
+    icp_max_distance: float = 0.02
+    icp_huber_delta: float = 0.002
+    icp_min_inliers: int = 200
+    icp_max_rms: float = 0.004
+    icp_min_normal_cos: float = 0.8
+    icp_tolerance: float = 1e-6
+
+    def __post_init__(self) -> None:
+        check_positive(self, "voxel_size", "truncation", "max_weight", "max_volume_bytes",
+                       "max_lost_frames", "icp_max_distance", "icp_huber_delta",
+                       "icp_min_inliers", "icp_max_rms")
+        check_non_negative(self, "margin", "min_weight")
+
+    def icp(self) -> ICPSettings:
+        """The ICP part as :class:`ICPSettings`."""
+        return ICPSettings(self.icp_iterations, self.icp_max_distance, self.icp_huber_delta,
+                           self.icp_min_inliers, self.icp_max_rms, self.icp_min_normal_cos,
+                           self.icp_tolerance)
+
+    def volume(self, bounds: ArrayLike) -> TSDFVolume:
+        """An empty volume over ``bounds`` ((2, 3), object frame) grown by ``margin``."""
+        return TSDFVolume.from_bounds(bounds, self.margin, voxel_size=self.voxel_size,
+                                      truncation=self.truncation, max_weight=self.max_weight,
+                                      max_volume_bytes=self.max_volume_bytes)
 
 
 @dataclass(frozen=True)
@@ -247,7 +284,7 @@ class TSDFVolume:
             Object pixels; others are ignored. A frame with no valid pixel raises ``ValueError``.
         """
         d = _depth(depth, mask)
-        return int(self._core.integrate(d, _intrinsics(intrinsics),
+        return int(self._core.integrate(d, intrinsics_tuple(intrinsics),
                                         _pose(camera_from_object, "camera_from_object")))
 
     def raycast(self, intrinsics: Any, width: int, height: int,
@@ -255,7 +292,7 @@ class TSDFVolume:
         """Predict the model surface seen by a ``height x width`` camera at ``camera_from_object``
         ((4, 4) float64); see :class:`Prediction`."""
         pose = _pose(camera_from_object, "camera_from_object")
-        depth, points, normals = self._core.raycast(_intrinsics(intrinsics), int(width),
+        depth, points, normals = self._core.raycast(intrinsics_tuple(intrinsics), int(width),
                                                     int(height), pose)
         return Prediction(depth, points, normals @ pose[:3, :3].T)
 
@@ -281,7 +318,8 @@ class TSDFVolume:
         s = settings or ICPSettings()
         d = _depth(depth, mask)
         pose, status, n, rms, iters = self._core.track(
-            d, _intrinsics(intrinsics), _pose(prior_camera_from_object, "prior_camera_from_object"),
+            d, intrinsics_tuple(intrinsics),
+            _pose(prior_camera_from_object, "prior_camera_from_object"),
             [int(i) for i in s.iterations], s.max_distance, s.huber_delta, int(s.min_inliers),
             s.max_rms, s.min_normal_cos, s.tolerance)
         return ICPResult(pose, status, int(n), float(rms), int(iters))
