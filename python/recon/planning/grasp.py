@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .antipodal import WRIST_SPHERES, AntipodalSettings, sample_antipodal
 from .base import (
     POSITION_SCALE,
     GraspPlan,
@@ -109,6 +110,21 @@ class GraspConfig:
         SLSQP iteration cap.
     ftol : float
         SLSQP tolerance on the scaled cost.
+    n_antipodal : int
+        Antipodal candidates sampled on the GPIS surface (when ``plan_grasp`` gets
+        ``surface``) that join the principal axes, one SQP each; 0 gives the paper's
+        Algorithm 1 with the three principal axes only.
+    friction_coefficient : float
+        mu of the antipodal friction cones (half angle ``atan(mu)``).
+    antipodal_samples : int
+        Surface vertices drawn as first contacts of antipodal pairs.
+    antipodal_seed : int
+        Seed of that draw (the plan is deterministic for a given input).
+    w_width_margin, w_centroid, w_clearance, w_variance : float
+        Weights of the antipodal score terms: width against the open jaws, distance of
+        the grasp point from x_c* normal to the approach, approach clearance of hand and
+        wrist from the surface and the table, GPIS variance at the contacts
+        (:mod:`recon.planning.antipodal`).
     """
 
     n_waypoints: int = 8
@@ -128,6 +144,14 @@ class GraspConfig:
     level_angle: float = 0.26
     maxiter: int = 100
     ftol: float = 1e-4
+    n_antipodal: int = 3
+    friction_coefficient: float = 0.5
+    antipodal_samples: int = 200
+    antipodal_seed: int = 0
+    w_width_margin: float = 1.0
+    w_centroid: float = 1.0
+    w_clearance: float = 1.0
+    w_variance: float = 1.0
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -278,8 +302,10 @@ class _GraspProblem:
     def __init__(self, kin: KinCache, q0: np.ndarray, centre: np.ndarray, axis: np.ndarray,
                  waypoints: np.ndarray, table: Any, tree: cKDTree | None,
                  config: GraspConfig, box: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                 gripper_spheres: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 gripper_spheres: tuple[np.ndarray, np.ndarray] | None = None,
+                 slack: float | None = None) -> None:
         self.kin, self.q0, self.centre, self.axis = kin, q0, centre, axis
+        self.slack = config.approach_slack if slack is None else slack
         self.waypoints, self.table, self.tree, self.cfg = waypoints, table, tree, config
         self.box, self.gripper_spheres = box, gripper_spheres
         if box is not None and gripper_spheres is not None:
@@ -361,26 +387,27 @@ class _GraspProblem:
         ineq, ineq_jac = [], []
         if self.mask.any():
             cs, rs, jss = self.kin.spheres_batch(traj)
-            for k in range(h):
-                c, r, js = cs[k][self.mask], rs[self.mask], jss[k][self.mask]
-                clear, g = self._clearance(c, r)
-                vals = (clear - self.threshold[self.mask]) / POSITION_SCALE
-                rows = np.zeros((len(vals), h, n))
-                rows[:, k] = np.einsum("si,sij->sj", g, js) / POSITION_SCALE
-                ineq.append(vals)
-                ineq_jac.append(rows.reshape(len(vals), h * n))
+            m = int(self.mask.sum())
+            clear, g = self._clearance(cs[:, self.mask].reshape(-1, 3), np.tile(rs[self.mask], h))
+            ineq.append((clear - np.tile(self.threshold[self.mask], h)) / POSITION_SCALE)
+            rows = np.zeros((h, m, h, n))
+            rows[np.arange(h), :, np.arange(h)] = np.einsum(
+                "kmi,kmij->kmj", g.reshape(h, m, 3), jss[:, self.mask]) / POSITION_SCALE
+            ineq_jac.append(rows.reshape(h * m, h * n))
         if self.box is not None and self.gripper_spheres is not None and h >= 2:
             local, radii = self.gripper_spheres
-            for k in range(h - 1):
-                rot_k, org_k = poses[k, :3, :3], poses[k, :3, 3]
-                pts = local @ rot_k.T + org_k
-                sd, g = _box_sdf(pts, *self.box)
-                vals = (sd - radii - self.box_threshold) / POSITION_SCALE
-                rows = np.zeros((len(vals), h, n))
-                for i in range(len(vals)):
-                    rows[i, k] = (g[i] @ point_jacobian(jacs[k], org_k, pts[i])) / POSITION_SCALE
-                ineq.append(vals)
-                ineq_jac.append(rows.reshape(len(vals), h * n))
+            rot, org = poses[:-1, :3, :3], poses[:-1, :3, 3]
+            pts = np.einsum("kij,sj->ksi", rot, local) + org[:, None]          # (h-1, s, 3)
+            sd, g = _box_sdf(pts.reshape(-1, 3), *self.box)
+            g = g.reshape(pts.shape)
+            ineq.append((sd - np.tile(radii + self.box_threshold, h - 1)) / POSITION_SCALE)
+            # g . (v_o + omega x r) for the sphere centres r = pts - org (point_jacobian)
+            jac_pts = (np.einsum("ksi,kij->ksj", g, jacs[:-1, :3])
+                       + np.einsum("ksi,kij->ksj", np.cross(pts - org[:, None], g),
+                                   jacs[:-1, 3:]))
+            rows = np.zeros((h - 1, len(radii), h, n))
+            rows[np.arange(h - 1), :, np.arange(h - 1)] = jac_pts / POSITION_SCALE
+            ineq_jac.append(rows.reshape((h - 1) * len(radii), h * n))
         self._key = key
         self._val = {
             "cost": cost, "grad": grad.ravel(), "eq": eq, "eq_jac": eq_jac.reshape(2, h * n),
@@ -410,17 +437,110 @@ class _GraspProblem:
         if coll > 1e-3:
             return False, f"collision clearance violated by {coll:.3g} m", info
         if lateral > cfg.position_tolerance or not (
-                -cfg.position_tolerance <= along <= max(cfg.position_tolerance,
-                                                        cfg.approach_slack)):
-            return False, f"gripper centre {pos:.3g} m from x_c*", info
+                -cfg.position_tolerance <= along <= max(cfg.position_tolerance, self.slack)):
+            return False, f"gripper centre {pos:.3g} m from the grasp point", info
         if ang > cfg.orientation_tolerance:
             return False, f"closing axis {ang:.3g} rad off the object axis", info
         return True, "", info
 
 
+@dataclass
+class _Candidate:
+    """One closing axis and approach for the SQP: a principal axis of x_c* or antipodal."""
+
+    name: str               # e.g. "axis 1, top approach" or "antipodal 0, oblique approach"
+    axis: np.ndarray        # (3,) unit jaw closing direction a_f
+    approach: np.ndarray    # (3,) unit approach direction (gripper z)
+    target: np.ndarray      # (3,) grasp point the jaw-pad midpoint goes to
+    axis_free: int          # column of world_from_object_est, -1 for antipodal candidates
+    slack: float            # how far short of the target along the approach is feasible
+    info: dict[str, Any]
+
+
+def _approach_name(z: np.ndarray) -> str:
+    return "top" if z[2] < -0.9 else "side" if abs(z[2]) < 0.26 else "oblique"
+
+
+def _principal_candidates(cloud: np.ndarray, centre: np.ndarray, rot_obj: np.ndarray,
+                          half: np.ndarray, table: Any, cfg: GraspConfig,
+                          max_opening: float | None) -> tuple[list[_Candidate], list[dict]]:
+    """Algorithm 1's candidates: each box axis a_f with the top-down and side approaches.
+
+    Eq. 5 targets adapted to the estimated object box: on an object deeper than the palm
+    reach along z the grasp point moves back from x_c* (the jaws still straddle it) and a
+    top grasp keeps the finger tips off the table. Returns the candidates and the skipped
+    (axis, approach) pairs as attempt records.
+    """
+    out, skipped = [], []
+    for f in range(3):
+        axis = rot_obj[:, f] / np.linalg.norm(rot_obj[:, f])
+        if max_opening is not None and len(cloud):
+            near = cloud[np.linalg.norm(cloud - centre, axis=1) < 0.3]
+            proj = (near - centre) @ axis if len(near) else np.zeros(1)
+            width = float(np.percentile(proj, 97.5) - np.percentile(proj, 2.5))
+            if width > max_opening:
+                skipped.append({"axis": f, "candidate": f"axis {f}",
+                                "skipped": f"object {width:.3f} m wide along axis"})
+                continue
+        for z in _approach_candidates(axis, centre):
+            name = f"axis {f}, {_approach_name(z)} approach"
+            support = float(np.sum(np.abs(rot_obj.T @ z) * half))
+            shift = float(max(0.0, support - cfg.palm_reach))
+            top_z = getattr(table, "top_z", None)
+            if top_z is not None and z[2] < -0.3:
+                low = float(top_z) + cfg.pad_table_clearance - (centre[2] - shift * z[2])
+                shift = float(max(shift, low / -z[2]))
+            if shift > cfg.approach_slack:
+                skipped.append({"axis": f, "candidate": name, "approach": z.tolist(),
+                                "skipped": f"grasp point {shift:.3f} m short of x_c*"})
+                continue
+            out.append(_Candidate(name, axis, z, centre - shift * z, f, cfg.approach_slack,
+                                  {"grasp_shift": shift}))
+    return out, skipped
+
+
+def _antipodal_candidates(surface: Any, centre: np.ndarray, kin: Any, table: Any,
+                          cfg: GraspConfig, max_opening: float,
+                          principal: list[_Candidate]) -> list[_Candidate]:
+    """Antipodal candidates on the GPIS surface (:mod:`.antipodal`) not already covered by a
+    principal-axis candidate (closing axis within ``nms_angle``, centre on its closing line
+    within ``nms_distance``)."""
+    settings = AntipodalSettings(
+        friction_coefficient=cfg.friction_coefficient, n_samples=cfg.antipodal_samples,
+        n_candidates=cfg.n_antipodal + len(principal), seed=cfg.antipodal_seed,
+        palm_reach=cfg.palm_reach, w_width=cfg.w_width_margin, w_centroid=cfg.w_centroid,
+        w_clearance=cfg.w_clearance, w_variance=cfg.w_variance)
+    half_gap = float(kin.jaw_half_gap())
+    grip = _gripper_spheres(half_gap)
+    spheres = (np.vstack([grip[0], WRIST_SPHERES[0]]), np.concatenate([grip[1],
+                                                                       WRIST_SPHERES[1]]))
+    variance = getattr(surface, "vertex_attributes", {}).get("variance")
+    min_width = 2.0 * float(kin.jaw_half_gap(0.0)) + 0.005
+    found = sample_antipodal(np.asarray(surface.vertices), np.asarray(surface.vertex_normals),
+                             variance, centre, spheres, half_gap, min_width, max_opening,
+                             getattr(table, "top_z", None), settings)
+    cos_a = np.cos(settings.nms_angle)
+    out = []
+    for cand in found:
+        covered = False
+        for p in principal:
+            off = cand.centre - centre
+            off_line = off - (off @ p.axis) * p.axis
+            covered |= bool(abs(cand.closing_axis @ p.axis) >= cos_a
+                            and np.linalg.norm(off_line) <= settings.nms_distance)
+        if not covered and len(out) < cfg.n_antipodal:
+            name = f"antipodal {len(out)}, {_approach_name(cand.approach)} approach"
+            out.append(_Candidate(name, cand.closing_axis, cand.approach, cand.centre, -1,
+                                  cfg.position_tolerance,
+                                  {"antipodal_score": cand.cost, "width": cand.width,
+                                   **{f"score_{k}": v for k, v in cand.terms.items()}}))
+    return out
+
+
 def plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.ndarray,
-               q0: np.ndarray, table: Any, config: GraspConfig | None = None) -> GraspPlan:
-    """Algorithm 1: grasp trajectory from q0 to the estimated object centroid x_c*.
+               q0: np.ndarray, table: Any, config: GraspConfig | None = None, *,
+               surface: Any = None) -> GraspPlan:
+    """Algorithm 1: grasp trajectory from q0 to the estimated object (module docstring).
 
     Parameters
     ----------
@@ -433,27 +553,158 @@ def plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.n
     q0 : (7,) float64, radians
         Start configuration theta_0.
     table : TableBox
-        Table box (``signed_distance``, ``gradient``).
+        Table box (``signed_distance``, ``gradient``, ``top_z``).
     config : GraspConfig, optional
+    surface : trimesh.Trimesh, optional
+        The GPIS surface S_e (``gp.surface()``: vertices in the world frame, metres, outward
+        normals, ``vertex_attributes["variance"]``). When given, up to
+        ``config.n_antipodal`` antipodal candidates sampled on it join the principal axes.
 
     Returns
     -------
     GraspPlan
-        ``success=False`` with a reason when no axis gives a feasible trajectory (the
-        cheapest attempt is still returned).
+        The cheapest feasible candidate; ``axis_free`` is its principal axis, -1 for an
+        antipodal candidate. ``attempts`` holds one record per candidate (``candidate``
+        names it). ``success=False`` when none is feasible: ``reason`` names the cheapest
+        candidate and the constraint it violated (that attempt is still returned).
 
     Raises
     ------
     ValueError
-        Malformed inputs (shapes, NaN, non-rigid pose, q0 outside the limits).
+        Malformed inputs (shapes, NaN, non-rigid pose, q0 outside the limits, a surface
+        without vertices and normals).
     """
+    if surface is not None and not (hasattr(surface, "vertices")
+                                    and hasattr(surface, "vertex_normals")):
+        raise ValueError("invalid argument `surface`: expected a mesh with vertices and "
+                         "vertex_normals (gp.surface())")
     with blas_single_thread():
         return _plan_grasp(kin, world_from_object_est, cloud_in_world, q0, table,
-                           config or GraspConfig())
+                           config or GraspConfig(), surface)
+
+
+@dataclass
+class _Scene:
+    """What every candidate's SQP shares."""
+
+    kin: Any
+    cache: KinCache
+    q0: np.ndarray
+    centre: np.ndarray      # x_c*
+    table: Any
+    tree: cKDTree | None
+    box: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    grip: tuple[np.ndarray, np.ndarray] | None
+    cfg: GraspConfig
+
+
+def _grasp_poses(sc: _Scene, cand: _Candidate) -> np.ndarray:
+    """(2, 2, 4, 4) [pre-grasp, grasp] gripper poses for both jaw signs of a candidate.
+
+    The pre-grasp point lies ``approach_offset`` back along the approach, or farther so
+    that it is ``pregrasp_clearance`` outside the estimated object box.
+    """
+    cfg, z, target = sc.cfg, cand.approach, cand.target
+    back = float((sc.centre - target) @ -z)
+    if sc.box is not None:
+        back += float(np.sum(np.abs(sc.box[1].T @ z) * sc.box[2]))
+    offset = max(cfg.approach_offset, back + cfg.pregrasp_clearance)
+    out = np.tile(np.eye(4), (2, 2, 1, 1))
+    for i, sign in enumerate((1.0, -1.0)):
+        xg = sign * cand.axis
+        out[i, :, :3, :3] = np.column_stack([xg, np.cross(z, xg), z])
+        out[i, 0, :3, 3], out[i, 1, :3, 3] = target - offset * z, target
+    return out
+
+
+def _ik_many(sc: _Scene, targets: np.ndarray, q_seeds: np.ndarray,
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """IK of gripper poses (B, 4, 4) from seeds (B, 7): joints (B, 7), position errors (B,).
+
+    The batched damped least squares of :class:`KinCache` (full pose error) first;
+    ``kin.ik`` (PyBullet IK with random restarts, ~0.5 s each) only for the targets it
+    misses by more than 2 mm or 0.02 rad, keeping the better of the two (the error
+    compared is metres + 0.1 x radians).
+    """
+    cache = sc.cache
+    if cache.model is None:
+        qs, err = np.array(q_seeds, dtype=np.float64), np.full(len(targets), np.inf)
+        fit = err.copy()
+    else:
+        qs, err = cache.ik_batch(targets, q_seeds, iterations=150, rotation_weight=1.0)
+        fit = err + 0.1 * _rotation_error(cache.poses_batch(qs), targets)
+    for b in np.flatnonzero(~((err < 2e-3) & (fit - err < 2e-3))):
+        q, e = sc.kin.ik(targets[b], q_seed=q_seeds[b])
+        q = np.clip(np.asarray(q, dtype=np.float64), cache.lower, cache.upper)
+        f = float(e) + 0.1 * float(_rotation_error(cache.pose(q)[None], targets[b][None])[0])
+        if f < fit[b]:
+            qs[b], err[b], fit[b] = q, float(e), f
+    return qs, err
+
+
+def _rotation_error(poses: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """(B,) angle (rad) between the rotations of poses (B, 4, 4) and targets (B, 4, 4)."""
+    rel = np.einsum("bji,bjk->bik", poses[:, :3, :3], targets[:, :3, :3])
+    return np.arccos(np.clip(0.5 * (np.trace(rel, axis1=1, axis2=2) - 1.0), -1.0, 1.0))
+
+
+def _initial_guesses(sc: _Scene, candidates: list[_Candidate]) -> list[tuple[np.ndarray, ...]]:
+    """Per candidate (q_pre, q_grasp, pre-grasp point): IK of the pre-grasp pose from q0,
+    then of the grasp pose from there, for both jaw signs; the sign with the smaller IK
+    errors (plus 0.01 x the joint distance from q0) wins. All candidates in one batch."""
+    if not candidates:
+        return []
+    poses = np.stack([_grasp_poses(sc, c) for c in candidates])       # (C, 2, 2, 4, 4)
+    pre, grasp = poses[:, :, 0].reshape(-1, 4, 4), poses[:, :, 1].reshape(-1, 4, 4)
+    q_pre, e_pre = _ik_many(sc, pre, np.tile(sc.q0, (len(pre), 1)))
+    q_g, e_g = _ik_many(sc, grasp, q_pre)
+    score = (e_pre + e_g + 0.01 * np.linalg.norm(q_g - sc.q0, axis=1)).reshape(-1, 2)
+    out = []
+    for c, sign in enumerate(np.argmin(score, axis=1)):
+        k = 2 * c + int(sign)
+        out.append((q_pre[k], q_g[k], pre[k, :3, 3]))
+    return out
+
+
+def _solve_candidate(sc: _Scene, cand: _Candidate,
+                     guess: tuple[np.ndarray, ...]) -> tuple[GraspPlan, dict[str, Any]]:
+    """One SQP of Eq. 1-5 for a candidate from its initial guess, and the checks.
+
+    The cost compared across candidates is the SQP's plus Eq. 1's ``p_g |g - x_c*|^2``
+    for the part of the grasp point's offset from x_c* normal to the approach (zero for
+    the principal axes, whose grasp point only moves along the approach).
+    """
+    cfg, cache, z, target = sc.cfg, sc.cache, cand.approach, cand.target
+    h = cfg.n_waypoints
+    q_pre, q_g, x_pre = guess
+    # Eq. 5: task-space waypoints from the start centre to the pre-grasp point
+    c0, _ = cache.tips(sc.q0)
+    ks = np.arange(1, h, dtype=np.float64)[:, None] / (h - 1)
+    waypoints = c0[None] + ks * (x_pre - c0)[None]
+    prob = _GraspProblem(cache, sc.q0, target, cand.axis, waypoints, sc.table, sc.tree, cfg,
+                         sc.box, sc.grip, cand.slack)
+    init = np.vstack([interpolate_joints(sc.q0, q_pre, h - 1), q_g[None]])
+    x, res = solve_slsqp(prob.evaluate, init.ravel(), np.tile(cache.lower, h),
+                         np.tile(cache.upper, h), cfg.maxiter, cfg.ftol)
+    traj = x.reshape(h, cache.n)
+    ok, reason, info = prob.feasibility(traj)
+    if ok and not _lift_reachable(cache, traj[-1]):
+        ok, reason = False, "no straight lift from the grasp configuration"
+    off = target - sc.centre
+    perp = off - (off @ z) * z
+    cost = float(prob.evaluate(np.ascontiguousarray(traj).ravel())["cost"]
+                 + cfg.p_g * float(perp @ perp) / POSITION_SCALE**2)
+    attempt = {"axis": cand.axis_free, "candidate": cand.name, "approach": z.tolist(),
+               "closing_axis": cand.axis.tolist(), "grasp_point": target.tolist(),
+               "success": ok, "reason": reason, "cost": cost, "slsqp": str(res.message),
+               **cand.info, **info}
+    plan = GraspPlan(ok, f"{cand.name}: {reason}" if reason else "", traj, cost,
+                     cand.axis_free, traj[-1].copy())
+    return plan, attempt
 
 
 def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.ndarray,
-                q0: np.ndarray, table: Any, cfg: GraspConfig) -> GraspPlan:
+                q0: np.ndarray, table: Any, cfg: GraspConfig, surface: Any) -> GraspPlan:
     if cfg.n_waypoints < 2:
         raise ValueError("config.n_waypoints must be >= 2")
     pose_obj = check_pose(world_from_object_est, "world_from_object_est")
@@ -462,92 +713,38 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
     if not cache.within_limits(q0, 1e-6):
         raise ValueError("q0 violates the joint limits")
     cloud = np.asarray(cloud_in_world, dtype=np.float64)
-    if cloud.size == 0:
-        cloud = np.zeros((0, 3))
-    cloud = _as_array(cloud, "cloud_in_world", (None, 3))
+    cloud = _as_array(np.zeros((0, 3)) if cloud.size == 0 else cloud, "cloud_in_world",
+                      (None, 3))
     down = voxel_downsample(cloud, cfg.cloud_voxel)
-    tree = cKDTree(down) if len(down) else None
     centre = pose_obj[:3, 3]
     rot_obj = _level_axes(pose_obj[:3, :3], cfg.level_angle)
-    pose_obj = pose_obj.copy()
-    pose_obj[:3, :3] = rot_obj
     half = _box_half_extents(cloud, centre, rot_obj)
-    # transit waypoints keep the open gripper out of the estimated object box (Eq. 4)
-    box = (centre, rot_obj, half) if len(cloud) else None
-    grip = _gripper_spheres(float(kin.jaw_half_gap())) if hasattr(kin, "jaw_half_gap") else None
-    c0, _ = cache.tips(q0)
-    h = cfg.n_waypoints
-    attempts: list[dict[str, Any]] = []
-    best: GraspPlan | None = None
+    has_jaws = hasattr(kin, "jaw_half_gap")
+    sc = _Scene(kin, cache, q0, centre, table, cKDTree(down) if len(down) else None,
+                # transit waypoints keep the open gripper out of the estimated box (Eq. 4)
+                (centre, rot_obj, half) if len(cloud) else None,
+                _gripper_spheres(float(kin.jaw_half_gap())) if has_jaws else None, cfg)
     max_opening = cfg.max_opening
-    if max_opening is None and hasattr(kin, "jaw_half_gap"):
+    if max_opening is None and has_jaws:
         max_opening = 2.0 * float(kin.jaw_half_gap()) - 0.005
-    for f in range(3):
-        axis = pose_obj[:3, f] / np.linalg.norm(pose_obj[:3, f])
-        if max_opening is not None and len(cloud):
-            near = cloud[np.linalg.norm(cloud - centre, axis=1) < 0.3]
-            proj = (near - centre) @ axis if len(near) else np.zeros(1)
-            width = float(np.percentile(proj, 97.5) - np.percentile(proj, 2.5))
-            if width > max_opening:
-                attempts.append({"axis": f, "skipped": f"object {width:.3f} m wide along axis"})
-                continue
-        for z in _approach_candidates(axis, centre):
-            # Eq. 5 targets, adapted to the estimated object box: on an object deeper than the
-            # palm reach along z the grasp point moves back from x_c* (the jaws still straddle
-            # it), a top grasp keeps the finger tips off the table, and the pre-grasp point
-            # lies outside the box so the fingers do not sweep through the object.
-            support = float(np.sum(np.abs(rot_obj.T @ z) * half))
-            shift = float(max(0.0, support - cfg.palm_reach))
-            top_z = getattr(table, "top_z", None)
-            if top_z is not None and z[2] < -0.3:
-                low = float(top_z) + cfg.pad_table_clearance - (centre[2] - shift * z[2])
-                shift = float(max(shift, low / -z[2]))
-            if shift > cfg.approach_slack:
-                attempts.append({"axis": f, "approach": z.tolist(),
-                                 "skipped": f"grasp point {shift:.3f} m short of x_c*"})
-                continue
-            target = centre - shift * z
-            offset = max(cfg.approach_offset, support - shift + cfg.pregrasp_clearance)
-            seeds = []
-            for sign in (1.0, -1.0):
-                xg = sign * axis
-                rot = np.column_stack([xg, np.cross(z, xg), z])
-                t_grasp = np.eye(4)
-                t_grasp[:3, :3], t_grasp[:3, 3] = rot, target
-                t_pre = t_grasp.copy()
-                t_pre[:3, 3] = target - offset * z
-                q_pre, e_pre = kin.ik(t_pre, q_seed=q0)
-                q_pre = np.clip(np.asarray(q_pre, dtype=np.float64), cache.lower, cache.upper)
-                q_g, e_g = kin.ik(t_grasp, q_seed=q_pre)
-                q_g = np.clip(np.asarray(q_g, dtype=np.float64), cache.lower, cache.upper)
-                score = float(e_pre) + float(e_g) + 0.01 * float(np.linalg.norm(q_g - q0))
-                seeds.append((score, q_pre, q_g, t_pre[:3, 3]))
-            seeds.sort(key=lambda s: s[0])
-            _, q_pre, q_g, x_pre = seeds[0]
-            # Eq. 5: task-space waypoints from the start centre to the pre-grasp point
-            ks = np.arange(1, h, dtype=np.float64)[:, None] / (h - 1)
-            waypoints = c0[None] + ks * (x_pre - c0)[None]
-            prob = _GraspProblem(cache, q0, target, axis, waypoints, table, tree, cfg,
-                                 box, grip)
-            init = np.vstack([interpolate_joints(q0, q_pre, h - 1), q_g[None]])
-            x, res = solve_slsqp(prob.evaluate, init.ravel(), np.tile(cache.lower, h),
-                                 np.tile(cache.upper, h), cfg.maxiter, cfg.ftol)
-            traj = x.reshape(h, cache.n)
-            ok, reason, info = prob.feasibility(traj)
-            if ok and not _lift_reachable(cache, traj[-1]):
-                ok, reason = False, "no straight lift from the grasp configuration"
-            cost = float(prob.evaluate(np.ascontiguousarray(traj).ravel())["cost"])
-            attempts.append({"axis": f, "approach": z.tolist(), "grasp_shift": shift,
-                             "success": ok, "reason": reason, "cost": cost,
-                             "slsqp": str(res.message), **info})
-            plan = GraspPlan(ok, reason, traj, cost, f, traj[-1].copy())
-            if best is None or (ok, -cost) > (best.success, -best.cost):
-                best = plan
+    candidates, attempts = _principal_candidates(cloud, centre, rot_obj, half, table, cfg,
+                                                 max_opening)
+    if surface is not None and cfg.n_antipodal > 0 and has_jaws and max_opening is not None:
+        candidates += _antipodal_candidates(surface, centre, kin, table, cfg, max_opening,
+                                            candidates)
+    best: GraspPlan | None = None
+    for cand, guess in zip(candidates, _initial_guesses(sc, candidates), strict=True):
+        plan, attempt = _solve_candidate(sc, cand, guess)
+        attempts.append(attempt)
+        if best is None or (plan.success, -plan.cost) > (best.success, -best.cost):
+            best = plan
     if best is None:
-        skipped = "; ".join(f"axis {a['axis']}: {a['skipped']}" for a in attempts)
-        return GraspPlan(False, f"no axis/approach fits the gripper ({skipped})",
+        skipped = "; ".join(f"{a['candidate']}: {a['skipped']}" for a in attempts)
+        if surface is not None and cfg.n_antipodal > 0:
+            skipped += "; no antipodal pair on the surface fits the open jaws"
+        return GraspPlan(False, f"no candidate fits the gripper ({skipped})",
                          np.zeros((0, cache.n)), float("inf"), -1, q0.copy(), attempts)
     best.attempts = attempts
     if not best.success:
-        best.reason = f"no feasible grasp for any free axis (cheapest: {best.reason})"
+        best.reason = f"no feasible grasp for any candidate (cheapest: {best.reason})"
     return best
