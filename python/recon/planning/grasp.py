@@ -1,6 +1,16 @@
 """GPIS-based grasp trajectory optimisation (paper Algorithm 1, Eq. 1-5).
 
-For each candidate free axis f (a column a_f of the estimated object rotation, from
+Candidates (one SQP each; the cheapest feasible wins): the three principal axes of x_c* with
+a top-down and a side approach (the paper's Algorithm 1), plus, when the GPIS surface S_e is
+given, up to ``n_antipodal`` antipodal closing axes sampled on it (Dex-Net 2.0's antipodal
+sampling, Mahler et al. 2017, with GPD's hand-collision checks, ten Pas et al. 2017; see
+:mod:`recon.planning.antipodal`), each with the most downward approach on the ring normal to
+its closing axis that keeps the open hand and the wrist clear of S_e and the table. An
+antipodal candidate's target is its contacts' midpoint g instead of x_c*, and it is charged
+Eq. 1's ``p_g |g - x_c*|^2`` for the offset normal to its approach, so that it wins only by a
+clearly shorter or feasible path; its jaws may stop at most ``position_tolerance`` short.
+
+For each principal free axis f (a column a_f of the estimated object rotation, from
 ``world_from_object_est``, i.e. the GPIS PCA pose x_c*) the jaws close along a_f and the
 rotation about a_f is the free orientation angle; the gripper's closing axis x is constrained
 parallel to a_f at the last waypoint (Eq. 2, two equality constraints ``x . b_1 = x . b_2 = 0``

@@ -1,0 +1,176 @@
+"""Tests of Algorithm 1's candidates (recon.planning.grasp) and the antipodal sampler
+(recon.planning.antipodal), issue 12.
+
+Analytic cases without physics: a 20 cm cube (wider than the open jaws in every direction)
+fails with a typed reason; antipodal candidates on a cylinder close across its diameter and
+on a thin box across its thin side. End to end (slow, PyBullet): the pipeline's stages
+"first_view" ... "grasp" (``examples/grasp_sweep.py``'s ``grasp_trial``) lift the power drill
+at seeds 0-4 and the objects the principal axes alone could not grasp.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from recon.planning import GraspConfig, plan_grasp
+from recon.planning.antipodal import AntipodalSettings, sample_antipodal
+from recon.planning.grasp import _gripper_spheres
+from recon.sim.geometry import TableBox
+
+TOP = -0.16  # the workcell's table top (m)
+TABLE = TableBox(centre=[0.85, -0.25, TOP - 0.385], half_extents=[0.45, 0.75, 0.385])
+HALF_GAP = 0.06325  # open jaws: JAW_HALF_GAP_CLOSED + FINGER_TRAVEL
+MAX_OPENING = 2 * HALF_GAP - 0.005
+
+
+def _load_sweep():
+    path = Path(__file__).resolve().parents[1] / "examples" / "grasp_sweep.py"
+    spec = importlib.util.spec_from_file_location("grasp_sweep", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def kin():
+    from recon.sim.kinematics import BaxterKinematics
+
+    k = BaxterKinematics()
+    yield k
+    k.close()
+
+
+def _surface(mesh: trimesh.Trimesh, variance: float = 0.0) -> trimesh.Trimesh:
+    """A GPIS-like surface: subdivided mesh, outward vertex normals, a variance attribute."""
+    verts, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, 0.006)
+    out = trimesh.Trimesh(verts, faces, process=True)
+    out.vertex_attributes["variance"] = np.full(len(out.vertices), variance)
+    return out
+
+
+def _resting(mesh: trimesh.Trimesh, x: float, y: float) -> trimesh.Trimesh:
+    mesh = mesh.copy()
+    mesh.apply_translation([x, y, TOP - mesh.bounds[0, 2] + 1e-3] - np.r_[mesh.centroid[:2], 0])
+    return mesh
+
+
+def _sample(surface: trimesh.Trimesh, **kw) -> list:
+    return sample_antipodal(surface.vertices, surface.vertex_normals,
+                            surface.vertex_attributes["variance"], surface.centroid,
+                            _gripper_spheres(HALF_GAP), HALF_GAP, 0.0115, MAX_OPENING, TOP,
+                            AntipodalSettings(**kw))
+
+
+# ------------------------------------------------------------------------------------------
+# analytic cases, no physics
+# ------------------------------------------------------------------------------------------
+def test_cube_wider_than_the_jaws_fails_with_a_typed_reason(kin):
+    cube = _resting(trimesh.creation.box(extents=(0.2, 0.2, 0.2)), 0.68, -0.25)
+    surface = _surface(cube)
+    cloud = cube.sample(3000, seed=0)
+    pose = np.eye(4)
+    pose[:3, 3] = cube.centroid
+    plan = plan_grasp(kin, pose, cloud, kin.q_home, TABLE, surface=surface)
+    assert not plan.success
+    assert len(plan.trajectory) == 0 and np.array_equal(plan.q_grasp, kin.q_home)
+    assert plan.reason.startswith("no candidate fits the gripper")
+    for f in range(3):  # every principal axis is named with its width
+        assert f"axis {f}: object 0.2" in plan.reason
+    assert "no antipodal pair" in plan.reason
+    assert not any(a.get("success") for a in plan.attempts)
+
+
+def test_antipodal_candidates_on_a_cylinder_close_across_its_diameter():
+    can = _resting(trimesh.creation.cylinder(radius=0.033, height=0.10, sections=64), 0.66, -0.3)
+    found = _sample(_surface(can))
+    assert found
+    axis_centre = can.centroid
+    for c in found:
+        assert abs(c.closing_axis[2]) < 0.1                       # horizontal closing
+        assert c.width == pytest.approx(0.066, abs=0.004)          # the diameter
+        off = c.centre - axis_centre
+        assert np.linalg.norm(off[:2]) < 0.004                     # on the cylinder's axis
+        assert c.centre[2] > TOP + 0.0185                          # the finger tips clear
+        # both contacts within the friction cone of the closing line (outward normals)
+        d = c.contacts[1] - c.contacts[0]
+        radial = c.contacts - axis_centre
+        radial[:, 2] = 0.0
+        radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+        cos = np.cos(np.arctan(0.5))
+        assert -radial[0] @ d / np.linalg.norm(d) >= cos
+        assert radial[1] @ d / np.linalg.norm(d) >= cos
+    costs = [c.cost for c in found]
+    assert costs == sorted(costs)
+
+
+def test_antipodal_candidates_on_a_thin_box_close_across_the_thin_side():
+    box = _resting(trimesh.creation.box(extents=(0.04, 0.16, 0.10)), 0.66, -0.3)
+    found = _sample(_surface(box, variance=0.2), n_candidates=5)
+    assert found
+    for c in found:
+        assert abs(c.closing_axis[0]) > 0.95        # the 16 cm and the table-bound axes fail
+        assert c.width == pytest.approx(0.04, abs=0.003)
+        assert c.terms["variance"] == pytest.approx(1.0)
+    # the best is the one nearest the centroid (all else equal)
+    assert np.linalg.norm(found[0].centre[:2] - box.centroid[:2]) < 0.02
+
+
+def test_antipodal_sampler_finds_nothing_on_a_cube_and_rejects_bad_normals():
+    cube = _resting(trimesh.creation.box(extents=(0.2, 0.2, 0.2)), 0.68, -0.25)
+    assert _sample(_surface(cube)) == []
+    with pytest.raises(ValueError, match="normals"):
+        sample_antipodal(np.zeros((4, 3)), np.zeros((3, 3)), None, np.zeros(3),
+                         _gripper_spheres(HALF_GAP), HALF_GAP, 0.01, 0.1, None)
+
+
+def test_grasp_rejects_bad_input(kin):
+    can = _resting(trimesh.creation.cylinder(radius=0.033, height=0.10), 0.66, -0.3)
+    pose = np.eye(4)
+    pose[:3, 3] = can.centroid
+    cloud = can.sample(500, seed=1)
+    with pytest.raises(ValueError, match="q0"):
+        plan_grasp(kin, pose, cloud, np.full(7, np.nan), TABLE)
+    with pytest.raises(ValueError, match="world_from_object_est"):
+        plan_grasp(kin, np.eye(3), cloud, kin.q_home, TABLE)
+    with pytest.raises(ValueError, match="cloud_in_world"):
+        plan_grasp(kin, pose, np.zeros((5, 2)), kin.q_home, TABLE)
+    with pytest.raises(ValueError, match="surface"):
+        plan_grasp(kin, pose, cloud, kin.q_home, TABLE, surface=np.zeros((3, 3)))
+    far = pose.copy()
+    far[:3, 3] = [3.0, 0.0, 0.0]  # out of reach -> typed failure naming the candidate
+    out = plan_grasp(kin, far, np.zeros((0, 3)), kin.q_home, TABLE, GraspConfig(maxiter=20))
+    assert not out.success
+    assert out.reason.startswith("no feasible grasp for any candidate (cheapest: axis ")
+    assert "grasp point" in out.reason
+
+
+# ------------------------------------------------------------------------------------------
+# end to end in the simulator (slow)
+# ------------------------------------------------------------------------------------------
+def _check_lifted(trial: dict) -> None:
+    assert trial["plan"].success, trial["plan"].reason
+    assert trial["success"], trial["reason"]
+    assert trial["lift_m"] >= 0.05
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(5))
+def test_power_drill_is_grasped_and_lifted(seed):
+    trial = _load_sweep().grasp_trial("035_power_drill", seed)
+    _check_lifted(trial)
+    # the principal axes alone have no feasible candidate: an antipodal one won
+    assert trial["plan"].axis_free == -1
+
+
+@pytest.mark.slow
+def test_standing_cracker_box_is_grasped_near_its_top():
+    """Seed 2: 21 cm tall; the only axis that fits the jaws leaves the palm in its top."""
+    trial = _load_sweep().grasp_trial("003_cracker_box", 2)
+    _check_lifted(trial)
