@@ -14,6 +14,11 @@ Stages, each side by side with a peer in the same run:
 Targets on the 2-core machine: one trajectory's entropy <= 5 ms, the whole plan <= 10 s.
 
 Run: ``python benches/bench_planning.py`` (needs the compiled core: ``maturin develop``).
+
+``python benches/bench_planning.py grasp [object:seed ...]`` times only Algorithm 1 (issue 12)
+on the pipeline's grasp scenes (``examples/grasp_sweep.py``): the principal axes alone
+(``n_antipodal=0``, the paper's candidates) side by side with the default candidates
+(principal + antipodal), CPU time of this process, best of 2.
 """
 
 from __future__ import annotations
@@ -197,5 +202,47 @@ def main() -> None:
     sc["wc"].close()
 
 
+def bench_grasp(scenes: list[str]) -> None:
+    """Algorithm 1 with the principal axes only vs with the antipodal candidates."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    from recon.planning import GraspConfig, plan_grasp
+    from recon.sim.kinematics import BaxterKinematics
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "grasp_sweep.py"
+    spec = importlib.util.spec_from_file_location("grasp_sweep", path)
+    sweep = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = sweep
+    spec.loader.exec_module(sweep)
+    kin = BaxterKinematics()
+    print(f"| scene | principal only: cpu s, success | + antipodal: cpu s, success | ratio |"
+          f"  (load {os.getloadavg()})")
+    print("|---|---|---|---|")
+    for item in scenes:
+        name, seed = item.split(":")
+        t = sweep.grasp_trial(name, int(seed), execute=False)
+        args = (kin, t["world_from_object_est"], t["cloud"], t["q0"], t["table"])
+        out = {}
+        for n_antipodal in (0, GraspConfig().n_antipodal):
+            best = np.inf
+            for _ in range(2):
+                start = time.process_time()
+                plan = plan_grasp(*args, GraspConfig(n_antipodal=n_antipodal),
+                                  surface=t["surface"])
+                best = min(best, time.process_time() - start)
+            out[n_antipodal] = (best, plan.success)
+        (a, ok_a), (b, ok_b) = out.values()
+        print(f"| {item} | {a:.2f}, {ok_a} | {b:.2f}, {ok_b} | {b / a:.2f}x |", flush=True)
+    kin.close()
+
+
 if __name__ == "__main__":
-    main()
+    import sys
+
+    if sys.argv[1:2] == ["grasp"]:
+        bench_grasp(sys.argv[2:] or ["055_baseball:0", "010_potted_meat_can:0",
+                                     "003_cracker_box:0", "035_power_drill:0"])
+    else:
+        main()

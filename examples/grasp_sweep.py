@@ -48,7 +48,7 @@ def grasp_trial(object_name: str, seed: int, execute: bool = True,
         ``plan`` (GraspPlan), ``plan_s`` and ``plan_cpu_s`` (planning wall and CPU time of
         this process, s), ``grasp`` (GraspResult or
         None), ``success`` (lifted >= 5 cm), ``reason``, ``lift_m``, ``wc`` (closed), ``cloud``,
-        ``surface`` and ``world_from_object_est``.
+        ``surface``, ``world_from_object_est``, ``q0`` and ``table`` (the planning inputs).
     """
     from recon.gpis import GPIS
     from recon.perception import segment_object
@@ -77,7 +77,8 @@ def grasp_trial(object_name: str, seed: int, execute: bool = True,
         plan_s, plan_cpu_s = time.perf_counter() - start, time.process_time() - start_cpu
         out = {"plan": plan, "plan_s": plan_s, "plan_cpu_s": plan_cpu_s, "grasp": None,
                "success": False, "reason": plan.reason, "lift_m": 0.0, "wc": wc, "cloud": cloud,
-               "surface": surface, "world_from_object_est": pose}
+               "surface": surface, "world_from_object_est": pose,
+               "q0": np.asarray(frame0.q, dtype=np.float64), "table": wc.table}
         if plan.success and execute:
             grasp = wc.execute_grasp(plan.trajectory, lift_height=0.1)
             out.update(grasp=grasp, success=bool(grasp.success), lift_m=float(grasp.lift_m),

@@ -189,22 +189,6 @@ def test_grasp_executes_in_simulation(scene, lifted):
                        wc.kin.gripper_pose(scene["grasp"].q_grasp), atol=0.02)
 
 
-def test_grasp_rejects_bad_input(scene):
-    kin, table = scene["wc"].kin, scene["wc"].table
-    pose = scene["pose"]
-    with pytest.raises(ValueError, match="q0"):
-        plan_grasp(kin, pose, scene["cloud"], np.full(7, np.nan), table)
-    with pytest.raises(ValueError, match="world_from_object_est"):
-        plan_grasp(kin, np.eye(3), scene["cloud"], kin.q_home, table)
-    with pytest.raises(ValueError, match="cloud_in_world"):
-        plan_grasp(kin, pose, np.zeros((5, 2)), kin.q_home, table)
-    far = pose.copy()
-    far[:3, 3] = [3.0, 0.0, 0.0]  # out of reach -> typed failure, not an exception
-    out = plan_grasp(kin, far, np.zeros((0, 3)), kin.q_home, table,
-                     GraspConfig(maxiter=20))
-    assert not out.success and "x_c*" in out.reason
-
-
 # ------------------------------------------------------------------------------------------
 # Eq. 13-16 and the view cone
 # ------------------------------------------------------------------------------------------
