@@ -36,7 +36,9 @@ holds object points and the hand itself does not intersect them):
                                                          guesses)
 
    Candidates within ``nms_angle`` and ``nms_distance`` of a better one are dropped
-   (non-maximum suppression), the best ``n_candidates`` are returned.
+   (non-maximum suppression), the best ``n_candidates`` are returned. The hand checks run
+   on the pairs in the order of the approach-independent part of the score and stop after
+   ``8 n_candidates`` accepted ones.
 """
 
 from __future__ import annotations
@@ -86,6 +88,8 @@ class AntipodalSettings:
     nms_angle, nms_distance : float
         Non-maximum suppression radius: closing axes within this angle (rad) and grasp
         centres within this distance (m) of a better candidate are duplicates.
+    voxel : float
+        The vertices are thinned to one per voxel of this edge (m) first.
     """
 
     friction_coefficient: float = 0.5
@@ -106,6 +110,7 @@ class AntipodalSettings:
     clearance_scale: float = 0.02
     nms_angle: float = 0.35
     nms_distance: float = 0.02
+    voxel: float = 0.004
 
 
 @dataclass
@@ -286,14 +291,26 @@ def sample_antipodal(vertices: np.ndarray, normals: np.ndarray, variance: np.nda
     if top_z is not None:  # the GPIS closes the unseen bottom below the table: not graspable
         keep = verts[:, 2] > top_z + 0.003
         verts, norms, var = verts[keep], norms[keep], var[keep]
+    keys = np.floor(verts / s.voxel).astype(np.int64)
+    pick = np.sort(np.unique(keys, axis=0, return_index=True)[1])
+    verts, norms, var = verts[pick], norms[pick], var[pick]
     if len(verts) < 2 or s.n_candidates <= 0:
         return []
     rng = np.random.default_rng(s.seed)
     seeds = rng.choice(len(verts), size=min(s.n_samples, len(verts)), replace=False)
     cos_cone = float(np.cos(np.arctan(s.friction_coefficient)))
     var_max = max(float(var.max()), 1e-12)
+    pairs = _pairs(verts, norms, seeds, cos_cone, min_width, max_width)
+    # the approach-independent part of the score orders the (costlier) hand checks
+    pre = [s.w_width * np.linalg.norm(verts[j] - verts[i]) / max_width
+           + s.w_centroid * min(1.0, np.linalg.norm(0.5 * (verts[i] + verts[j]) - centre_est)
+                                / s.centroid_scale)
+           + s.w_variance * 0.5 * (var[i] + var[j]) / var_max for i, j in pairs]
     out = []
-    for i, j in _pairs(verts, norms, seeds, cos_cone, min_width, max_width):
+    for k in np.argsort(pre, kind="stable"):
+        if len(out) >= 8 * s.n_candidates:
+            break
+        i, j = pairs[k]
         found = _best_approach(verts, verts[[i, j]], centre_est, hand_spheres, top_z,
                                half_gap, max_width, s)
         if found is None:

@@ -632,7 +632,7 @@ def _ik_many(sc: _Scene, targets: np.ndarray, q_seeds: np.ndarray,
     """IK of gripper poses (B, 4, 4) from seeds (B, 7): joints (B, 7), position errors (B,).
 
     The batched damped least squares of :class:`KinCache` (full pose error) first;
-    ``kin.ik`` (PyBullet IK with random restarts, ~0.5 s each) only for the targets it
+    ``kin.ik`` (PyBullet IK, one random restart, ~0.2 s each) only for the targets it
     misses by more than 2 mm or 0.02 rad, keeping the better of the two (the error
     compared is metres + 0.1 x radians).
     """
@@ -644,7 +644,7 @@ def _ik_many(sc: _Scene, targets: np.ndarray, q_seeds: np.ndarray,
         qs, err = cache.ik_batch(targets, q_seeds, iterations=150, rotation_weight=1.0)
         fit = err + 0.1 * _rotation_error(cache.poses_batch(qs), targets)
     for b in np.flatnonzero(~((err < 2e-3) & (fit - err < 2e-3))):
-        q, e = sc.kin.ik(targets[b], q_seed=q_seeds[b])
+        q, e = sc.kin.ik(targets[b], q_seed=q_seeds[b], restarts=1)
         q = np.clip(np.asarray(q, dtype=np.float64), cache.lower, cache.upper)
         f = float(e) + 0.1 * float(_rotation_error(cache.pose(q)[None], targets[b][None])[0])
         if f < fit[b]:
