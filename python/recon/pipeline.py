@@ -164,13 +164,15 @@ def stage_gpis(run: RunState) -> None:
 
 
 def stage_grasp_plan(run: RunState) -> None:
-    """Algorithm 1 from the first view's joint readings."""
+    """Algorithm 1 from the first view's joint readings (principal axes and antipodal
+    candidates on the GPIS surface)."""
     from recon.planning import plan_grasp
 
     plan = plan_grasp(run.robot.kinematics, run.data["world_from_object_est"],
                       run.data["object_points_in_world"],
                       np.asarray(run.data["frame0"].q, dtype=np.float64),
-                      run.workspace.table, run.config.grasp)
+                      run.workspace.table, run.config.grasp,
+                      surface=run.data["surface_in_object"])
     if not plan.success:
         raise StageFailure(f"grasp planning failed: {plan.reason}")
     run.data["grasp_plan"] = plan
