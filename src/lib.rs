@@ -8,11 +8,13 @@ use pyo3::prelude::*;
 mod errors;
 mod gpis;
 mod raycast;
+mod sensor;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     gpis::register(m)?;
     raycast::register(m)?;
+    sensor::register(m)?;
     Ok(())
 }

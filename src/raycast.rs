@@ -15,7 +15,7 @@ use raycast::{Affine, Camera, KdTree, Occluder, Target, TriMesh, VisibilityOptio
 
 use crate::errors::raycast_err;
 
-fn slice<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
+pub(crate) fn slice<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
     a: &'a numpy::PyReadonlyArray<'_, T, D>,
     name: &str,
 ) -> PyResult<&'a [T]> {
@@ -35,7 +35,7 @@ fn check_cols(shape: &[usize], cols: usize, name: &str) -> PyResult<()> {
     Ok(())
 }
 
-fn poses(a: &PyReadonlyArray3<'_, f64>, name: &'static str) -> PyResult<Vec<Affine>> {
+pub(crate) fn poses(a: &PyReadonlyArray3<'_, f64>, name: &'static str) -> PyResult<Vec<Affine>> {
     let shape = a.shape();
     if shape[1] != 4 || shape[2] != 4 {
         return Err(PyValueError::new_err(format!(
@@ -58,7 +58,7 @@ fn mat<'py>(py: Python<'py>, v: Vec<f64>, cols: usize) -> PyResult<Bound<'py, Py
 /// A triangle mesh with its BVH (core: `raycast::TriMesh`).
 #[pyclass(name = "RayMesh", module = "recon._core", frozen)]
 pub struct PyRayMesh {
-    inner: Arc<TriMesh>,
+    pub(crate) inner: Arc<TriMesh>,
 }
 
 #[pymethods]
@@ -159,7 +159,7 @@ impl PyRayMesh {
 /// A camera beam (core: `raycast::Camera`).
 #[pyclass(name = "RayCamera", module = "recon._core", frozen)]
 pub struct PyRayCamera {
-    inner: Arc<Camera>,
+    pub(crate) inner: Arc<Camera>,
 }
 
 #[pymethods]
@@ -211,7 +211,7 @@ impl PyRayCamera {
     }
 }
 
-fn image<'py, T: numpy::Element>(
+pub(crate) fn image<'py, T: numpy::Element>(
     py: Python<'py>,
     v: Vec<T>,
     rows: usize,

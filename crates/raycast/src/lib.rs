@@ -6,6 +6,9 @@
 //! - [`Camera`]: the beam model, pinhole with a pixel stride or an explicit angular grid, in the
 //!   OpenCV camera frame (x right, y down, z forward).
 //! - [`render()`]: depth (z-depth), range, face-id and mesh-id images of a scene of meshes.
+//! - [`Scene`]: instances of meshes with per-frame world poses, rendered in one call into depth,
+//!   normal, incidence and instance-id images; [`kinect_frame()`]: a Kinect-v1-class
+//!   structured-light sensor on top (projector shadows, noise, dropouts, quantisation).
 //! - [`visible()`]: per-waypoint and per-trajectory visibility sets with occluders (the paper's
 //!   Algorithm 4 with gripper occlusion).
 //!
@@ -23,6 +26,8 @@ mod geom;
 mod kdtree;
 mod mesh;
 mod render;
+mod scene;
+mod sensor;
 mod visibility;
 
 pub use camera::{BeamKind, Camera, Footprint};
@@ -31,6 +36,8 @@ pub use geom::{Aabb, Affine, Vec3};
 pub use kdtree::KdTree;
 pub use mesh::{Hit, RayHits, TriMesh};
 pub use render::{render, DepthImage};
+pub use scene::{Scene, SceneImage};
+pub use sensor::{kinect_frame, status, KinectFrame, KinectParams};
 pub use visibility::{
     visible, Occluder, Target, Visibility, VisibilityOptions, WaypointVisibility,
 };

@@ -1,0 +1,176 @@
+"""The workcell as a :class:`recon.sensor.Scene`: Baxter's visual shapes, the table and the object.
+
+Built once from a :class:`recon.sim.Workcell` (its PyBullet client): every visual shape of the
+robot becomes an instance (DAE meshes loaded with trimesh + pycollada, optionally decimated with
+``fast-simplification``, cached as ``.npz`` under :func:`recon.sim.assets.cache_dir`;
+boxes, cylinders and spheres built with trimesh), then the table box and the object's ycb mesh.
+Poses are given per frame: :meth:`WorkcellScene.true_poses` reads the simulator's state (truth,
+for the sensor model); :meth:`WorkcellScene.robot_poses` computes the robot's link poses from
+joint angles (believed encoder readings, for the self-filter) in a private kinematics client.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pybullet as p
+import trimesh
+
+from recon.sensor import Scene
+
+from .assets import baxter_urdf_path, cache_dir, silence_stdout
+from .kinematics import _pose
+
+__all__ = ["WorkcellScene", "load_visual_mesh"]
+
+
+def load_visual_mesh(path: str | Path, max_faces: int | None = None) -> trimesh.Trimesh:
+    """A mesh file as one ``trimesh.Trimesh`` (scene graph flattened), cached as ``.npz``.
+
+    Parameters
+    ----------
+    path : str or Path
+        Mesh file (DAE needs ``pycollada``).
+    max_faces : int or None
+        Decimate with ``fast-simplification`` to at most about this many faces (``None``: keep).
+    """
+    path = Path(path)
+    key = hashlib.sha1(f"{path.resolve()}:{path.stat().st_mtime_ns}:{max_faces}".encode())
+    cached = cache_dir() / "sensor_meshes" / f"{path.stem}-{key.hexdigest()[:12]}.npz"
+    if cached.is_file():
+        data = np.load(cached)
+        return trimesh.Trimesh(data["vertices"], data["faces"], process=False)
+    mesh = trimesh.load(str(path), force="mesh")
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    if max_faces is not None and len(faces) > max_faces:
+        import fast_simplification
+
+        vertices, faces = fast_simplification.simplify(
+            vertices, faces, target_reduction=1.0 - max_faces / len(faces))
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(cached, vertices=vertices, faces=faces)
+    return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def _shape_mesh(shape: tuple[Any, ...], max_faces: int | None) -> trimesh.Trimesh | None:
+    """The mesh of one ``getVisualShapeData`` row, in its visual frame (None: not drawn)."""
+    geom, dims, filename = shape[2], shape[3], shape[4]
+    if geom == p.GEOM_MESH:
+        mesh = load_visual_mesh(filename.decode(), max_faces)
+        mesh.apply_scale(np.asarray(dims[:3], dtype=np.float64))
+        return mesh
+    if geom == p.GEOM_BOX:
+        return trimesh.creation.box(extents=dims[:3])
+    if geom == p.GEOM_SPHERE:
+        return trimesh.creation.icosphere(subdivisions=2, radius=dims[0])
+    if geom == p.GEOM_CYLINDER:
+        return trimesh.creation.cylinder(radius=dims[1], height=dims[0], sections=32)
+    if geom == p.GEOM_CAPSULE:
+        return trimesh.creation.capsule(height=dims[0], radius=dims[1])
+    return None
+
+
+class WorkcellScene:
+    """Sensor scene of a workcell: one instance per robot visual shape, then table, object.
+
+    Parameters
+    ----------
+    workcell : recon.sim.Workcell
+    max_faces : int or None
+        Decimate robot meshes above this many faces (``None``: the visual meshes as PyBullet
+        draws them; 5000 renders the same depth within a few mm and builds ~10x faster).
+
+    Attributes
+    ----------
+    scene : recon.sensor.Scene
+    robot : (r,) int64
+        Instance indices of the robot's shapes (the self-filter's scene is
+        ``scene.subset(robot)``).
+    table, object : int
+        Instance indices of the table and the object.
+    """
+
+    def __init__(self, workcell: Any, max_faces: int | None = 5000) -> None:
+        cid, robot_id = workcell.client_id, workcell.robot_id
+        meshes, names, links, local = [], [], [], []
+        for shape in p.getVisualShapeData(robot_id, physicsClientId=cid):
+            mesh = _shape_mesh(shape, max_faces)
+            if mesh is None or len(mesh.faces) == 0:
+                continue
+            link = int(shape[1])
+            # The visual frame is given in the URDF link frame (checked against TinyRenderer).
+            link_from_visual = _pose(shape[5], shape[6])
+            meshes.append(mesh)
+            names.append(f"robot:{link}:{Path(shape[4].decode()).stem or shape[2]}")
+            links.append(link)
+            local.append(link_from_visual)
+        self.robot = np.arange(len(meshes), dtype=np.int64)
+        table = p.getVisualShapeData(workcell.table_id, physicsClientId=cid)[0]
+        meshes += [trimesh.creation.box(extents=table[3][:3]), workcell.object_mesh_ycb]
+        names += ["table", "object"]
+        self.table, self.object = len(meshes) - 2, len(meshes) - 1
+        self.scene = Scene(meshes, names)
+        self._workcell = workcell
+        self._links = np.array(links)
+        self._link_from_shape = np.array(local)
+        self._fk_client = p.connect(p.DIRECT)
+        with silence_stdout():
+            self._fk_robot = p.loadURDF(str(baxter_urdf_path(kinematics_only=True)),
+                                        useFixedBase=True, physicsClientId=self._fk_client)
+        self._joint_index: dict[str, int] = {}
+        for j in range(p.getNumJoints(self._fk_robot, physicsClientId=self._fk_client)):
+            name = p.getJointInfo(self._fk_robot, j, physicsClientId=self._fk_client)[1]
+            self._joint_index[name.decode()] = j
+            state = p.getJointState(robot_id, j, physicsClientId=cid)[0]
+            p.resetJointState(self._fk_robot, j, state, physicsClientId=self._fk_client)
+
+    def _link_frames(self, client: int, body: int) -> np.ndarray:
+        """World frames (r, 4, 4) of the URDF link of every robot instance."""
+        out = np.empty((len(self._links), 4, 4))
+        states = p.getLinkStates(body, sorted(set(self._links.tolist()) - {-1}),
+                                 computeForwardKinematics=True, physicsClientId=client)
+        by_link = dict(zip(sorted(set(self._links.tolist()) - {-1}), states, strict=True))
+        for k, link in enumerate(self._links):
+            if link < 0:
+                out[k] = np.eye(4)  # fixed base at the world origin
+            else:
+                s = by_link[int(link)]
+                out[k] = _pose(s[4], s[5])
+        return out @ self._link_from_shape
+
+    def true_poses(self) -> np.ndarray:
+        """``world_from_instance`` (k, 4, 4) of every instance from the simulator (truth)."""
+        wc = self._workcell
+        robot = self._link_frames(wc.client_id, wc.robot_id)
+        pos, quat = p.getBasePositionAndOrientation(wc.table_id, physicsClientId=wc.client_id)
+        return np.concatenate([robot, _pose(pos, quat)[None],
+                               wc.world_from_object_true()[None]])
+
+    def robot_poses(self, joint_positions: Mapping[str, float]) -> np.ndarray:
+        """``world_from_instance`` (r, 4, 4) of the robot instances at given joint angles.
+
+        Parameters
+        ----------
+        joint_positions : mapping of URDF joint name -> position (rad or m)
+            E.g. the believed right-arm angles ``dict(zip(ARM_JOINTS, q_believed))``; joints
+            not named keep their last given value (initially the workcell's state at build).
+        """
+        for name, value in joint_positions.items():
+            if name not in self._joint_index:
+                raise ValueError(f"invalid argument `joint_positions`: unknown joint {name!r}")
+            if not np.isfinite(value):
+                raise ValueError(f"invalid argument `joint_positions`: {name} is not finite")
+            p.resetJointState(self._fk_robot, self._joint_index[name], float(value),
+                              physicsClientId=self._fk_client)
+        return self._link_frames(self._fk_client, self._fk_robot)
+
+    def close(self) -> None:
+        """Disconnect the private kinematics client."""
+        if self._fk_client is not None:
+            p.disconnect(self._fk_client)
+            self._fk_client = None
+
