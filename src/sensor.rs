@@ -70,7 +70,10 @@ fn put_image(d: &Bound<'_, PyDict>, prefix: &str, img: SceneImage) -> PyResult<(
     d.set_item(format!("{prefix}depth"), image(py, img.depth, r, c)?)?;
     d.set_item(format!("{prefix}range"), image(py, img.range, r, c)?)?;
     d.set_item(format!("{prefix}normal"), normal)?;
-    d.set_item(format!("{prefix}cos_incidence"), image(py, img.cos_incidence, r, c)?)?;
+    d.set_item(
+        format!("{prefix}cos_incidence"),
+        image(py, img.cos_incidence, r, c)?,
+    )?;
     d.set_item(format!("{prefix}instance"), image(py, img.instance, r, c)?)?;
     d.set_item(format!("{prefix}face"), image(py, img.face, r, c)?)?;
     Ok(())

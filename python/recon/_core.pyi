@@ -132,3 +132,31 @@ def ray_visible(
     footprint: bool,
     keep_points: bool,
 ) -> dict[str, Any]: ...
+
+# --- sensor (raycast::Scene, raycast::kinect_frame); use recon.sensor instead ---
+
+class RayScene:
+    """Instances of meshes with per-frame poses (``raycast::Scene``)."""
+
+    def __init__(self, meshes: list[RayMesh]) -> None: ...
+    def __len__(self) -> int: ...
+    def render(
+        self,
+        camera: RayCamera,
+        world_from_camera: NDArray[np.float64],
+        world_from_instance: NDArray[np.float64],
+    ) -> dict[str, NDArray[Any]]:
+        """Keys: depth, range, cos_incidence (rows, cols) float64; normal (rows, cols, 3);
+        instance, face (rows, cols) int64."""
+        ...
+    def kinect(
+        self,
+        camera: RayCamera,
+        world_from_camera: NDArray[np.float64],
+        world_from_instance: NDArray[np.float64],
+        params: dict[str, float | bool],
+        seed: int,
+    ) -> dict[str, NDArray[Any]]:
+        """Keys: depth (float64), status (uint8), instance (int64), lit (bool), and the
+        ``render`` keys prefixed ``ideal_``."""
+        ...

@@ -25,6 +25,7 @@ mod error;
 mod geom;
 mod kdtree;
 mod mesh;
+mod raster;
 mod render;
 mod scene;
 mod sensor;

@@ -11,7 +11,8 @@ use crate::camera::Camera;
 use crate::error::{RaycastError, Result};
 use crate::geom::{Aabb, Affine, Vec3};
 use crate::mesh::TriMesh;
-use crate::render::render;
+use crate::raster::{rasterize, Grid};
+use crate::render::{render, DepthImage};
 
 /// Instances of meshes. Several instances may share one mesh (`Arc`); the BVHs are built once,
 /// when the meshes are, and poses are passed to every [`Scene::render`] call.
@@ -66,6 +67,39 @@ pub(crate) fn transformed_bounds(b: &Aabb, a: &Affine) -> Aabb {
 }
 
 impl Scene {
+    /// Nearest hits (z-depth, face, instance as `mesh`): rasterised for pinhole beams, cast
+    /// through [`render`] otherwise. `order` lists instances near to far.
+    fn primary(
+        &self,
+        camera: &Camera,
+        camera_from_instance: &[Affine],
+        order: &[usize],
+    ) -> DepthImage {
+        if let Some(g) = Grid::of(camera) {
+            let meshes: Vec<&TriMesh> = order.iter().map(|&k| &*self.meshes[k]).collect();
+            let poses: Vec<Affine> = order.iter().map(|&k| camera_from_instance[k]).collect();
+            let ids: Vec<i64> = order.iter().map(|&k| k as i64).collect();
+            let r = rasterize(&g, &meshes, &poses, &ids);
+            return DepthImage {
+                rows: g.rows,
+                cols: g.cols,
+                range: Vec::new(),
+                depth: r.depth,
+                face: r.face,
+                mesh: r.instance,
+            };
+        }
+        let list: Vec<(&TriMesh, Affine)> = order
+            .iter()
+            .map(|&k| (&*self.meshes[k], camera_from_instance[k]))
+            .collect();
+        let mut img = render(camera, &list, true);
+        for m in img.mesh.iter_mut().filter(|m| **m >= 0) {
+            *m = order[*m as usize] as i64;
+        }
+        img
+    }
+
     /// A scene of `meshes.len()` instances; instance `k` draws `meshes[k]`.
     ///
     /// Errors name `meshes` when the list is empty.
@@ -139,11 +173,7 @@ impl Scene {
             .collect();
         let mut order: Vec<usize> = (0..self.meshes.len()).collect();
         order.sort_by(|&a, &b| near_z[a].total_cmp(&near_z[b]));
-        let list: Vec<(&TriMesh, Affine)> = order
-            .iter()
-            .map(|&k| (&*self.meshes[k], camera_from_instance[k]))
-            .collect();
-        let img = render(camera, &list, true);
+        let img = self.primary(camera, camera_from_instance, &order);
         let dirs = camera.directions();
         let n = img.depth.len();
         let mut normal = vec![[f64::NAN; 3]; n];
@@ -155,7 +185,7 @@ impl Scene {
             if img.mesh[k] < 0 {
                 continue;
             }
-            let inst = order[img.mesh[k] as usize];
+            let inst = img.mesh[k] as usize;
             instance[k] = inst as i64;
             let nm = self.meshes[inst].normals()[img.face[k] as usize];
             let m = &inv[inst].m;
@@ -171,11 +201,12 @@ impl Scene {
             normal[k] = [nc[0] * s, nc[1] * s, nc[2] * s];
             cos_incidence[k] = c;
         }
+        let range = (0..n).map(|k| img.depth[k] / dirs[k][2]).collect();
         SceneImage {
+            range,
             rows: img.rows,
             cols: img.cols,
             depth: img.depth,
-            range: img.range,
             normal,
             cos_incidence,
             instance,

@@ -3,9 +3,9 @@
 //! The model, per pixel of a pinhole camera (OpenCV frame):
 //!
 //! 1. **Projector shadows.** The IR projector sits at `(baseline, 0, 0)` in the camera frame.
-//!    A pixel is measurable only where the projector also lights its surface point: a second,
-//!    any-hit cast from the projector to the hit point over every instance, plus a back-face
-//!    test against the projector. This gives the invalid band beside every object on the side
+//!    A pixel is measurable only where the projector also lights its surface point: a second
+//!    visibility pass from the projector (the scene rasterised from there, exact plane depths,
+//!    shadow boundaries within half a pixel), plus a back-face test against the projector. This gives the invalid band beside every object on the side
 //!    away from the projector, `f b (1/z_front - 1/z_back)` pixels wide.
 //! 2. **Lateral noise** (Nguyen, Izadi & Lovell, 3DIMPVT 2012, Eq. 4):
 //!    `sigma_L = 0.8 + 0.035 theta / (pi/2 - theta)` pixels; the pixel reads the surface at a
@@ -27,8 +27,10 @@ use rayon::prelude::*;
 
 use crate::camera::{BeamKind, Camera};
 use crate::error::{RaycastError, Result};
-use crate::geom::{Aabb, Affine, Vec3};
-use crate::scene::{transformed_bounds, Scene, SceneImage};
+use crate::geom::{Affine, Vec3};
+use crate::mesh::TriMesh;
+use crate::raster::{rasterize, Grid};
+use crate::scene::{Scene, SceneImage};
 
 /// Why a pixel has (or has no) depth; `VALID` and `MIXED` carry depth.
 pub mod status {
@@ -111,9 +113,21 @@ impl KinectParams {
         let nonneg = |v: f64| v.is_finite() && v >= 0.0;
         let prob = |v: f64| (0.0..=1.0).contains(&v);
         check(self.baseline.is_finite(), "baseline", "must be finite")?;
-        check(nonneg(self.disparity_step), "disparity_step", "must be >= 0")?;
-        check(nonneg(self.axial_sigma_scale), "axial_sigma_scale", "must be >= 0")?;
-        check(nonneg(self.lateral_sigma_scale), "lateral_sigma_scale", "must be >= 0")?;
+        check(
+            nonneg(self.disparity_step),
+            "disparity_step",
+            "must be >= 0",
+        )?;
+        check(
+            nonneg(self.axial_sigma_scale),
+            "axial_sigma_scale",
+            "must be >= 0",
+        )?;
+        check(
+            nonneg(self.lateral_sigma_scale),
+            "lateral_sigma_scale",
+            "must be >= 0",
+        )?;
         let half_pi = std::f64::consts::FRAC_PI_2;
         check(
             self.grazing_start >= 0.0 && self.grazing_start <= half_pi,
@@ -133,7 +147,11 @@ impl KinectParams {
             "must be in [0, 1 - edge_invalid]",
         )?;
         check(nonneg(self.min_depth), "min_depth", "must be >= 0")?;
-        check(self.max_depth > self.min_depth, "max_depth", "must be > min_depth")?;
+        check(
+            self.max_depth > self.min_depth,
+            "max_depth",
+            "must be > min_depth",
+        )?;
         Ok(())
     }
 
@@ -192,24 +210,6 @@ fn mix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// Whether the segment `o + t d`, `t` in `[0, tmax]`, touches the box (slab test).
-fn segment_hits_box(o: Vec3, d: Vec3, tmax: f64, b: &Aabb) -> bool {
-    let (mut t0, mut t1) = (0.0f64, tmax);
-    for k in 0..3 {
-        let inv = 1.0 / d[k];
-        let (mut a, mut c) = ((b.min[k] - o[k]) * inv, (b.max[k] - o[k]) * inv);
-        if a > c {
-            std::mem::swap(&mut a, &mut c);
-        }
-        t0 = t0.max(a);
-        t1 = t1.min(c);
-        if !(t0 <= t1) {
-            return false;
-        }
-    }
-    true
-}
-
 /// Focal length (full-resolution pixels) and the beam's pixel pitch of a pinhole camera.
 fn pinhole(camera: &Camera) -> Result<(f64, f64)> {
     match camera.kind() {
@@ -221,51 +221,67 @@ fn pinhole(camera: &Camera) -> Result<(f64, f64)> {
     }
 }
 
-/// Which hits of `ideal` the projector at `projector` (camera frame) lights.
+/// Which hits of `ideal` the projector at `(baseline, 0, 0)` (camera frame, same orientation)
+/// lights: the scene is rasterised from the projector on the camera's grid, widened so that it
+/// covers every point the camera can see; a hit is lit when the projector's nearest surface along
+/// its ray through the hit's column is the hit's own plane (1 mm + 0.1 % tolerance) and the
+/// surface faces the projector. Projector and camera are rectified (offset along x only), so a
+/// hit of pixel row `i` lies on projector row `i`; the column is rounded, which places shadow
+/// boundaries within half a pixel.
 fn lit_mask(
     scene: &Scene,
-    camera: &Camera,
+    g: &Grid,
+    dirs: &[Vec3],
     camera_from_instance: &[Affine],
     ideal: &SceneImage,
-    projector: Vec3,
+    baseline: f64,
 ) -> Vec<bool> {
-    let inv: Vec<Affine> = camera_from_instance.iter().map(|p| p.inverse()).collect();
-    let boxes: Vec<Aabb> = (0..scene.len())
-        .map(|k| transformed_bounds(&scene.mesh(k).bounds(), &camera_from_instance[k]))
+    let margin = (g.fx * baseline.abs() / g.near.max(1e-3)).ceil().min(1e5) as usize + 2;
+    let pg = Grid {
+        cols: g.cols + margin,
+        cx: if baseline > 0.0 {
+            g.cx + margin as f64
+        } else {
+            g.cx
+        },
+        ..*g
+    };
+    let meshes: Vec<&TriMesh> = (0..scene.len()).map(|k| scene.mesh(k)).collect();
+    let poses: Vec<Affine> = camera_from_instance
+        .iter()
+        .map(|p| {
+            let mut q = *p;
+            q.m[0][3] -= baseline;
+            q
+        })
         .collect();
-    let dirs = camera.directions();
+    let ids: Vec<i64> = (0..scene.len() as i64).collect();
+    let proj = rasterize(&pg, &meshes, &poses, &ids);
     let mut lit = vec![false; ideal.depth.len()];
-    lit.par_chunks_mut(ideal.cols)
-        .enumerate()
-        .for_each(|(i, row)| {
-            for (j, out) in row.iter_mut().enumerate() {
-                let k = i * ideal.cols + j;
-                if ideal.instance[k] < 0 {
-                    continue;
-                }
-                let d = dirs[k];
-                let t = ideal.range[k];
-                let p = [d[0] * t, d[1] * t, d[2] * t];
-                let v = [p[0] - projector[0], p[1] - projector[1], p[2] - projector[2]];
-                let n = ideal.normal[k];
-                // The normal faces the camera; the projector must be on the same side.
-                if n[0] * v[0] + n[1] * v[1] + n[2] * v[2] >= 0.0 {
-                    continue;
-                }
-                let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-                let u = [v[0] / l, v[1] / l, v[2] / l];
-                let tmax = l - 1e-4 * l.max(1.0);
-                *out = !(0..scene.len()).any(|m| {
-                    segment_hits_box(projector, u, tmax, &boxes[m])
-                        && scene.mesh(m).occluded(
-                            inv[m].point(projector),
-                            inv[m].vector(u),
-                            0.0,
-                            tmax,
-                        )
-                });
+    lit.par_chunks_mut(g.cols).enumerate().for_each(|(i, row)| {
+        for (j, out) in row.iter_mut().enumerate() {
+            let k = i * g.cols + j;
+            if ideal.instance[k] < 0 {
+                continue;
             }
-        });
+            let (d, t, n) = (dirs[k], ideal.range[k], ideal.normal[k]);
+            // The hit in the projector frame.
+            let q = [d[0] * t - baseline, d[1] * t, d[2] * t];
+            let nq = n[0] * q[0] + n[1] * q[1] + n[2] * q[2];
+            if nq >= 0.0 {
+                continue; // the surface faces away from the projector
+            }
+            let col = (pg.fx * q[0] / q[2] + pg.cx).round();
+            if !(col >= 0.0 && col < pg.cols as f64) {
+                continue;
+            }
+            let r = [(col - pg.cx) / pg.fx, (i as f64 - pg.cy) / pg.fy, 1.0];
+            let den = n[0] * r[0] + n[1] * r[1] + n[2] * r[2];
+            let z_plane = if den < 0.0 { nq / den } else { q[2] };
+            let z_seen = proj.depth[i * pg.cols + col as usize];
+            *out = z_seen >= z_plane - (1e-3 + 1e-3 * z_plane);
+        }
+    });
     lit
 }
 
@@ -280,10 +296,19 @@ pub fn kinect_frame(
 ) -> Result<KinectFrame> {
     params.validate()?;
     let (fx, pitch) = pinhole(camera)?;
+    let grid = Grid::of(camera).ok_or_else(|| RaycastError::invalid("camera", "not pinhole"))?;
     let camera_from_instance = scene.camera_poses(world_from_camera, world_from_instance)?;
     let ideal = scene.render_in_camera(camera, &camera_from_instance);
     let lit = if params.shadows {
-        lit_mask(scene, camera, &camera_from_instance, &ideal, [params.baseline, 0.0, 0.0])
+        let dirs = camera.directions();
+        lit_mask(
+            scene,
+            &grid,
+            dirs,
+            &camera_from_instance,
+            &ideal,
+            params.baseline,
+        )
     } else {
         ideal.instance.iter().map(|&m| m >= 0).collect()
     };
@@ -304,7 +329,11 @@ pub fn kinect_frame(
                 let k = i * cols + j;
                 let mut rng = PixelRng::new(seed, k);
                 // 2. lateral noise: read the surface at a shifted sample.
-                let th0 = if ideal.instance[k] >= 0 { theta(k) } else { 0.0 };
+                let th0 = if ideal.instance[k] >= 0 {
+                    theta(k)
+                } else {
+                    0.0
+                };
                 let sl = params.lateral_sigma(th0) / pitch;
                 let (du, dv) = (sl * rng.normal(), sl * rng.normal());
                 let si = ((i as f64 + dv).round().max(0.0) as usize).min(rows - 1);
@@ -325,7 +354,8 @@ pub fn kinect_frame(
                 }
                 // 3. grazing dropouts.
                 let th = theta(s);
-                let p_drop = (th - params.grazing_start) / (params.grazing_end - params.grazing_start);
+                let p_drop =
+                    (th - params.grazing_start) / (params.grazing_end - params.grazing_start);
                 if rng.uniform() < p_drop {
                     stat[j] = status::GRAZING;
                     continue;
@@ -368,13 +398,7 @@ pub fn kinect_frame(
 
 /// The depth of the 8-neighbour of `(i, j)` that differs most from it when some neighbour jumps
 /// by more than `jump * z` (`inf` for a hole: a miss or an unlit point); `None` when smooth.
-fn edge_neighbour(
-    ideal: &SceneImage,
-    lit: &[bool],
-    i: usize,
-    j: usize,
-    jump: f64,
-) -> Option<f64> {
+fn edge_neighbour(ideal: &SceneImage, lit: &[bool], i: usize, j: usize, jump: f64) -> Option<f64> {
     let (rows, cols) = (ideal.rows, ideal.cols);
     let z = ideal.depth[i * cols + j];
     let mut best: Option<f64> = None;

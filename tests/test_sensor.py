@@ -1,0 +1,219 @@
+"""Tests of recon.sensor (scene renderer, structured-light model) and recon.selffilter.
+
+References: PyBullet's TinyRenderer on the real workcell, analytic shadow geometry, Nguyen et
+al.'s sigma (quantised exactly by numerical integration), the renderer's own instance ids as
+the truth of robot pixels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from recon.raycast import Camera, Mesh
+from recon.selffilter import self_filter
+from recon.sensor import STATUS, Scene, SensorModel
+
+F = 580.0
+CAM = Camera(fx=F, fy=F, cx=319.5, cy=239.5, width=640, height=480, near=0.3, far=5.0)
+
+
+def _pose(t=(0.0, 0.0, 0.0), rot=None):
+    out = np.eye(4)
+    if rot is not None:
+        out[:3, :3] = rot
+    out[:3, 3] = t
+    return out
+
+
+def _rot_y(angle):
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _quiet(**kw):
+    """Only projector shadows (and whatever ``kw`` turns back on)."""
+    base = dict(axial_sigma_scale=0.0, lateral_sigma_scale=0.0, disparity_step=0.0,
+                edge_invalid=0.0, edge_mixed=0.0)
+    base.update(kw)
+    return SensorModel("kinect-v1", **base)
+
+
+# ----------------------------------------------------------------------------- synthetic scenes
+@pytest.mark.parametrize("baseline", [0.075, -0.075])
+def test_shadow_band_side_and_width(baseline):
+    wall_z, height = 1.2, 0.2  # box 20 cm deep standing on a wall 1.2 m away
+    scene = Scene([trimesh.creation.box((2.0, 2.0, 0.01)), trimesh.creation.box((0.2,) * 3)],
+                  ["wall", "box"])
+    poses = np.stack([_pose((0, 0, wall_z + 0.005)), _pose((0, 0, wall_z - height / 2))])
+    frame = _quiet(baseline=baseline).capture(scene, CAM, np.eye(4), poses)
+    row = 240
+    box_cols = np.flatnonzero(frame.ideal.instance[row] == 1)
+    left, right = box_cols.min(), box_cols.max()
+    shadow = frame.status[row] == STATUS["shadow"]
+    # Analytic: the band is the disparity difference f b (1/z_front - 1/z_back) pixels wide,
+    # on the side away from the projector.
+    expected = F * abs(baseline) * (1.0 / (wall_z - height) - 1.0 / wall_z)
+    away, toward = (shadow[:left], shadow[right + 1:]) if baseline > 0 else (
+        shadow[right + 1:], shadow[:left])
+    assert abs(away.sum() - expected) <= 2.0
+    assert toward.sum() == 0
+    band = np.flatnonzero(away)
+    assert np.all(np.diff(band) == 1)  # one contiguous band ...
+    assert (band.max() == len(away) - 1) if baseline > 0 else (band.min() == 0)  # at the box
+
+
+@pytest.mark.parametrize("distance", [1.0, 2.0])
+def test_wall_depth_spread_matches_sigma(distance):
+    scene = Scene([trimesh.creation.box((6.0, 6.0, 0.01))])
+    model = SensorModel("kinect-v1", seed=3)
+    frame = model.capture(scene, CAM, np.eye(4), _pose((0, 0, distance + 0.005))[None])
+    patch = frame.depth[190:290, 270:370]
+    assert np.isfinite(patch).mean() > 0.99
+    sigma = float(model.axial_sigma(distance))
+    # Exact std of the disparity-quantised Gaussian, by numerical integration.
+    z = np.linspace(distance - 6 * sigma, distance + 6 * sigma, 200001)
+    w = np.exp(-0.5 * ((z - distance) / sigma) ** 2)
+    fb, step = F * model.baseline, model.disparity_step
+    zq = fb / (np.round(fb / z / step) * step)
+    mean = np.sum(w * zq) / w.sum()
+    expected = math.sqrt(np.sum(w * (zq - mean) ** 2) / w.sum())
+    measured = float(np.std(patch[np.isfinite(patch)]))
+    assert abs(measured / expected - 1.0) < 0.15
+    # Without quantisation the spread is Nguyen's sigma itself.
+    plain = SensorModel("kinect-v1", seed=3, disparity_step=0.0).capture(
+        scene, CAM, np.eye(4), _pose((0, 0, distance + 0.005))[None]).depth[190:290, 270:370]
+    assert abs(np.std(plain) / sigma - 1.0) < 0.15
+
+
+@pytest.mark.parametrize(("incidence_deg", "valid_min", "valid_max"), [(85, 0.0, 0.1),
+                                                                       (30, 0.95, 1.0)])
+def test_grazing_incidence_drops_out(incidence_deg, valid_min, valid_max):
+    plane = trimesh.creation.box((8.0, 8.0, 0.001))
+    pose = _pose((0, 0, 1.0), _rot_y(math.radians(incidence_deg)))
+    frame = SensorModel("kinect-v1", seed=1).capture(Scene([plane]), CAM, np.eye(4), pose[None])
+    patch = frame.ideal.incidence[230:250, 310:330]
+    assert abs(np.degrees(patch.mean()) - incidence_deg) < 2.0
+    valid = frame.valid[230:250, 310:330].mean()
+    assert valid_min <= valid <= valid_max
+
+
+def test_ideal_model_is_exact_and_frames_are_seeded():
+    scene = Scene([trimesh.creation.icosphere(3, radius=0.2)])
+    pose = _pose((0.05, 0, 1.2))[None]
+    ideal = SensorModel("ideal").capture(scene, CAM, np.eye(4), pose)
+    ref = Mesh.from_trimesh(trimesh.creation.icosphere(3, radius=0.2)).render(CAM, pose[0])
+    hit = np.isfinite(ref.depth)
+    np.testing.assert_allclose(ideal.depth[hit], ref.depth[hit], atol=1e-9)
+    model = SensorModel("kinect-v1", seed=7)
+    a, b = (model.capture(scene, CAM, np.eye(4), pose, frame=k).depth for k in (0, 0))
+    c = model.capture(scene, CAM, np.eye(4), pose, frame=1).depth
+    np.testing.assert_array_equal(a, b)
+    assert np.nanmax(np.abs(np.where(np.isfinite(a) & np.isfinite(c), a - c, 0))) > 0
+
+
+def test_bad_input_names_the_argument():
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    scene = Scene([box])
+    with pytest.raises(ValueError, match="ideal, kinect-v1"):
+        SensorModel("kinect-v2")
+    for name in ("axial_sigma_scale", "lateral_sigma_scale"):
+        with pytest.raises(ValueError, match=f"`{name}`"):
+            SensorModel(**{name: -0.1})
+    with pytest.raises(ValueError, match="`edge_invalid`"):
+        SensorModel(edge_invalid=1.5).capture(scene, CAM, np.eye(4), _pose((0, 0, 1))[None])
+    bad = _pose((0, 0, 1))
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match="`world_from_instance`"):
+        SensorModel().capture(scene, CAM, np.eye(4), bad[None])
+    with pytest.raises(ValueError, match="`world_from_camera`"):
+        scene.render(CAM, bad, _pose((0, 0, 1))[None])
+    with pytest.raises(ValueError, match="`world_from_instance`: 2 poses for 1"):
+        scene.render(CAM, np.eye(4), np.stack([np.eye(4)] * 2))
+    with pytest.raises(ValueError, match="`meshes`"):
+        Scene([])
+    with pytest.raises(ValueError, match="`vertices`"):
+        Scene([trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))])
+    with pytest.raises(ValueError, match="`margin`"):
+        self_filter(np.ones((4, 4)), np.ones((4, 4)), margin=-1.0)
+    with pytest.raises(ValueError, match="`robot_depth`"):
+        self_filter(np.ones((4, 4)), np.ones((4, 5)))
+    with pytest.raises(ValueError, match="`camera`"):
+        angular = Camera.angular_grid()
+        SensorModel().capture(scene, angular, np.eye(4), _pose((0, 0, 1))[None])
+
+
+def test_self_filter_keeps_what_is_in_front_of_the_robot():
+    robot = np.full((5, 5), 1.0)
+    measured = np.array([[0.5, 0.99, 1.0, 1.2, np.inf]] * 5)
+    keep = self_filter(measured, robot, margin=0.02, dilation=0)
+    np.testing.assert_array_equal(keep[0], [True, False, False, False, False])
+
+
+# ----------------------------------------------------------------------------- the workcell
+@pytest.fixture(scope="module")
+def workcell_scene():
+    from recon.sim import Workcell
+    from recon.sim.scene import WorkcellScene
+
+    wc = Workcell("003_cracker_box", seed=0)
+    ws = WorkcellScene(wc, max_faces=None)  # the meshes PyBullet draws
+    yield wc, ws
+    ws.close()
+    wc.close()
+
+
+def test_scene_depth_matches_tinyrenderer(workcell_scene):
+    import pybullet as p
+
+    from recon.sim.camera import depth_buffer_to_metres
+
+    wc, ws = workcell_scene
+    intr = wc.camera_intrinsics
+    ours = ws.scene.render(Camera.from_intrinsics(intr), wc.world_from_camera, ws.true_poses())
+    _, _, _, zbuf, _ = p.getCameraImage(intr.width, intr.height, viewMatrix=wc._view,
+                                        projectionMatrix=wc._proj, renderer=p.ER_TINY_RENDERER,
+                                        shadow=0, physicsClientId=wc.client_id)
+    tiny = depth_buffer_to_metres(np.reshape(zbuf, (intr.height, intr.width)), intr)
+    both = np.isfinite(tiny) & np.isfinite(ours.depth)
+    assert both.mean() > 0.5  # robot, table and object fill most of the view
+    close = np.abs(tiny[both] - ours.depth[both]) < 1e-3
+    assert close.mean() >= 0.99
+    robot = np.isin(ours.instance, ws.robot)
+    assert robot.sum() > 10000 and (ours.instance == ws.object).sum() > 1000
+
+
+def _removed_fraction(wc, ws, frame, world_from_camera_believed):
+    from recon.sim.kinematics import ARM_JOINTS
+
+    robot_scene = ws.scene.subset(ws.robot)
+    believed = ws.robot_poses(dict(zip(ARM_JOINTS, wc.measured_q(), strict=True)))
+    cam = Camera.from_intrinsics(wc.camera_intrinsics)
+    robot_depth = robot_scene.render(cam, world_from_camera_believed, believed).depth
+    keep = self_filter(frame.depth, robot_depth, margin=0.03, dilation=2)
+    robot_px = frame.valid & np.isin(frame.instance, ws.robot)
+    other_px = frame.valid & ~np.isin(frame.instance, ws.robot)
+    return 1.0 - (keep & robot_px).sum() / robot_px.sum(), (keep & other_px).sum() / other_px.sum()
+
+
+def test_self_filter_removes_robot_pixels(workcell_scene):
+    from scipy.spatial.transform import Rotation
+
+    wc, ws = workcell_scene
+    cam = Camera.from_intrinsics(wc.camera_intrinsics)
+    frame = SensorModel("kinect-v1", seed=0).capture(ws.scene, cam, wc.world_from_camera,
+                                                     ws.true_poses())
+    removed, kept_other = _removed_fraction(wc, ws, frame, wc.world_from_camera)
+    assert removed >= 0.99
+    assert kept_other >= 0.95
+    # Calibration error of the issue's default size: 5 mm and 0.5 degree.
+    off = np.eye(4)
+    off[:3, :3] = Rotation.from_rotvec(np.radians(0.5) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    off[:3, 3] = [0.003, -0.004, 0.0]
+    removed_off, kept_off = _removed_fraction(wc, ws, frame, wc.world_from_camera @ off)
+    print(f"self-filter: exact removes {removed:.4f} (keeps {kept_other:.4f} of the rest); "
+          f"5 mm / 0.5 deg off removes {removed_off:.4f} (keeps {kept_off:.4f})")
+    assert removed_off < removed
