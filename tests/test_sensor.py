@@ -112,7 +112,8 @@ def test_ideal_model_is_exact_and_frames_are_seeded():
     a, b = (model.capture(scene, CAM, np.eye(4), pose, frame=k).depth for k in (0, 0))
     c = model.capture(scene, CAM, np.eye(4), pose, frame=1).depth
     np.testing.assert_array_equal(a, b)
-    assert np.nanmax(np.abs(np.where(np.isfinite(a) & np.isfinite(c), a - c, 0))) > 0
+    both = np.isfinite(a) & np.isfinite(c)
+    assert np.abs(a[both] - c[both]).max() > 0
 
 
 def test_bad_input_names_the_argument():

@@ -69,7 +69,8 @@ const BANDS: usize = 8;
 struct Placed<'a> {
     mesh: &'a TriMesh,
     verts: Vec<Vec3>,
-    proj: Vec<[f64; 2]>,
+    /// `[u, v, z]` per vertex; `u, v` NaN behind `near`.
+    proj: Vec<[f64; 3]>,
     /// Faces that may cover a pixel centre and their projected row span.
     live: Vec<(u32, f64, f64)>,
     /// Projected row range of the part in front of `near` (conservative), or None.
@@ -82,13 +83,13 @@ fn place<'a>(mesh: &'a TriMesh, camera_from_mesh: &Affine, g: &Grid) -> Placed<'
         .iter()
         .map(|&v| camera_from_mesh.point(v))
         .collect();
-    let proj: Vec<[f64; 2]> = verts
+    let proj: Vec<[f64; 3]> = verts
         .iter()
         .map(|p| {
             if p[2] < g.near {
-                [f64::NAN; 2]
+                [f64::NAN, f64::NAN, p[2]]
             } else {
-                [g.fx * p[0] / p[2] + g.cx, g.fy * p[1] / p[2] + g.cy]
+                [g.fx * p[0] / p[2] + g.cx, g.fy * p[1] / p[2] + g.cy, p[2]]
             }
         })
         .collect();
@@ -106,11 +107,7 @@ fn place<'a>(mesh: &'a TriMesh, camera_from_mesh: &Affine, g: &Grid) -> Placed<'
             proj[f[1] as usize],
             proj[f[2] as usize],
         ];
-        let (z0, z1, z2) = (
-            verts[f[0] as usize][2],
-            verts[f[1] as usize][2],
-            verts[f[2] as usize][2],
-        );
+        let (z0, z1, z2) = (uv[0][2], uv[1][2], uv[2][2]);
         if z0 > g.far && z1 > g.far && z2 > g.far {
             continue;
         }
@@ -215,9 +212,9 @@ impl Band<'_> {
         };
         for i in i0 as usize..=i1 as usize {
             let y = i as f64;
-            // The row's span: intersect the three half-lines in x.
+            // The row's span: intersect the three half-lines in x (small boxes: test directly).
             let (mut lo, mut hi) = (j0, j1);
-            for (a, b) in &edges {
+            for (a, b) in edges.iter().filter(|_| j1 - j0 > 3.0) {
                 let alpha = -s * (b[1] - a[1]);
                 let beta = s * ((b[0] - a[0]) * (y - a[1]) + (b[1] - a[1]) * a[0]);
                 if alpha > 0.0 {
@@ -269,7 +266,8 @@ impl Band<'_> {
             }
             let f = faces[fi as usize];
             let (a, b, c) = (f[0] as usize, f[1] as usize, f[2] as usize);
-            let uv = [placed.proj[a], placed.proj[b], placed.proj[c]];
+            let (pa, pb, pc) = (placed.proj[a], placed.proj[b], placed.proj[c]);
+            let uv = [[pa[0], pa[1]], [pb[0], pb[1]], [pc[0], pc[1]]];
             let all_front = vmin.is_finite();
             let t = [placed.verts[a], placed.verts[b], placed.verts[c]];
             let n = cross(sub(t[1], t[0]), sub(t[2], t[0]));

@@ -45,7 +45,12 @@ fn rasterised_scene_equals_ray_casting() {
     for (k, d) in cam.directions().iter().enumerate() {
         let (tmin, tmax) = cam.t_range(k);
         let mut best: Option<(f64, usize)> = None;
-        for (m, p) in meshes.iter().zip(&poses).enumerate().map(|(i, (m, p))| (i, (m, p))) {
+        for (m, p) in meshes
+            .iter()
+            .zip(&poses)
+            .enumerate()
+            .map(|(i, (m, p))| (i, (m, p)))
+        {
             let inv = p.1.inverse();
             if let Some(h) = p.0.cast(inv.translation(), inv.vector(*d), tmin, tmax) {
                 if best.is_none_or(|(t, _)| h.t < t) {
