@@ -1,6 +1,8 @@
 //! The scene renderer (rasterised for pinhole beams) against per-ray casting with
 //! `TriMesh::cast`, and the structured-light model's shadow geometry.
 
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::Arc;
 
 use raycast::{kinect_frame, status, Affine, Camera, KinectParams, Scene, TriMesh};
@@ -45,14 +47,9 @@ fn rasterised_scene_equals_ray_casting() {
     for (k, d) in cam.directions().iter().enumerate() {
         let (tmin, tmax) = cam.t_range(k);
         let mut best: Option<(f64, usize)> = None;
-        for (m, p) in meshes
-            .iter()
-            .zip(&poses)
-            .enumerate()
-            .map(|(i, (m, p))| (i, (m, p)))
-        {
-            let inv = p.1.inverse();
-            if let Some(h) = p.0.cast(inv.translation(), inv.vector(*d), tmin, tmax) {
+        for (m, (mesh, p)) in meshes.iter().zip(&poses).enumerate() {
+            let inv = p.inverse();
+            if let Some(h) = mesh.cast(inv.translation(), inv.vector(*d), tmin, tmax) {
                 if best.is_none_or(|(t, _)| h.t < t) {
                     best = Some((h.t, m));
                 }
