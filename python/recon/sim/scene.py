@@ -82,7 +82,8 @@ class WorkcellScene:
     workcell : recon.sim.Workcell
     max_faces : int or None
         Decimate robot meshes above this many faces (``None``: the visual meshes as PyBullet
-        draws them; 5000 renders the same depth within a few mm and builds ~10x faster).
+        draws them, 428k faces; 5000 gives 137k faces and renders ~3x faster; its depth error
+        against the full meshes has not been measured yet).
 
     Attributes
     ----------
