@@ -9,6 +9,7 @@ mod errors;
 mod fusion;
 mod gpis;
 mod raycast;
+mod sensor;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -16,5 +17,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     fusion::register(m)?;
     gpis::register(m)?;
     raycast::register(m)?;
+    sensor::register(m)?;
     Ok(())
 }
