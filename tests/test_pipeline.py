@@ -290,3 +290,20 @@ def test_a_planner_from_another_package_is_swept_through_its_entry_point(tmp_pat
     assert metrics["success"], metrics["failure_reason"]
     assert metrics["planner"] == "my-planner" and metrics["entropy_planned"] == 1.5
     assert metrics["n_visible_planned"] == 3
+
+
+@pytest.mark.slow
+def test_realistic_world_with_tracking_end_to_end(tmp_path):
+    """The realistic world (calibration and encoder errors, structured-light depth, the
+    self-filter, a grasp that can slip) with in-hand tracking and TSDF meshing, coarse: the
+    run succeeds, records its world and tracking error, and stays within a stated bound."""
+    config = load_config(preset="coarse", overrides=[
+        "world.preset=realistic", "fusion.pose_source=tracking", "meshing.method=tsdf"])
+    metrics = run_pipeline(config, "006_mustard_bottle", "recon-aware", 0, tmp_path)
+    assert metrics["success"], metrics["failure_reason"]
+    assert metrics["world"] == "realistic" and metrics["camera_error_mm"] > 0.0
+    assert metrics["pose_source"] == "tracking" and metrics["frames_skipped"] >= 0
+    assert np.isfinite(metrics["tracking_error_mean_mm"]) and np.isfinite(metrics["slip_mm"])
+    assert metrics["tracking_error_max_mm"] >= metrics["tracking_error_mean_mm"]
+    # calibration errors move the whole model: the shape-only error stays small
+    assert metrics["aligned_hausdorff_mean_mm"] < 6.0

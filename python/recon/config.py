@@ -45,6 +45,7 @@ from recon.planning.grasp import GraspSettings
 from recon.planning.registry import PlanningSettings, available_planners
 from recon.planning.transition import TransitionSettings
 from recon.reconstruct import FusionSettings, MeshingSettings
+from recon.sensor import SensorModel
 from recon.settings import settings_from_mapping, tree_to_dict
 from recon.sim.assets import PAPER_OBJECTS
 from recon.sim.settings import WorldSettings
@@ -70,6 +71,7 @@ class Config:
     """The whole parameter tree: one section per component (see the module docstring)."""
 
     world: WorldSettings = field(default_factory=WorldSettings)
+    sensor: SensorModel = field(default_factory=SensorModel)
     capture: CaptureSettings = field(default_factory=CaptureSettings)
     perception: PerceptionSettings = field(default_factory=PerceptionSettings)
     gpis: GPISSettings = field(default_factory=GPISSettings)

@@ -79,7 +79,7 @@ WorldFactory = Callable[[str, int, "Config"], Any]
 def _sim_world(object_name: str, seed: int, config: Config) -> Any:
     from recon.sim.adapters import SimWorld
 
-    return SimWorld(object_name, seed, config.world)
+    return SimWorld(object_name, seed, config.world, config.sensor)
 
 
 @dataclass

@@ -96,8 +96,9 @@ class SimCamera:
     """
 
     def __init__(self, workcell: Workcell, truth: SimTruth, encoders: Encoders,
-                 believed_from_true: np.ndarray) -> None:
+                 believed_from_true: np.ndarray, self_filter: Any = None) -> None:
         self._wc = workcell
+        self._self_filter = self_filter
         self._truth = truth
         self._encoders = encoders
         self._world_from_camera: np.ndarray = np.asarray(
@@ -125,7 +126,10 @@ class SimCamera:
         self._truth.world_from_ycb[index] = np.asarray(frame.world_from_object_true).copy()
         self._truth.object_masks[index] = np.asarray(frame.object_mask_true)
         q = self._encoders.read(frame.q)
-        return DepthFrame(rgb=frame.rgb, depth=frame.depth, robot_mask=frame.robot_mask,
+        robot_mask = frame.robot_mask
+        if self._self_filter is not None:  # what a real system does: no simulator mask
+            robot_mask = self._self_filter(frame.depth, q, self.world_from_camera)
+        return DepthFrame(rgb=frame.rgb, depth=frame.depth, robot_mask=robot_mask,
                           world_from_camera=self.world_from_camera, intrinsics=frame.intrinsics,
                           world_from_gripper=np.asarray(self._wc.kin.gripper_pose(q)),
                           q=q, time=float(frame.time), index=index)
@@ -220,7 +224,8 @@ class SimWorld:
     settings : WorldSettings
     """
 
-    def __init__(self, object_name: str, seed: int, settings: WorldSettings | None = None) -> None:
+    def __init__(self, object_name: str, seed: int, settings: WorldSettings | None = None,
+                 sensor: Any = None) -> None:
         s = settings or WorldSettings()
         from .assets import YCB_MASSES_KG
 
@@ -243,11 +248,52 @@ class SimWorld:
         encoders = Encoders(offsets, s.value("encoder_noise_sigma"), rng, kin.lower, kin.upper)
         self.truth.drawn_errors = _drawn_errors(s, believed_from_true, offsets, mass)
         self.robot = SimRobot(self.workcell, self.truth, encoders)
-        self.camera = SimCamera(self.workcell, self.truth, encoders, believed_from_true)
+        filt = self._sensor_and_filter(s, sensor, int(seed))
+        self.camera = SimCamera(self.workcell, self.truth, encoders, believed_from_true, filt)
         self.workspace = _Workspace(self.workcell.table, self.workcell.view_cone)
+
+    def _sensor_and_filter(self, s: WorldSettings, sensor: Any, seed: int) -> Any:
+        """Install the structured-light depth source (``depth_source = "sensor"``) and return
+        the robot self-filter ``(depth, q_believed, world_from_camera_believed) -> mask``
+        (``self_filter``), both on one scene of the workcell's meshes."""
+        import dataclasses
+
+        if s.value("depth_source") != "sensor" and not s.value("self_filter"):
+            return None
+        from recon.raycast import Camera
+        from recon.selffilter import self_filter
+        from recon.sensor import SensorModel
+
+        from .kinematics import ARM_JOINTS, FINGER_JOINTS
+        from .scene import WorkcellScene
+
+        wc = self.workcell
+        self._scene = ws = WorkcellScene(wc, max_faces=5000)
+        cam = Camera.from_intrinsics(wc.camera_intrinsics)
+        if s.value("depth_source") == "sensor":
+            model = sensor if sensor is not None else SensorModel()
+            model = dataclasses.replace(model, seed=int(model.seed) * 1_000_003 + seed)
+            count = iter(range(10**9))
+            wc.depth_renderer = lambda: model.capture(
+                ws.scene, cam, wc.world_from_camera, ws.true_poses(), frame=next(count)).depth
+        if not s.value("self_filter"):
+            return None
+        robot = ws.scene.subset([int(i) for i in ws.robot])
+
+        def mask(depth: np.ndarray, q: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
+            finger = wc.finger_position()
+            joints = {**dict(zip(ARM_JOINTS, q, strict=True)),
+                      FINGER_JOINTS[0]: finger, FINGER_JOINTS[1]: -finger}
+            rendered = robot.render(cam, world_from_camera, ws.robot_poses(joints)).depth
+            return ~self_filter(depth, rendered, margin=s.self_filter_margin)
+
+        return mask
 
     def close(self) -> None:
         """Disconnect the simulator."""
+        scene = getattr(self, "_scene", None)
+        if scene is not None:
+            scene.close()
         self.workcell.close()
 
     def __enter__(self) -> SimWorld:

@@ -44,7 +44,7 @@ def load_visual_mesh(path: str | Path, max_faces: int | None = None) -> trimesh.
     if cached.is_file():
         data = np.load(cached)
         return trimesh.Trimesh(data["vertices"], data["faces"], process=False)
-    mesh = trimesh.load(str(path), force="mesh")
+    mesh: Any = trimesh.load(str(path), force="mesh")
     vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     if max_faces is not None and len(faces) > max_faces:
         import fast_simplification

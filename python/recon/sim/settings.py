@@ -22,10 +22,11 @@ GRASP_MODELS = ("rigid", "friction")
 WORLD_PRESETS: dict[str, dict[str, Any]] = {
     "ideal": {"camera_translation_sigma": 0.0, "camera_rotation_sigma_deg": 0.0,
               "encoder_offset_sigma": 0.0, "encoder_noise_sigma": 0.0, "grasp_model": "rigid",
-              "object_mass": 0.25},
+              "object_mass": 0.25, "depth_source": "pybullet", "self_filter": False},
     "realistic": {"camera_translation_sigma": 0.005, "camera_rotation_sigma_deg": 0.5,
                   "encoder_offset_sigma": 0.003, "encoder_noise_sigma": 0.0005,
-                  "grasp_model": "friction", "object_mass": "ycb"},
+                  "grasp_model": "friction", "object_mass": "ycb", "depth_source": "sensor",
+                  "self_filter": True},
 }
 
 _SCALED = ("camera_translation_sigma", "camera_rotation_sigma_deg", "encoder_offset_sigma",
@@ -56,6 +57,15 @@ class WorldSettings:
     object_mass : float or None, kilograms; the preset's: 0.25 (ideal) or the object's YCB
         mass (realistic, :data:`recon.sim.assets.YCB_MASSES_KG`; 0.25 where not listed)
     joint_speed : float, rad/s, the arm's top joint speed when following trajectories
+    depth_source : {"pybullet", "sensor"} or None
+        Depth frames from PyBullet's TinyRenderer (plus ``depth_noise``; ideal) or from the
+        structured-light model of :mod:`recon.sensor` rendered by our ray caster (``[sensor]``
+        settings; realistic).
+    self_filter : bool or None
+        Robot pixels from a self-filter (the robot rendered at the believed joint angles from
+        the believed camera pose, :mod:`recon.selffilter`; realistic) instead of the
+        simulator's segmentation mask (ideal, a stand-in for the paper's DART tracker).
+    self_filter_margin : float, metres
     """
 
     preset: str = "ideal"
@@ -71,6 +81,9 @@ class WorldSettings:
     grip_force: float = 60.0
     object_mass: float | None = None
     joint_speed: float = 2.4
+    depth_source: str | None = None
+    self_filter: bool | None = None
+    self_filter_margin: float = 0.03
 
     def __post_init__(self) -> None:
         check_choice(self, "preset", tuple(WORLD_PRESETS))
@@ -81,6 +94,9 @@ class WorldSettings:
             check_positive(self, "object_mass")
         if self.grasp_model is not None:
             check_choice(self, "grasp_model", GRASP_MODELS)
+        if self.depth_source is not None:
+            check_choice(self, "depth_source", ("pybullet", "sensor"))
+        check_positive(self, "self_filter_margin")
 
     def value(self, name: str) -> Any:
         """The effective value of a knob: its own, else the preset's (sigmas x error_scale)."""

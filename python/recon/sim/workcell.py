@@ -26,6 +26,7 @@ the whole block x 0.5-0.8, y -0.55-0.05, 5-35 cm above the table inside its view
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pybullet as p
@@ -552,6 +553,10 @@ class Workcell:
         return frames
 
     # ------------------------------------------------------------------ sensing
+    #: optional ``() -> (H, W) depth`` of the current true state (a sensor model); replaces
+    #: TinyRenderer's depth and ``depth_noise`` when set
+    depth_renderer: Any = None
+
     def capture(self) -> Frame:
         """Render one RGB-D frame from the fixed camera (see :class:`Frame`)."""
         intr = self.camera_intrinsics
@@ -570,7 +575,9 @@ class Workcell:
         zbuf = np.asarray(zbuf, dtype=np.float64).reshape(intr.height, intr.width)
         seg = np.asarray(seg).reshape(intr.height, intr.width)
         depth = depth_buffer_to_metres(zbuf, intr)
-        if self.depth_noise:
+        if self.depth_renderer is not None:
+            depth = np.asarray(self.depth_renderer(), dtype=np.float64)
+        elif self.depth_noise:
             depth = add_kinect_noise(depth, self._rng)
         depth[(depth < intr.near) | (depth > intr.far)] = np.inf
         q = self.measured_q()
