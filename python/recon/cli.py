@@ -6,6 +6,8 @@
     recon run --object 003_cracker_box --planner direct --seed 0 --out runs/one
     recon experiment --objects 003_cracker_box 055_baseball --planners recon-aware direct \\
         --seeds 3 --jobs 2 --out runs/sweep       # resumable: rerun the same command
+    recon experiment --backend ray --address auto --out runs/sweep   # on a Ray cluster
+    recon run --record ... ; recon view runs/one [--web]             # a Rerun recording
     recon report --out runs/sweep                # tables and figures of a sweep again
     recon objects [--all]
 
@@ -125,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"{', '.join(BUILTIN_PLANNERS)} or a registered planner")
     run.add_argument("--seed", type=int, default=0, help="scene and planner seed (default 0)")
     run.add_argument("--out", required=True, help="output folder of the run")
+    run.add_argument("--record", action="store_true", help="write a Rerun recording "
+                     "(recording.rrd; needs the viz extra), as --set viz.record=true")
 
     exp = sub.add_parser("experiment", parents=[common],
                          help="sweep objects x planners x seeds (resumable)",
@@ -143,6 +147,26 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--out", required=True, help="sweep folder")
     exp.add_argument("--retry-failed", action="store_true", help="re-run failed runs")
     exp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    exp.add_argument("--backend", choices=("local", "ray"), default="local",
+                     help="local: this machine's process pool (default); ray: one Ray task "
+                     "per run (needs the ray extra; settings in [ray])")
+    exp.add_argument("--address", default=None, metavar="ADDR",
+                     help="Ray cluster: auto, host:port or ray://host:port (default ray.address;"
+                     " empty: start a local Ray on 127.0.0.1)")
+    exp.add_argument("--shared-output", action="store_true",
+                     help="Ray workers write run folders directly (the sweep folder must be "
+                     "on a filesystem every node shares); default: results go back to this "
+                     "driver, which writes them")
+
+    view = sub.add_parser("view", help="open the Rerun viewer on a run's recording",
+                          description="Open the Rerun viewer on RUN_DIR/recording.rrd (made "
+                          "by recon run --record or [viz] record = true). Needs the viz extra.")
+    view.add_argument("run_dir", metavar="RUN_DIR", help="a run folder (or an .rrd file)")
+    view.add_argument("--web", action="store_true", help="serve the web viewer over HTTP "
+                      "instead of opening a window (Ctrl-C stops it)")
+    view.add_argument("--port", type=int, default=0, help="web viewer port (default: free)")
+    view.add_argument("--bind", default="127.0.0.1", help="web viewer address (default "
+                      "127.0.0.1: this machine only; 0.0.0.0 exposes it to the network)")
 
     rep = sub.add_parser("report", help="rewrite the tables and figures of a sweep folder",
                          description="Collect runs/*/metrics.json of a sweep folder and write "
@@ -193,6 +217,44 @@ def _run_one(config: Config, object_name: str, planner: str, seed: int, out: Pat
     return 0 if metrics.get("success") else 1
 
 
+def _with_recording(config: Config) -> Config:
+    from dataclasses import replace
+
+    from recon.viz import import_rerun
+
+    try:
+        import_rerun()
+    except RuntimeError as exc:
+        raise CLIError(str(exc)) from exc
+    return replace(config, viz=replace(config.viz, record=True))
+
+
+def _with_backend(config: Config, args: argparse.Namespace) -> Config:
+    """``config.ray`` with --address and --shared-output applied."""
+    from dataclasses import replace
+
+    changes: dict[str, Any] = {}
+    if args.address is not None:
+        changes["address"] = args.address
+    if args.shared_output:
+        changes["shared_output"] = True
+    if changes and args.backend != "ray":
+        raise CLIError("--address and --shared-output need --backend ray")
+    try:
+        return replace(config, ray=replace(config.ray, **changes)) if changes else config
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
+
+
+def _view(args: argparse.Namespace) -> int:
+    from recon.viz import view
+
+    try:
+        return view(args.run_dir, web=args.web, web_port=args.port, bind=args.bind)
+    except (FileNotFoundError, RuntimeError) as exc:
+        raise CLIError(str(exc)) from exc
+
+
 def main(argv: Sequence[str] | None = None,
          run_fn: Callable[..., dict[str, Any]] | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 1 failed run, 2 usage error).
@@ -223,6 +285,8 @@ def main(argv: Sequence[str] | None = None,
                 print(f"{name:12s} {path}")
             return 0
 
+        if args.command == "view":
+            return _view(args)
         config = _config(args)
         if args.command == "demo":
             _check_objects([args.object])
@@ -233,6 +297,8 @@ def main(argv: Sequence[str] | None = None,
             _check_objects([args.object])
             _check_planners([args.planner])
             out = _writable(args.out)
+            if args.record:
+                config = _with_recording(config)
             return _run_one(config, args.object, args.planner, args.seed, out, run_fn)
         if args.command == "experiment":
             objects = _check_objects(args.objects or list(config.experiment.objects))
@@ -246,9 +312,13 @@ def main(argv: Sequence[str] | None = None,
             out = _writable(args.out)
             from recon.experiment import run_sweep
 
-            res = run_sweep(config, out, objects=objects, planners=planners, seeds=seeds,
-                            jobs=jobs, run_fn=run_fn, retry_failed=args.retry_failed,
-                            progress=not args.no_progress)
+            config = _with_backend(config, args)
+            try:
+                res = run_sweep(config, out, objects=objects, planners=planners, seeds=seeds,
+                                jobs=jobs, run_fn=run_fn, retry_failed=args.retry_failed,
+                                progress=not args.no_progress, backend=args.backend)
+            except (ConnectionError, RuntimeError) as exc:  # Ray missing or not answering
+                raise CLIError(str(exc)) from exc
             n_ok = sum(bool(r.get("success")) for r in res.rows)
             print(f"{len(res.rows)} runs ({len(res.executed)} now, {len(res.skipped)} "
                   f"finished before), {n_ok} successful")

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from recon.artifacts import OutputSettings
+from recon.backends import RaySettings
 from recon.evaluate import EvaluationSettings
 from recon.experiment import ExperimentSettings
 from recon.gpis import GPISSettings
@@ -47,6 +48,7 @@ from recon.reconstruct import FusionSettings, MeshingSettings
 from recon.settings import settings_from_mapping, tree_to_dict
 from recon.sim.assets import PAPER_OBJECTS
 from recon.sim.settings import CaptureSettings, WorldSettings
+from recon.viz import VizSettings
 
 __all__ = [
     "PAPER_OBJECTS",
@@ -82,6 +84,8 @@ class Config:
     evaluation: EvaluationSettings = field(default_factory=EvaluationSettings)
     experiment: ExperimentSettings = field(default_factory=ExperimentSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
+    ray: RaySettings = field(default_factory=RaySettings)
+    viz: VizSettings = field(default_factory=VizSettings)
 
     def planning(self) -> PlanningSettings:
         """The sections a planner reads, bundled for :func:`recon.planning.get_planner`."""

@@ -235,6 +235,7 @@ def run_sweep(
     retry_failed: bool = False,
     progress: bool = True,
     report: bool = True,
+    backend: str = "local",
 ) -> SweepResult:
     """Run (or resume) the sweep objects x planners x seeds into ``out_dir``.
 
@@ -251,6 +252,9 @@ def run_sweep(
     retry_failed : re-run runs recorded as failed
     progress : show a tqdm progress bar
     report : write the tables and figures at the end
+    backend : {"local", "ray"}
+        ``local``: this process or a spawned process pool (``jobs``); ``ray``: one Ray task per
+        run as ``config.ray`` says (:mod:`recon.backends`; ``jobs`` is then unused).
 
     Returns
     -------
@@ -267,6 +271,7 @@ def run_sweep(
         raise ValueError(f"invalid argument `jobs`: must be >= 1, got {jobs}")
     if not objects or not planners or not seed_list:
         raise ValueError("objects, planners and seeds must each hold at least one entry")
+    _check_backend(backend)
     runs_dir = _prepare_sweep_dir(out, config, objects, planners, seed_list)
 
     specs = _specs(objects, planners, seed_list)
@@ -279,7 +284,11 @@ def run_sweep(
                disable=not progress)
     executed: list[RunSpec] = []
     try:
-        if jobs == 1:
+        if backend == "ray":
+            from recon.backends import run_on_ray
+
+            executed += run_on_ray(todo, config, runs_dir, run_fn, bar)
+        elif jobs == 1:
             for spec in todo:
                 bar.set_postfix_str(spec.run_id)
                 execute_run(spec, config, runs_dir, run_fn)
@@ -299,6 +308,13 @@ def run_sweep(
 
         outputs = write_report(rows, out, objects=objects, planners=planners)
     return SweepResult(rows=rows, executed=executed, skipped=skipped, outputs=outputs)
+
+
+def _check_backend(backend: str) -> None:
+    from recon.backends import BACKENDS
+
+    if backend not in BACKENDS:
+        raise ValueError(f"invalid argument `backend`: {backend!r}; valid: {', '.join(BACKENDS)}")
 
 
 def _run_pool(

@@ -407,8 +407,9 @@ def run_pipeline(
     run.metrics.update({key: None for key in REQUIRED_METRIC_KEYS})
     run.metrics.update(object=object_name, planner=planner, seed=int(seed), success=False)
     timings: dict[str, float] = {}
-    stage, start = "setup", time.perf_counter()
+    stage, start, recorder = "setup", time.perf_counter(), None
     try:
+        recorder = _open_recorder(run)
         for stage, fn in stages:
             t0 = time.perf_counter()
             try:
@@ -417,6 +418,7 @@ def run_pipeline(
                 timings[stage] = time.perf_counter() - t0
             if progress is not None:
                 progress(stage, timings[stage])
+            _record(recorder, stage, run)
         run.metrics.update(success=True, failure_reason=None)
     except StageFailure as exc:
         run.metrics["failure_reason"] = f"{stage}: {exc}"
@@ -425,12 +427,36 @@ def run_pipeline(
         (run.out / "traceback.txt").write_text(traceback.format_exc())
     finally:
         _close(run.world)
+        _record(recorder, None, run)
     timings["total"] = time.perf_counter() - start
     run.metrics.update(timings_s=timings, artifacts=run.artifacts,
                        failed_stage=None if run.metrics["success"] else stage)
     write_json_atomic(run.out / "config.json", tree_to_dict(config))
     write_json_atomic(run.out / "metrics.json", run.metrics)
     return jsonable(run.metrics)  # type: ignore[no-any-return]
+
+
+def _open_recorder(run: RunState) -> Any:
+    """A :class:`recon.viz.RunRecorder` writing ``recording.rrd`` if ``[viz] record`` is on."""
+    if not run.config.viz.record:
+        return None
+    from recon.viz import open_recorder
+
+    return open_recorder(run.config, run.out, f"{run.object_name}__{run.planner}__{run.seed}")
+
+
+def _record(recorder: Any, stage: str | None, run: RunState) -> None:
+    """Log ``stage``'s results (``None``: close the recording); a failure is noted, not fatal."""
+    if recorder is None:
+        return
+    try:
+        if stage is None:
+            recorder.close()
+        else:
+            recorder.after_stage(stage, run)
+    except Exception as exc:  # noqa: BLE001 - the recording must not decide the run
+        run.metrics.setdefault("recording_errors", []).append(
+            f"{stage or 'close'}: {type(exc).__name__}: {exc}")
 
 
 def _close(world: Any) -> None:
