@@ -33,7 +33,7 @@ def kill_once_run(config, object_name, planner, seed, out_dir):
 
     run_id = f"{object_name}__{planner}__seed{seed}"
     node = ray.get_runtime_context().get_node_id()
-    with open(os.environ["RECON_TEST_LOG"], "a") as fh:
+    with open(os.environ["RECON_TEST_NODES"], "a") as fh:
         fh.write(f"{run_id} {node} {os.getpid()}\n")
     marker = Path(os.environ["RECON_TEST_MARKER"])
     if run_id == KILLED and not marker.exists():
@@ -141,7 +141,7 @@ def test_two_node_cluster_retries_a_killed_worker_and_loses_nothing(tmp_path):
     require_netns()
     pytest.importorskip("ray")
     log, marker = tmp_path / "log.txt", tmp_path / "marker"
-    env = isolated_env(RECON_TEST_LOG=str(log), RECON_TEST_MARKER=str(marker))
+    env = isolated_env(RECON_TEST_NODES=str(log), RECON_TEST_MARKER=str(marker))
     proc = run_isolated(CLUSTER, str(tmp_path), timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-4000:]
     res = json.loads(proc.stdout.strip().splitlines()[-1])

@@ -4,17 +4,13 @@
 from __future__ import annotations
 
 import json
-import socket
-import subprocess
 import sys
-import time
-import urllib.request
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
+from netns import require_netns, run_isolated
 from test_pipeline import _grasp_plan_stub
 
 from recon.cli import main
@@ -64,16 +60,151 @@ def _recorded_run(out: Path) -> dict:
                         stages=replace_stage(STAGES, "grasp_plan", _grasp_plan_stub))
 
 
+READ_BACK = """
+import json, sys
+from collections import defaultdict
+from pathlib import Path
+import rerun as rr
+from fakes import FakeKinematics
+import test_viz
+
+FakeKinematics.gripper_pose = test_viz._gripper_pose
+out = Path(sys.argv[1])
+metrics = test_viz._recorded_run(out)
+entities, steps, counts, scalars = set(), defaultdict(set), {}, defaultdict(list)
+for chunk in rr.chunk.RrdReader(out / "recording.rrd").stream():
+    batch = chunk.to_record_batch()
+    entities.add(chunk.entity_path)
+    for timeline in ("frame", "cem_iteration"):
+        if timeline in batch.schema.names:
+            steps[f"{chunk.entity_path} {timeline}"] |= set(batch.column(timeline).to_pylist())
+    for column in ("Mesh3D:vertex_positions", "Points3D:positions"):
+        if column in batch.schema.names and chunk.is_static:
+            counts[chunk.entity_path] = len(batch.column(column)[0])
+    if "Scalars:scalars" in batch.schema.names:
+        scalars[chunk.entity_path] += [v[0] for v in batch.column("Scalars:scalars").to_pylist()]
+print(json.dumps({"metrics": metrics, "entities": sorted(entities), "scalars": scalars,
+                  "steps": {k: len(v) for k, v in steps.items()}, "counts": counts}))
+"""
+
+WEB = """
+import json, socket, subprocess, sys, time, urllib.request
+import psutil
+with socket.socket() as s:
+    s.bind(("127.0.0.1", 0)); port = s.getsockname()[1]
+viewer = subprocess.Popen([sys.executable, "-m", "recon.cli", "view", sys.argv[1], "--web",
+                           "--port", str(port)], stdout=subprocess.PIPE, text=True)
+page, deadline = "", time.time() + 60
+try:
+    while time.time() < deadline and not page:
+        try:
+            page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5).read().decode()
+        except OSError:
+            time.sleep(0.5)
+    procs = [viewer.pid, *(c.pid for c in psutil.Process(viewer.pid).children(recursive=True))]
+    listening = sorted({c.laddr.ip for p in procs for c in psutil.Process(p).net_connections()
+                        if c.status == psutil.CONN_LISTEN})
+finally:
+    viewer.terminate()
+    status = viewer.wait(timeout=20)
+print(json.dumps({"page": page[:2000], "listening": listening, "status": status,
+                  "banner": viewer.stdout.read()}))
+"""
+
+
+def _read_back(tmp_path):
+    require_netns()
+    pytest.importorskip("rerun")
+    proc = run_isolated(READ_BACK, str(tmp_path / "run"), timeout=240)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return tmp_path / "run", json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    pytest.importorskip("rerun")
-    from fakes import FakeKinematics
+    return _read_back(tmp_path_factory.mktemp("viz"))
 
-    out = tmp_path_factory.mktemp("viz") / "run"
-    mp = pytest.MonkeyPatch()
-    mp.setattr(FakeKinematics, "gripper_pose", _gripper_pose)
-    try:
-        metrics = _recorded_run(out)
-    finally:
-        mp.undo()
-    return out, metrics
+
+def test_recording_holds_the_runs_entities_and_timelines(recorded):
+    out, res = recorded
+    metrics = res["metrics"]
+    assert metrics["success"], metrics["failure_reason"]
+    assert "recording_errors" not in metrics
+    expected = {"/world/table", "/world/first_view", "/world/object_points",
+                "/world/gpis/surface", "/world/plan/chosen", "/world/plan/planned_visible",
+                "/world/camera", "/world/camera/depth", "/world/camera/rgb", "/world/gripper",
+                "/world/gripper/model", "/world/object_true", "/world/executed_path",
+                "/plan/entropy", "/tracking/error_mm", "/ycb/ground_truth",
+                "/ycb/reconstruction", "/ycb/reconstruction_closed", "/ycb/gpis_surface",
+                "/ycb/fused_points"}
+    expected |= {f"/world/plan/candidates/{i}" for i in range(N_SEEDS)}
+    expected |= {f"/world/plan/elites/{i}" for i in range(N_ELITES)}
+    assert expected <= set(res["entities"])
+    steps = res["steps"]
+    # the fake robot captures the first view, the lifted view and one frame per waypoint
+    n_camera = 2 + 9
+    for entity in ("/world/camera", "/world/camera/depth", "/world/camera/rgb"):
+        assert steps[f"{entity} frame"] == n_camera
+    for entity in ("/world/gripper", "/world/gripper/model", "/tracking/error_mm"):
+        assert steps[f"{entity} frame"] == n_camera - 1  # in the hand: all but the first
+    assert steps["/plan/entropy cem_iteration"] == N_ITERATIONS
+    assert steps["/world/plan/elites/0 cem_iteration"] == N_ITERATIONS
+    assert res["scalars"]["/plan/entropy"] == [10.0, 11.0, 12.0]  # -best of the history
+    # the fake object never slips: believed and true object poses agree at every frame
+    assert max(res["scalars"]["/tracking/error_mm"]) < 1e-6
+
+
+def test_recorded_meshes_match_the_runs_ply_files(recorded):
+    out, res = recorded
+    counts = res["counts"]
+    for entity, ply in (("/ycb/reconstruction", "reconstruction.ply"),
+                        ("/ycb/reconstruction_closed", "reconstruction_closed.ply"),
+                        ("/ycb/gpis_surface", "gpis_surface.ply"),
+                        ("/ycb/fused_points", "fused_points.ply")):
+        loaded = trimesh.load(out / ply, process=False)
+        assert counts[entity] == len(loaded.vertices) > 100, entity
+    assert counts["/world/object_points"] == res["metrics"]["n_segmented_points"]
+
+
+def test_web_viewer_answers_on_localhost_only(recorded):
+    out, _ = recorded
+    proc = run_isolated(WEB, str(out), timeout=120)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert "Rerun" in res["page"] and "<html" in res["page"].lower()
+    assert res["listening"] == ["127.0.0.1"]  # the web server and its gRPC proxy
+    assert "http://127.0.0.1:" in res["banner"]
+
+
+def test_view_without_a_recording_or_without_the_extra_says_what_to_do(tmp_path, capsys,
+                                                                       monkeypatch):
+    assert main(["view", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "no recording.rrd" in err and "recon run --record" in err
+    (tmp_path / "recording.rrd").write_bytes(b"")
+    monkeypatch.setitem(sys.modules, "rerun", None)  # as if the viz extra were absent
+    assert main(["view", str(tmp_path)]) == 2
+    assert 'pip install "recon-trajopt[viz]"' in capsys.readouterr().err
+    status = main(["run", "--object", "003_cracker_box", "--planner", "direct", "--out",
+                   str(tmp_path / "r"), "--record"], run_fn=lambda *a: {"success": True})
+    assert status == 2
+    assert "viz extra" in capsys.readouterr().err
+
+
+def test_recording_is_off_by_default_and_a_failed_recorder_never_fails_the_run(tmp_path):
+    from recon.pipeline import _record
+
+    class Broken:
+        def after_stage(self, stage, run):
+            raise OSError("disk full")
+
+        close = after_stage
+
+    from recon.pipeline import RunState
+
+    run = RunState(load_config(), "x", "direct", 0, tmp_path)
+    _record(Broken(), "gpis", run)
+    _record(Broken(), None, run)
+    assert run.metrics["recording_errors"] == ["gpis: OSError: disk full",
+                                               "close: OSError: disk full"]
+    assert load_config().viz.record is False

@@ -120,29 +120,37 @@ def connect_ray(settings: RaySettings) -> bool:
     if ray.is_initialized():
         return False
     address, timeout = settings.address, settings.connect_timeout_s
-    kwargs: dict[str, Any] = {"log_to_driver": False}
-    if not address:
-        kwargs.update(include_dashboard=False, _node_ip_address="127.0.0.1")
-    elif address != "auto":
-        _check_answers(address, timeout)
+    if address in ("", "auto"):
+        # in the main thread: Ray ties the processes it starts to the starting thread's life
+        # (PR_SET_PDEATHSIG), and "auto" fails at once when no cluster runs on this machine
+        try:
+            if address:
+                ray.init(address="auto", log_to_driver=False)
+            else:
+                ray.init(include_dashboard=False, _node_ip_address="127.0.0.1",
+                         log_to_driver=False)
+        except ConnectionError as exc:
+            raise ConnectionError(f"cannot connect to Ray at 'auto': {exc}") from exc
+        return True
+    _check_answers(address, timeout)
     outcome: dict[str, BaseException] = {}
 
     def init() -> None:
         try:
-            ray.init(address=address or None, **kwargs)
+            ray.init(address=address, log_to_driver=False)
         except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
             outcome["error"] = exc
 
     # ray.init can wait long on something that accepts connections but is no Ray head
     thread = threading.Thread(target=init, daemon=True)
     thread.start()
-    thread.join(timeout if address else max(timeout, 120.0))
+    thread.join(timeout)
     if thread.is_alive():
         raise ConnectionError(f"Ray at {address!r} did not complete the handshake within "
                               f"{timeout:g} s; is it a Ray head (GCS port, default 6379)?")
     if "error" in outcome:
         exc = outcome["error"]
-        raise ConnectionError(f"cannot connect to Ray at {address or 'local'!r}: "
+        raise ConnectionError(f"cannot connect to Ray at {address!r}: "
                               f"{type(exc).__name__}: {exc}") from exc
     return True
 
