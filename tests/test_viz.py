@@ -198,7 +198,8 @@ def test_recording_is_off_by_default_and_a_failed_recorder_never_fails_the_run(t
         def after_stage(self, stage, run):
             raise OSError("disk full")
 
-        close = after_stage
+        def close(self):
+            raise OSError("disk full")
 
     from recon.pipeline import RunState
 

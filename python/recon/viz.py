@@ -31,8 +31,8 @@ Timelines: ``frame`` (index of the camera frame, the capture order) and ``cem_it
 
 from __future__ import annotations
 
+import os
 import socket
-import subprocess
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -41,7 +41,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RECORDING_FILE", "RunRecorder", "VizSettings", "import_rerun", "view"]
+__all__ = ["RECORDING_FILE", "RunRecorder", "VizSettings", "import_rerun", "open_recorder", "view",
+           "view_command"]
 
 #: The recording's file name inside a run folder.
 RECORDING_FILE = "recording.rrd"
@@ -286,7 +287,9 @@ def view_command(run_dir: str | Path, web: bool = False, web_port: int = 0,
             f"no {RECORDING_FILE} in {str(path)!r}; record a run with `recon run --record ...`"
             " or set `[viz] record = true` (--set viz.record=true) for a sweep")
     import_rerun()
-    command = [sys.executable, "-m", "rerun", str(recording)]
+    import rerun_cli
+
+    command = [str(Path(rerun_cli.__file__).parent / "rerun"), str(recording)]
     if web:
         command += ["--web-viewer", "--bind", bind, "--web-viewer-port",
                     str(web_port or _free_port()), "--port", str(_free_port())]
@@ -295,9 +298,10 @@ def view_command(run_dir: str | Path, web: bool = False, web_port: int = 0,
 
 def view(run_dir: str | Path, web: bool = False, web_port: int = 0,
          bind: str = "127.0.0.1") -> int:
-    """Open the Rerun viewer on a run's recording (``recon view``); returns its exit status.
+    """Open the Rerun viewer on a run's recording (``recon view``); does not return.
 
-    ``web`` serves the web viewer on ``bind`` (default 127.0.0.1, localhost only) and
+    The process becomes the Rerun viewer (``exec``), so Ctrl-C and signals reach it directly.
+    ``web`` serves the web viewer on ``bind`` (default 127.0.0.1, this machine only) and
     ``web_port`` (0: a free port) until interrupted.
     """
     command = view_command(run_dir, web, web_port, bind)
@@ -305,13 +309,7 @@ def view(run_dir: str | Path, web: bool = False, web_port: int = 0,
         port = command[command.index("--web-viewer-port") + 1]
         print(f"serving the Rerun web viewer on http://{bind}:{port} (Ctrl-C stops it)",
               flush=True)
-    process = subprocess.Popen(command)
-    try:
-        return process.wait()
-    except KeyboardInterrupt:
-        process.terminate()
-        try:
-            return process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            return process.wait()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(command[0], command)
+    return 1  # pragma: no cover - execv does not return
