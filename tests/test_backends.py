@@ -42,6 +42,14 @@ def kill_once_run(config, object_name, planner, seed, out_dir):
     return fake_run(config, object_name, planner, seed, out_dir)
 
 
+def slow_run(config, object_name, planner, seed, out_dir):
+    """fake_run after 1.5 s (a sweep slow enough to interrupt)."""
+    from test_experiment import fake_run
+
+    time.sleep(1.5)
+    return fake_run(config, object_name, planner, seed, out_dir)
+
+
 def _without_timings(rows):
     return [{k: v for k, v in r.items() if k not in ("timings_s", "run_dir")} for r in rows]
 
@@ -93,7 +101,7 @@ import json, os, signal, sys, threading, time
 from pathlib import Path
 from ray.cluster_utils import Cluster
 from recon.cli import main
-from test_backends import OBJECTS, PLANNERS, kill_once_run
+from test_backends import OBJECTS, PLANNERS, kill_once_run, slow_run
 out = sys.argv[1]
 marker = Path(os.environ["RECON_TEST_MARKER"])
 killed = {}
@@ -127,9 +135,26 @@ try:
     after = {p.parent.name: p.stat().st_mtime_ns
              for p in Path(out, "sweep", "runs").glob("*/metrics.json")}
     shared = main([*argv, "--out", out + "/shared", "--shared-output"], run_fn=kill_once_run)
+    # Ctrl-C once two runs are written: the pending tasks are cancelled, the written runs stay
+    runs = Path(out, "stopped", "runs")
+    def interrupt():
+        while len(list(runs.glob("*/metrics.json"))) < 2:
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)
+    threading.Thread(target=interrupt, daemon=True).start()
+    try:
+        main([*argv, "--out", out + "/stopped"], run_fn=slow_run)
+        interrupted = False
+    except KeyboardInterrupt:
+        interrupted = True
+    stopped = sorted(p.name for p in runs.iterdir())
+    complete = sorted(p.parent.name for p in runs.glob("*/metrics.json"))
+    resumed = main([*argv, "--out", out + "/stopped"], run_fn=slow_run)
 finally:
     cluster.shutdown()
 print(json.dumps({"first": first, "again": again, "shared": shared, "killed": killed,
+                  "interrupted": interrupted, "stopped": stopped, "complete": complete,
+                  "resumed": resumed,
                   "untouched": stamps == after, "t_up": t_up, "t_resume": t_resume}))
 """
 
@@ -137,7 +162,8 @@ print(json.dumps({"first": first, "again": again, "shared": shared, "killed": ki
 def test_two_node_cluster_retries_a_killed_worker_and_loses_nothing(tmp_path):
     """A two-node Ray cluster on loopback; a sweep through ``--address``. One run's worker is
     killed (SIGKILL) mid-task: Ray re-executes it, every run is written exactly once, both
-    nodes ran runs, a second start redoes nothing; then the same with ``--shared-output``."""
+    nodes ran runs, a second start redoes nothing; then the same with ``--shared-output``;
+    then a sweep interrupted (SIGINT, as Ctrl-C) leaves only complete runs and resumes."""
     require_netns()
     pytest.importorskip("ray")
     log, marker = tmp_path / "log.txt", tmp_path / "marker"
@@ -161,6 +187,10 @@ def test_two_node_cluster_retries_a_killed_worker_and_loses_nothing(tmp_path):
         killed = json.loads((runs_dir / KILLED / "metrics.json").read_text())
         assert killed["success"] and killed["hausdorff_mean_mm"] is not None
         assert (tmp_path / folder / "results_runs.csv").read_text().count("\n") == 1 + 8
+    # interrupted: only complete run folders, fewer than all; a restart completes the rest
+    assert res["interrupted"] and res["resumed"] == 0
+    assert res["stopped"] == res["complete"] and 2 <= len(res["complete"]) < 8
+    assert {p.name for p in (tmp_path / "stopped" / "runs").iterdir()} == specs
 
 
 BAD_ADDRESS = """
