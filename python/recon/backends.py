@@ -149,9 +149,9 @@ def connect_ray(settings: RaySettings) -> bool:
         raise ConnectionError(f"Ray at {address!r} did not complete the handshake within "
                               f"{timeout:g} s; is it a Ray head (GCS port, default 6379)?")
     if "error" in outcome:
-        exc = outcome["error"]
+        error = outcome["error"]
         raise ConnectionError(f"cannot connect to Ray at {address!r}: "
-                              f"{type(exc).__name__}: {exc}") from exc
+                              f"{type(error).__name__}: {error}") from error
     return True
 
 
