@@ -18,26 +18,30 @@ there, so a wrong address fails at once with a message instead of hanging.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import socket
 import tempfile
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from recon.records import RunSpec
+from recon.records import RunSpec, failure_metrics, jsonable
 from recon.settings import check_positive
 
 if TYPE_CHECKING:
     from recon.config import Config
-    from recon.experiment import RunFunction
 
-__all__ = ["BACKENDS", "RaySettings", "connect_ray", "run_on_ray"]
+__all__ = ["RaySettings", "connect_ray", "run_on_ray"]
 
-#: Names accepted by ``run_sweep(backend=...)`` and ``recon experiment --backend``.
-BACKENDS: tuple[str, ...] = ("local", "ray")
+#: ``execute(spec, config, runs_dir, run_fn) -> metrics``: one run into ``runs_dir/<run_id>``,
+#: atomically (:func:`recon.experiment.execute_run`).
+Execute = Callable[..., dict[str, Any]]
+#: ``run_fn(config, object_name, planner, seed, out_dir) -> metrics`` (as in recon.experiment).
+RunFunction = Callable[..., dict[str, Any]]
 
 
 @dataclass(frozen=True)
@@ -157,16 +161,16 @@ def connect_ray(settings: RaySettings) -> bool:
 
 # ------------------------------------------------------------------------------- tasks
 def _run_task(spec: RunSpec, config: Config, run_fn: RunFunction | None,
-              shared_runs_dir: str | None) -> tuple[dict[str, Any], dict[str, bytes]]:
+              shared_runs_dir: str | None,
+              execute: Execute) -> tuple[dict[str, Any], dict[str, bytes]]:
     """A run on a worker: metrics and, unless the output is shared, the folder's files."""
-    from recon.experiment import _worker_init, execute_run
-
-    _worker_init()
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     if shared_runs_dir is not None:
-        return execute_run(spec, config, shared_runs_dir, run_fn), {}
+        return execute(spec, config, shared_runs_dir, run_fn), {}
     scratch = Path(tempfile.mkdtemp(prefix="recon-ray-"))
     try:
-        metrics = execute_run(spec, config, scratch, run_fn)
+        metrics = execute(spec, config, scratch, run_fn)
         folder = scratch / spec.run_id
         files = {str(p.relative_to(folder)): p.read_bytes()
                  for p in sorted(folder.rglob("*")) if p.is_file()}
@@ -180,12 +184,13 @@ def _write_run_folder(runs_dir: Path, spec: RunSpec, files: dict[str, bytes]) ->
 
     ``metrics.json`` is written last; a finished folder already in place is kept.
     """
-    from recon.experiment import _make_tmp_dir
-
     final = runs_dir / spec.run_id
     if (final / "metrics.json").exists():
         return
-    tmp = _make_tmp_dir(runs_dir, spec)
+    tmp = Path(tempfile.mkdtemp(dir=runs_dir, prefix=f".tmp-{spec.run_id}-"))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)
     for name in sorted(files, key=lambda n: n == "metrics.json"):
         path = tmp / name
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -201,7 +206,7 @@ def _drop_in_flight(runs_dir: Path, spec: RunSpec) -> None:
 
 
 def run_on_ray(todo: list[RunSpec], config: Config, runs_dir: Path,
-               run_fn: RunFunction | None, bar: Any,
+               run_fn: RunFunction | None, bar: Any, *, execute: Execute,
                settings: RaySettings | None = None) -> list[RunSpec]:
     """Execute ``todo`` as Ray tasks; write each result as it arrives.
 
@@ -212,21 +217,21 @@ def run_on_ray(todo: list[RunSpec], config: Config, runs_dir: Path,
     runs_dir : ``<sweep>/runs``
     run_fn : as for :func:`recon.experiment.run_sweep`; must be importable on the workers
     bar : tqdm progress bar (``update()`` per finished run)
+    execute : :func:`recon.experiment.execute_run` (passed in: this module does not import
+        recon.experiment)
     settings : RaySettings, default ``config.ray``
 
     Returns
     -------
     executed : the runs written (all of ``todo`` unless interrupted)
     """
-    from recon.experiment import _record_lost
-
     s = settings if settings is not None else config.ray  # type: ignore[attr-defined]
     ray = _import_ray()
     started = connect_ray(s)
     task = ray.remote(num_cpus=s.num_cpus, max_retries=s.max_retries)(_run_task)
     shared = str(runs_dir.resolve()) if s.shared_output else None
     config_ref = ray.put(config)
-    refs = {task.remote(spec, config_ref, run_fn, shared): spec for spec in todo}
+    refs = {task.remote(spec, config_ref, run_fn, shared, execute): spec for spec in todo}
     executed: list[RunSpec] = []
     try:
         pending = list(refs)
@@ -237,7 +242,9 @@ def run_on_ray(todo: list[RunSpec], config: Config, runs_dir: Path,
                 _, files = ray.get(done[0])
             except Exception as exc:  # noqa: BLE001 - the worker died max_retries + 1 times
                 _drop_in_flight(runs_dir, spec)
-                _record_lost(runs_dir, spec, exc)
+                lost = failure_metrics(spec, f"worker process failed: {type(exc).__name__}: {exc}")
+                _write_run_folder(runs_dir, spec, {
+                    "metrics.json": json.dumps(jsonable(lost), indent=2).encode()})
             else:
                 if shared is None:
                     _write_run_folder(runs_dir, spec, files)

@@ -87,6 +87,33 @@ def _config(args: argparse.Namespace) -> Config:
         raise CLIError(str(exc)) from exc
 
 
+def _add_ray_options(exp: argparse.ArgumentParser) -> None:
+    """--backend, --address, --shared-output of ``recon experiment``."""
+    exp.add_argument("--backend", choices=("local", "ray"), default="local",
+                     help="local: this machine's process pool (default); ray: one Ray task "
+                     "per run (needs the ray extra; settings in [ray])")
+    exp.add_argument("--address", default=None, metavar="ADDR",
+                     help="Ray cluster: auto, host:port or ray://host:port (default ray.address;"
+                     " empty: start a local Ray on 127.0.0.1)")
+    exp.add_argument("--shared-output", action="store_true",
+                     help="Ray workers write run folders directly (the sweep folder must be "
+                     "on a filesystem every node shares); default: results go back to this "
+                     "driver, which writes them")
+
+
+def _add_view(sub: Any) -> None:
+    """The ``view`` subcommand."""
+    view = sub.add_parser("view", help="open the Rerun viewer on a run's recording",
+                          description="Open the Rerun viewer on RUN_DIR/recording.rrd (made "
+                          "by recon run --record or [viz] record = true). Needs the viz extra.")
+    view.add_argument("run_dir", metavar="RUN_DIR", help="a run folder (or an .rrd file)")
+    view.add_argument("--web", action="store_true", help="serve the web viewer over HTTP "
+                      "instead of opening a window (Ctrl-C stops it)")
+    view.add_argument("--port", type=int, default=0, help="web viewer port (default: free)")
+    view.add_argument("--bind", default="127.0.0.1", help="web viewer address (default "
+                      "127.0.0.1: this machine only; 0.0.0.0 exposes it to the network)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``recon`` (subcommands demo, run, experiment, report, objects)."""
     common = argparse.ArgumentParser(add_help=False)
@@ -147,26 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--out", required=True, help="sweep folder")
     exp.add_argument("--retry-failed", action="store_true", help="re-run failed runs")
     exp.add_argument("--no-progress", action="store_true", help="no progress bar")
-    exp.add_argument("--backend", choices=("local", "ray"), default="local",
-                     help="local: this machine's process pool (default); ray: one Ray task "
-                     "per run (needs the ray extra; settings in [ray])")
-    exp.add_argument("--address", default=None, metavar="ADDR",
-                     help="Ray cluster: auto, host:port or ray://host:port (default ray.address;"
-                     " empty: start a local Ray on 127.0.0.1)")
-    exp.add_argument("--shared-output", action="store_true",
-                     help="Ray workers write run folders directly (the sweep folder must be "
-                     "on a filesystem every node shares); default: results go back to this "
-                     "driver, which writes them")
-
-    view = sub.add_parser("view", help="open the Rerun viewer on a run's recording",
-                          description="Open the Rerun viewer on RUN_DIR/recording.rrd (made "
-                          "by recon run --record or [viz] record = true). Needs the viz extra.")
-    view.add_argument("run_dir", metavar="RUN_DIR", help="a run folder (or an .rrd file)")
-    view.add_argument("--web", action="store_true", help="serve the web viewer over HTTP "
-                      "instead of opening a window (Ctrl-C stops it)")
-    view.add_argument("--port", type=int, default=0, help="web viewer port (default: free)")
-    view.add_argument("--bind", default="127.0.0.1", help="web viewer address (default "
-                      "127.0.0.1: this machine only; 0.0.0.0 exposes it to the network)")
+    _add_ray_options(exp)
+    _add_view(sub)
 
     rep = sub.add_parser("report", help="rewrite the tables and figures of a sweep folder",
                          description="Collect runs/*/metrics.json of a sweep folder and write "

@@ -282,21 +282,8 @@ def run_sweep(
 
     bar = tqdm(total=len(specs), initial=len(skipped), desc="runs", unit="run",
                disable=not progress)
-    executed: list[RunSpec] = []
     try:
-        if backend == "ray":
-            from recon.backends import run_on_ray
-
-            executed += run_on_ray(todo, config, runs_dir, run_fn, bar)
-        elif jobs == 1:
-            for spec in todo:
-                bar.set_postfix_str(spec.run_id)
-                execute_run(spec, config, runs_dir, run_fn)
-                executed.append(spec)
-                bar.update()
-        else:
-            _worker_init()
-            executed += _run_pool(todo, config, runs_dir, run_fn, jobs, bar)
+        executed = _execute(todo, config, runs_dir, run_fn, jobs, bar, backend)
     finally:
         bar.close()
 
@@ -310,11 +297,32 @@ def run_sweep(
     return SweepResult(rows=rows, executed=executed, skipped=skipped, outputs=outputs)
 
 
-def _check_backend(backend: str) -> None:
-    from recon.backends import BACKENDS
+#: Names accepted by ``run_sweep(backend=...)`` and ``recon experiment --backend``.
+BACKENDS: tuple[str, ...] = ("local", "ray")
 
+
+def _check_backend(backend: str) -> None:
     if backend not in BACKENDS:
         raise ValueError(f"invalid argument `backend`: {backend!r}; valid: {', '.join(BACKENDS)}")
+
+
+def _execute(todo: list[RunSpec], config: Config, runs_dir: Path, run_fn: RunFunction | None,
+             jobs: int, bar: Any, backend: str) -> list[RunSpec]:
+    """Execute ``todo`` with ``backend``: in this process, a process pool, or Ray tasks."""
+    if backend == "ray":
+        from recon.backends import run_on_ray
+
+        return run_on_ray(todo, config, runs_dir, run_fn, bar, execute=execute_run)
+    if jobs > 1:
+        _worker_init()
+        return _run_pool(todo, config, runs_dir, run_fn, jobs, bar)
+    executed = []
+    for spec in todo:
+        bar.set_postfix_str(spec.run_id)
+        execute_run(spec, config, runs_dir, run_fn)
+        executed.append(spec)
+        bar.update()
+    return executed
 
 
 def _run_pool(

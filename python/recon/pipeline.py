@@ -253,6 +253,7 @@ def stage_fusion(run: RunState) -> None:
 
     s = run.config.fusion
     clouds, centres = _in_hand_clouds(run)
+    run.data["in_hand_clouds"] = clouds  # per frame, believed gripper frame (the recording)
     n_points = sum(len(c) for c in clouds)
     run.metrics["n_frames"] = int(sum(len(c) > 0 for c in clouds))
     run.metrics["points_per_frame"] = [int(len(c)) for c in clouds]

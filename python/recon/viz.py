@@ -197,11 +197,9 @@ class RunRecorder:
 
     def _frames(self, run: Any) -> None:
         """Every camera frame on the ``frame`` timeline: camera, gripper, model, truth."""
-        from recon.pipeline import _in_hand_clouds
-
         rr, d = self.rr, run.data
         frames = [d["frame_lifted"], *d["frames"][1:]]
-        clouds = _in_hand_clouds(run)[0][:len(frames)]
+        clouds = d["in_hand_clouds"][:len(frames)]  # (the first view, if used, comes last)
         self._mesh("world/gripper/mesh", run.robot.kinematics.gripper_mesh())
         truth_mesh = run.truth.ground_truth_mesh()
         self._mesh("world/object_true/mesh", truth_mesh)
