@@ -279,6 +279,7 @@ def run_sweep(
     progress: bool = True,
     report: bool = True,
     allow_config_change: bool = False,
+    backend: str = "local",
 ) -> SweepResult:
     """Run (or resume) the sweep objects x planners x seeds into ``out_dir``.
 
@@ -298,6 +299,9 @@ def run_sweep(
     allow_config_change : resume a sweep folder whose runs were made with another config
         (otherwise refused with a ValueError naming the differing keys; ``experiment.*`` keys
         such as the object list may always change)
+    backend : {"local", "ray"}
+        ``local``: this process or a spawned process pool (``jobs``); ``ray``: one Ray task per
+        run as ``config.ray`` says (:mod:`recon.backends`; ``jobs`` is then unused).
 
     Returns
     -------
@@ -305,6 +309,7 @@ def run_sweep(
     """
     out = ensure_writable_dir(out_dir)
     objects, planners, seed_list, jobs = _resolve(config, objects, planners, seeds, jobs)
+    _check_backend(backend)
     if not allow_config_change:
         _check_same_config(out, config)
     runs_dir = _prepare_sweep_dir(out, config, objects, planners, seed_list)
@@ -317,17 +322,8 @@ def run_sweep(
 
     bar = tqdm(total=len(specs), initial=len(skipped), desc="runs", unit="run",
                disable=not progress)
-    executed: list[RunSpec] = []
     try:
-        if jobs == 1:
-            for spec in todo:
-                bar.set_postfix_str(spec.run_id)
-                execute_run(spec, config, runs_dir, run_fn)
-                executed.append(spec)
-                bar.update()
-        else:
-            _worker_init()
-            executed += _run_pool(todo, config, runs_dir, run_fn, jobs, bar)
+        executed = _execute(todo, config, runs_dir, run_fn, jobs, bar, backend)
     finally:
         bar.close()
 
@@ -339,6 +335,34 @@ def run_sweep(
 
         outputs = write_report(rows, out, objects=objects, planners=planners)
     return SweepResult(rows=rows, executed=executed, skipped=skipped, outputs=outputs)
+
+
+#: Names accepted by ``run_sweep(backend=...)`` and ``recon experiment --backend``.
+BACKENDS: tuple[str, ...] = ("local", "ray")
+
+
+def _check_backend(backend: str) -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"invalid argument `backend`: {backend!r}; valid: {', '.join(BACKENDS)}")
+
+
+def _execute(todo: list[RunSpec], config: Config, runs_dir: Path, run_fn: RunFunction | None,
+             jobs: int, bar: Any, backend: str) -> list[RunSpec]:
+    """Execute ``todo`` with ``backend``: in this process, a process pool, or Ray tasks."""
+    if backend == "ray":
+        from recon.backends import run_on_ray
+
+        return run_on_ray(todo, config, runs_dir, run_fn, bar, execute=execute_run)
+    if jobs > 1:
+        _worker_init()
+        return _run_pool(todo, config, runs_dir, run_fn, jobs, bar)
+    executed = []
+    for spec in todo:
+        bar.set_postfix_str(spec.run_id)
+        execute_run(spec, config, runs_dir, run_fn)
+        executed.append(spec)
+        bar.update()
+    return executed
 
 
 def _run_pool(

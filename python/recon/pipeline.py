@@ -265,6 +265,7 @@ def _point_fusion(run: RunState) -> None:
 
     s = run.config.fusion
     clouds, centres = _in_hand_clouds(run)
+    run.data["in_hand_clouds"] = clouds  # per frame, believed gripper frame (the recording)
     n_points = sum(len(c) for c in clouds)
     run.metrics["n_frames"] = int(sum(len(c) > 0 for c in clouds))
     run.metrics["points_per_frame"] = [int(len(c)) for c in clouds]
@@ -553,8 +554,9 @@ def run_pipeline(
     run.metrics.update(object=object_name, planner=planner, seed=int(seed), success=False,
                        code_version=code_version(), config_hash=config_hash(tree_to_dict(config)))
     timings: dict[str, float] = {}
-    stage, start = "setup", time.perf_counter()
+    stage, start, recorder = "setup", time.perf_counter(), None
     try:
+        recorder = _open_recorder(run)
         for stage, fn in stages:
             t0 = time.perf_counter()
             try:
@@ -563,6 +565,7 @@ def run_pipeline(
                 timings[stage] = time.perf_counter() - t0
             if progress is not None:
                 progress(stage, timings[stage])
+            _record(recorder, stage, run)
         run.metrics.update(success=True, failure_reason=None)
     except StageFailure as exc:
         run.metrics["failure_reason"] = f"{stage}: {exc}"
@@ -572,6 +575,7 @@ def run_pipeline(
     finally:
         _record_world(run)
         _close(run.world)
+        _record(recorder, None, run)
     timings["total"] = time.perf_counter() - start
     run.metrics.update(timings_s=timings, artifacts=run.artifacts,
                        failed_stage=None if run.metrics["success"] else stage)
@@ -588,6 +592,29 @@ def _record_world(run: RunState) -> None:
     run.metrics.update(getattr(truth, "drawn_errors", {}))
     slip_m, slip_rad = getattr(truth, "slip", (float("nan"), float("nan")))
     run.metrics.update(slip_mm=slip_m * 1e3, slip_deg=float(np.degrees(slip_rad)))
+
+
+def _open_recorder(run: RunState) -> Any:
+    """A :class:`recon.viz.RunRecorder` writing ``recording.rrd`` if ``[viz] record`` is on."""
+    if not run.config.viz.record:
+        return None
+    from recon.viz import open_recorder
+
+    return open_recorder(run.config, run.out, f"{run.object_name}__{run.planner}__{run.seed}")
+
+
+def _record(recorder: Any, stage: str | None, run: RunState) -> None:
+    """Log ``stage``'s results (``None``: close the recording); a failure is noted, not fatal."""
+    if recorder is None:
+        return
+    try:
+        if stage is None:
+            recorder.close()
+        else:
+            recorder.after_stage(stage, run)
+    except Exception as exc:  # noqa: BLE001 - the recording must not decide the run
+        run.metrics.setdefault("recording_errors", []).append(
+            f"{stage or 'close'}: {type(exc).__name__}: {exc}")
 
 
 def _close(world: Any) -> None:
