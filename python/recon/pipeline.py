@@ -332,7 +332,8 @@ def _tsdf_fusion(run: RunState) -> None:
             volume.integrate(depth, f.intrinsics, np.linalg.inv(f.world_from_camera) @ w_o)
         run.metrics["frames_skipped"] = 0
     run.metrics["n_frames"] = int(sum(m.any() for m in masks)) - run.metrics["frames_skipped"]
-    run.data.update(volume=volume, tsdf_frames=frames, world_from_object_est=world_from_object)
+    run.data.update(volume=volume, tsdf_frames=frames,
+                    world_from_object_per_frame=world_from_object)
 
 
 def stage_fusion(run: RunState) -> None:
@@ -416,7 +417,7 @@ def _tracking_metrics(run: RunState, ground_truth: Any) -> None:
     if true_world_from_camera is None:
         return
     frames = run.data.get("tsdf_frames", run.data["frames"])
-    est = run.data.get("world_from_object_est",
+    est = run.data.get("world_from_object_per_frame",
                        [np.asarray(f.world_from_gripper) for f in frames])
     points = trimesh.sample.sample_surface(ground_truth, 500, seed=0)[0]
     est_c = [np.linalg.inv(f.world_from_camera) @ w for f, w in zip(frames, est, strict=True)]
