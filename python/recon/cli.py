@@ -140,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="seeds 0..N-1 (default experiment.seeds = 3)")
     exp.add_argument("--jobs", type=int, default=None, metavar="N",
                      help="worker processes (default experiment.jobs = 1)")
+    exp.add_argument("--run-timeout", type=float, default=None, metavar="SECONDS",
+                     help="kill a run that takes longer and record it as failed with "
+                     "failure_kind 'timeout' (default experiment.run_timeout_s = 600; inf: none)")
     exp.add_argument("--out", required=True, help="sweep folder")
     exp.add_argument("--retry-failed", action="store_true", help="re-run failed runs")
     exp.add_argument("--allow-config-change", action="store_true",
@@ -245,14 +248,20 @@ def main(argv: Sequence[str] | None = None,
                 raise CLIError(f"--seeds must be >= 1, got {seeds}")
             if jobs < 1:
                 raise CLIError(f"--jobs must be >= 1, got {jobs}")
+            timeout = config.experiment.run_timeout_s if args.run_timeout is None else (
+                args.run_timeout)
+            if not timeout > 0:
+                raise CLIError(f"--run-timeout must be > 0 seconds, got {timeout}")
             out = _writable(args.out)
-            from recon.experiment import run_sweep
+            from recon.experiment import OutputWriteError, SweepLockedError, run_sweep
 
             try:
                 res = run_sweep(config, out, objects=objects, planners=planners, seeds=seeds,
                                 jobs=jobs, run_fn=run_fn, retry_failed=args.retry_failed,
-                                progress=not args.no_progress,
+                                progress=not args.no_progress, run_timeout_s=timeout,
                                 allow_config_change=args.allow_config_change)
+            except (SweepLockedError, OutputWriteError) as exc:
+                raise CLIError(str(exc.strerror if isinstance(exc, OSError) else exc)) from exc
             except ValueError as exc:
                 raise CLIError(str(exc)) from exc
             n_ok = sum(bool(r.get("success")) for r in res.rows)

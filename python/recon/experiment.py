@@ -20,22 +20,44 @@ never leaves a half-written run folder behind. A run whose folder has ``metrics.
 skipped on restart; a failed run (exception in the run function, or ``success: false``) is
 recorded with ``success=false`` and ``failure_reason`` and the sweep goes on.
 
+Reliability (issue 16):
+
+* runs execute in reused spawned worker processes (also for ``jobs=1``), so a run that hangs
+  is killed after ``experiment.run_timeout_s`` (``--run-timeout``) and recorded with
+  ``failure_kind = "timeout"``; a worker that dies is replaced and its run retried once;
+* ``out_dir/.sweep.lock`` holds the PID of the sweep writing there: a second sweep on the same
+  folder refuses (:class:`SweepLockedError`); a lock left by a dead (e.g. SIGKILLed) sweep is
+  detected by PID and start time and taken over;
+* a run folder whose ``metrics.json`` is missing, truncated or lacks the run's identity never
+  counts as finished: it is moved to ``runs/.damaged/`` with a warning and the run is redone;
+* results that cannot be written (a full disk) stop the sweep with :class:`OutputWriteError`
+  naming the run; its in-flight folder is removed, so nothing incomplete is counted.
+
+Every failed run has ``failure_kind``: ``"run_failed"`` (the run reported success=false),
+``"exception"``, ``"timeout"``, ``"worker_died"`` or ``"worker_error"``; null on success.
+
 The run function is injectable (``run_fn``); the default is :func:`recon.pipeline.run_pipeline`.
-It must be a picklable module-level function when ``jobs > 1`` (spawned workers import it).
+It must be a picklable module-level function to run in worker processes (spawned workers
+import it); an unpicklable one runs in the driver process with ``jobs=1``, without a timeout.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
+import contextlib
+import errno
 import json
+import math
 import multiprocessing
+import multiprocessing.connection as mp_connection
 import os
+import pickle
 import shutil
+import socket
 import tempfile
 import time
 import traceback
-from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures.process import BrokenProcessPool
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -56,11 +78,14 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ExperimentSettings",
+    "OutputWriteError",
+    "SweepLockedError",
     "SweepResult",
     "collect_results",
     "ensure_writable_dir",
     "execute_run",
     "run_sweep",
+    "sweep_lock",
 ]
 
 RunFunction = Callable[["Config", str, str, int, Path], dict[str, Any]]
@@ -76,15 +101,19 @@ class ExperimentSettings:
     planners : tuple of str, planner names (:func:`recon.planning.available_planners`)
     seeds : int, seeds 0..seeds-1
     jobs : int, worker processes
+    run_timeout_s : float, seconds
+        A run still going after this long is killed and recorded as failed with
+        ``failure_kind = "timeout"`` (a coarse run takes ~80 s on 2 cores); ``inf`` = no limit.
     """
 
     objects: tuple[str, ...] = PAPER_OBJECTS
     planners: tuple[str, ...] = BUILTIN_PLANNERS
     seeds: int = 3
     jobs: int = 1
+    run_timeout_s: float = 600.0
 
     def __post_init__(self) -> None:
-        check_positive(self, "seeds", "jobs")
+        check_positive(self, "seeds", "jobs", "run_timeout_s")
         if not self.objects or not self.planners:
             raise ValueError("invalid setting `objects`/`planners`: must not be empty")
 
@@ -136,6 +165,25 @@ def _default_run_fn() -> RunFunction:
     return run_pipeline
 
 
+class SweepLockedError(RuntimeError):
+    """Another live sweep holds the lock of the sweep folder."""
+
+
+class OutputWriteError(OSError):
+    """A run's results could not be written (e.g. the disk is full): the sweep stops."""
+
+
+#: errno values that mean "no room for the results" (the sweep stops instead of going on).
+_NO_SPACE = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+
+
+def _write_failed(spec: RunSpec, runs_dir: Path, exc: OSError) -> OutputWriteError:
+    return OutputWriteError(
+        exc.errno, f"cannot write the results of run {spec.run_id} under {str(runs_dir)!r}: "
+        f"{exc.strerror or exc}. Nothing of this run was kept; free space and run the same "
+        "command again (finished runs are kept and skipped)")
+
+
 def execute_run(
     spec: RunSpec,
     config: Config,
@@ -145,37 +193,74 @@ def execute_run(
     """Execute one run into a temporary folder, then move it to ``runs_dir/<run_id>``.
 
     Never raises for a failure of the run itself: exceptions become ``success=false`` with
-    the exception as ``failure_reason`` (traceback in ``traceback.txt``).
+    the exception as ``failure_reason`` and ``failure_kind = "exception"`` (traceback in
+    ``traceback.txt``).
 
     Returns
     -------
     metrics : dict, as written to ``metrics.json``
+
+    Raises
+    ------
+    OutputWriteError
+        When the results cannot be written (full disk, quota): the in-flight folder is
+        removed, so nothing incomplete is left that could count as finished.
     """
     runs_dir = Path(runs_dir)
-    final = runs_dir / spec.run_id
     tmp = _make_tmp_dir(runs_dir, spec)
     fn = run_fn if run_fn is not None else _default_run_fn()
     start = time.perf_counter()
     try:
-        raw = fn(config, spec.object_name, spec.planner, spec.seed, tmp)
-        metrics = normalise_metrics(spec, raw)
-    except Exception as exc:  # noqa: BLE001 - a failed run is data, the sweep goes on
-        (tmp / "traceback.txt").write_text(traceback.format_exc())
-        metrics = failure_metrics(spec, f"{type(exc).__name__}: {exc}")
-    metrics.setdefault("timings_s", {})
-    if isinstance(metrics["timings_s"], dict):
-        metrics["timings_s"].setdefault("total", time.perf_counter() - start)
-    write_json_atomic(tmp / "metrics.json", metrics)
+        try:
+            raw = fn(config, spec.object_name, spec.planner, spec.seed, tmp)
+            metrics = normalise_metrics(spec, raw)
+            if not metrics["success"]:
+                metrics.setdefault("failure_kind", "run_failed")
+        except OSError as exc:
+            if exc.errno in _NO_SPACE:
+                raise
+            metrics = _exception_metrics(spec, tmp, exc)
+        except Exception as exc:  # noqa: BLE001 - a failed run is data, the sweep goes on
+            metrics = _exception_metrics(spec, tmp, exc)
+        metrics.setdefault("failure_kind", None)
+        metrics.setdefault("timings_s", {})
+        if isinstance(metrics["timings_s"], dict):
+            metrics["timings_s"].setdefault("total", time.perf_counter() - start)
+        write_json_atomic(tmp / "metrics.json", metrics)
+        return _move_into_place(tmp, runs_dir / spec.run_id, metrics)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OutputWriteError):
+            raise
+        raise _write_failed(spec, runs_dir, exc) from exc
+
+
+def _exception_metrics(spec: RunSpec, tmp: Path, exc: Exception) -> dict[str, Any]:
+    (tmp / "traceback.txt").write_text(traceback.format_exc())
+    return failure_metrics(spec, f"{type(exc).__name__}: {exc}", failure_kind="exception")
+
+
+def _move_into_place(tmp: Path, final: Path, metrics: dict[str, Any]) -> dict[str, Any]:
+    """``os.replace`` the complete run folder ``tmp`` to ``final``."""
     try:
         os.replace(tmp, final)
+        return metrics
     except OSError:
-        if (final / "metrics.json").exists():
-            # another process finished the same run meanwhile (e.g. an orphaned worker of a
-            # killed sweep): keep the finished one
-            shutil.rmtree(tmp, ignore_errors=True)
-            return json.loads((final / "metrics.json").read_text())
-        shutil.rmtree(final, ignore_errors=True)  # a stale folder without metrics.json
-        os.replace(tmp, final)
+        if not final.is_dir():
+            raise
+    old = _read_metrics(final / "metrics.json")
+    if old is not None and old.get("success"):
+        # another process finished the same run meanwhile (e.g. an orphaned worker of a
+        # killed sweep): keep the finished one
+        shutil.rmtree(tmp, ignore_errors=True)
+        return old
+    if old is None:
+        _set_aside(final, "no complete metrics.json")
+    else:  # a failed run retried (--retry-failed): the new record supersedes it
+        superseded = final.with_name(f".old-{final.name}-{os.getpid()}")
+        os.replace(final, superseded)
+        shutil.rmtree(superseded, ignore_errors=True)
+    os.replace(tmp, final)
     return metrics
 
 
@@ -184,15 +269,32 @@ def _worker_init() -> None:
         os.environ.setdefault(var, "1")
 
 
+#: keys a metrics.json must hold to count as a finished run
+_IDENTITY_KEYS = ("object", "planner", "seed", "success")
+
+
+def _read_metrics(path: Path) -> dict[str, Any] | None:
+    """The record at ``path`` if it is complete (valid JSON, identity keys), else None."""
+    try:
+        row = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    if not isinstance(row, dict) or not all(k in row for k in _IDENTITY_KEYS):
+        return None
+    return row
+
+
 def collect_results(out_dir: str | Path) -> list[dict[str, Any]]:
-    """Metrics of every finished run under ``out_dir/runs`` (sorted by object, planner, seed)."""
+    """Metrics of every finished run under ``out_dir/runs`` (sorted by object, planner, seed).
+
+    Unreadable or incomplete ``metrics.json`` files are not finished runs and are left out.
+    """
     rows = []
     for path in sorted((Path(out_dir) / "runs").glob("*/metrics.json")):
         if path.parent.name.startswith("."):
             continue
-        try:
-            row = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
+        row = _read_metrics(path)
+        if row is None:
             continue
         row["run_dir"] = str(path.parent)
         rows.append(row)
@@ -204,16 +306,29 @@ def _specs(objects: Iterable[str], planners: Iterable[str], seeds: Iterable[int]
     return [RunSpec(o, p, int(s)) for o in objects for p in planners for s in seeds]
 
 
+def _set_aside(folder: Path, why: str) -> Path:
+    """Move a damaged run folder to ``runs/.damaged/`` (kept for inspection) and warn."""
+    target_dir = folder.parent / ".damaged"
+    target_dir.mkdir(exist_ok=True)
+    target = target_dir / f"{folder.name}-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
+    os.replace(folder, target)
+    warnings.warn(f"run folder {str(folder)!r} is damaged ({why}): moved to {str(target)!r}; "
+                  "the run will be redone", RuntimeWarning, stacklevel=3)
+    return target
+
+
 def _is_finished(runs_dir: Path, spec: RunSpec, retry_failed: bool) -> bool:
-    path = runs_dir / spec.run_id / "metrics.json"
-    if not path.exists():
+    """Whether ``spec`` has a complete record; a damaged folder is set aside (not finished)."""
+    folder = runs_dir / spec.run_id
+    if not folder.exists():
         return False
-    if not retry_failed:
-        return True
-    try:
-        return bool(json.loads(path.read_text()).get("success"))
-    except (OSError, json.JSONDecodeError):
+    row = _read_metrics(folder / "metrics.json")
+    if row is None:
+        why = ("metrics.json is truncated or unreadable" if (folder / "metrics.json").exists()
+               else "no metrics.json")
+        _set_aside(folder, why)
         return False
+    return bool(row.get("success")) or not retry_failed
 
 
 def _resolve(config: Config, objects: Sequence[str] | None, planners: Sequence[str] | None,
@@ -258,12 +373,79 @@ def _prepare_sweep_dir(out: Path, config: Config, objects: list[str], planners: 
     """Create ``out/runs``, drop runs left in flight by a dead sweep, record the sweep."""
     runs_dir = out / "runs"
     runs_dir.mkdir(exist_ok=True)
-    for stale in runs_dir.glob(".tmp-*"):  # runs in flight when a previous sweep died
-        shutil.rmtree(stale, ignore_errors=True)
+    for pattern in (".tmp-*", ".old-*"):  # in flight / superseded when a sweep died
+        for stale in runs_dir.glob(pattern):
+            shutil.rmtree(stale, ignore_errors=True)
     write_json_atomic(out / "config.json", tree_to_dict(config))
     write_json_atomic(out / "sweep.json", {"objects": objects, "planners": planners,
                                            "seeds": seeds})
     return runs_dir
+
+
+# ------------------------------------------------------------------------- the sweep lock
+LOCK_NAME = ".sweep.lock"
+
+
+def _process_start(pid: int) -> str | None:
+    """Start time of process ``pid`` (Linux /proc; None elsewhere or if it is gone)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
+
+
+def _lock_holder_alive(info: dict[str, Any]) -> bool:
+    pid = info.get("pid")
+    if not isinstance(pid, int) or info.get("host") != socket.gethostname():
+        return isinstance(pid, int)  # another host's lock cannot be checked: respect it
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    start = _process_start(pid)
+    return start is None or info.get("start") in (None, start)  # a reused PID is not alive
+
+
+@contextlib.contextmanager
+def sweep_lock(out: Path) -> Iterator[Path]:
+    """Hold ``out/.sweep.lock`` while a sweep writes to ``out``.
+
+    Raises
+    ------
+    SweepLockedError
+        When a live process (checked by PID and its start time) holds the lock; a lock left by
+        a dead process (e.g. a sweep killed with SIGKILL) is taken over.
+    """
+    path = out / LOCK_NAME
+    me = {"pid": os.getpid(), "host": socket.gethostname(), "start": _process_start(os.getpid()),
+          "started_at": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                info = json.loads(path.read_text())
+            except (OSError, json.JSONDecodeError):
+                info = {}  # a lock truncated by a crash while being written: stale
+            if isinstance(info, dict) and _lock_holder_alive(info):
+                raise SweepLockedError(
+                    f"sweep folder {str(out)!r} is in use by another sweep (pid {info['pid']} on "
+                    f"{info.get('host')}, started {info.get('started_at')}); wait for it to end "
+                    f"or use another --out. If that process is gone, delete {str(path)!r}"
+                ) from None
+            path.unlink(missing_ok=True)  # stale: its process is dead
+            continue
+        with os.fdopen(fd, "w") as fh:
+            json.dump(me, fh)
+        break
+    else:  # pragma: no cover - three racing sweeps
+        raise SweepLockedError(f"could not take the lock {str(path)!r}")
+    try:
+        yield path
+    finally:
+        path.unlink(missing_ok=True)
 
 
 def run_sweep(
@@ -279,6 +461,7 @@ def run_sweep(
     progress: bool = True,
     report: bool = True,
     allow_config_change: bool = False,
+    run_timeout_s: float | None = None,
 ) -> SweepResult:
     """Run (or resume) the sweep objects x planners x seeds into ``out_dir``.
 
@@ -286,127 +469,282 @@ def run_sweep(
     ----------
     config : Config
         Parameters of every run; ``config.experiment`` supplies defaults for the lists below.
-    out_dir : folder of the sweep (created; must be writable)
+    out_dir : folder of the sweep (created; must be writable; locked while the sweep runs)
     objects, planners : names; default ``config.experiment.objects`` / ``.planners``
     seeds : int N (seeds 0..N-1) or explicit seeds; default ``config.experiment.seeds``
-    jobs : worker processes (spawn); 1 runs in this process; default ``config.experiment.jobs``
+    jobs : worker processes (spawn); default ``config.experiment.jobs``
     run_fn : callable (config, object_name, planner, seed, out_dir) -> metrics dict
-        Default :func:`recon.pipeline.run_pipeline`.
+        Default :func:`recon.pipeline.run_pipeline`. Must be picklable (a module-level
+        function) to run in worker processes; otherwise (only with ``jobs=1``) the runs are
+        executed in this process and the timeout cannot be enforced (a warning says so).
     retry_failed : re-run runs recorded as failed
     progress : show a tqdm progress bar
     report : write the tables and figures at the end
     allow_config_change : resume a sweep folder whose runs were made with another config
         (otherwise refused with a ValueError naming the differing keys; ``experiment.*`` keys
         such as the object list may always change)
+    run_timeout_s : seconds, default ``config.experiment.run_timeout_s``
+        A run taking longer is killed and recorded with ``failure_kind = "timeout"``. Runs are
+        executed in (reused) worker processes so they can be killed, also with ``jobs=1``;
+        ``inf`` with ``jobs=1`` runs them in this process.
 
     Returns
     -------
     SweepResult
+
+    Raises
+    ------
+    SweepLockedError
+        Another live sweep is writing to ``out_dir``.
+    OutputWriteError
+        Results could not be written (e.g. a full disk); the runs finished before are kept.
     """
     out = ensure_writable_dir(out_dir)
     objects, planners, seed_list, jobs = _resolve(config, objects, planners, seeds, jobs)
-    if not allow_config_change:
-        _check_same_config(out, config)
-    runs_dir = _prepare_sweep_dir(out, config, objects, planners, seed_list)
+    timeout = float(config.experiment.run_timeout_s if run_timeout_s is None else run_timeout_s)
+    if not timeout > 0:
+        raise ValueError(f"invalid argument `run_timeout_s`: must be > 0, got {timeout}")
+    with sweep_lock(out):
+        if not allow_config_change:
+            _check_same_config(out, config)
+        runs_dir = _prepare_sweep_dir(out, config, objects, planners, seed_list)
+        specs = _specs(objects, planners, seed_list)
+        skipped = [s for s in specs if _is_finished(runs_dir, s, retry_failed)]
+        todo = [s for s in specs if s not in set(skipped)]
+        executed = _execute_all(todo, config, runs_dir, run_fn, jobs, timeout,
+                                total=len(specs), progress=progress)
+        rows = [r for r in collect_results(out) if RunSpec(r["object"], r["planner"],
+                                                          int(r["seed"])) in set(specs)]
+        outputs: dict[str, Path] = {}
+        if report:
+            from recon.report import write_report
 
-    specs = _specs(objects, planners, seed_list)
-    skipped = [s for s in specs if _is_finished(runs_dir, s, retry_failed)]
-    todo = [s for s in specs if s not in set(skipped)]
+            outputs = write_report(rows, out, objects=objects, planners=planners)
+    return SweepResult(rows=rows, executed=executed, skipped=skipped, outputs=outputs)
 
+
+def _in_process(run_fn: RunFunction | None, jobs: int, timeout: float) -> bool:
+    """Whether to run in this process: jobs=1 without a timeout, or an unpicklable run_fn."""
+    if jobs == 1 and math.isinf(timeout):
+        return True
+    try:
+        pickle.dumps(run_fn)
+    except Exception as exc:  # noqa: BLE001 - lambdas, closures, local functions
+        if jobs > 1:
+            raise ValueError(f"invalid argument `run_fn`: must be picklable (a module-level "
+                             f"function) to run in {jobs} worker processes: {exc}") from exc
+        warnings.warn(f"run_fn {run_fn!r} cannot be sent to a worker process ({exc}); running "
+                      "in this process, so run_timeout_s is not enforced", RuntimeWarning,
+                      stacklevel=3)
+        return True
+    return False
+
+
+def _execute_all(todo: list[RunSpec], config: Config, runs_dir: Path,
+                 run_fn: RunFunction | None, jobs: int, timeout: float, *, total: int,
+                 progress: bool) -> list[RunSpec]:
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(specs), initial=len(skipped), desc="runs", unit="run",
+    bar = tqdm(total=total, initial=total - len(todo), desc="runs", unit="run",
                disable=not progress)
-    executed: list[RunSpec] = []
     try:
-        if jobs == 1:
+        if not todo:
+            return []
+        if _in_process(run_fn, jobs, timeout):
+            executed = []
             for spec in todo:
                 bar.set_postfix_str(spec.run_id)
                 execute_run(spec, config, runs_dir, run_fn)
                 executed.append(spec)
                 bar.update()
-        else:
-            _worker_init()
-            executed += _run_pool(todo, config, runs_dir, run_fn, jobs, bar)
+            return executed
+        _worker_init()
+        return _run_workers(todo, config, runs_dir, run_fn, jobs, timeout, bar)
     finally:
         bar.close()
 
-    rows = [r for r in collect_results(out) if RunSpec(r["object"], r["planner"],
-                                                      int(r["seed"])) in set(specs)]
-    outputs: dict[str, Path] = {}
-    if report:
-        from recon.report import write_report
 
-        outputs = write_report(rows, out, objects=objects, planners=planners)
-    return SweepResult(rows=rows, executed=executed, skipped=skipped, outputs=outputs)
+# ------------------------------------------------------------------- killable workers
+def _worker_main(conn: Any, config: Config, runs_dir: Path, run_fn: RunFunction | None) -> None:
+    """A worker process: execute the runs sent over ``conn`` until it closes or sends None."""
+    _worker_init()
+    while True:
+        try:
+            spec = conn.recv()
+        except (EOFError, OSError):  # the driver is gone
+            return
+        if spec is None:
+            return
+        try:
+            conn.send(("started", spec, ""))  # the run's clock starts now, not at spawn
+            execute_run(spec, config, runs_dir, run_fn)
+            conn.send(("done", spec, ""))
+        except OutputWriteError as exc:
+            conn.send(("no_space", spec, str(exc.strerror)))
+        except BaseException as exc:  # noqa: BLE001 - reported to the driver, then go on
+            conn.send(("error", spec, f"{type(exc).__name__}: {exc}"))
 
 
-def _run_pool(
-    todo: list[RunSpec],
-    config: Config,
-    runs_dir: Path,
-    run_fn: RunFunction | None,
-    jobs: int,
-    bar: Any,
-    max_crashes: int = 2,
-) -> list[RunSpec]:
-    """Run ``todo`` in spawned workers; survive worker crashes.
+@dataclass
+class _Slot:
+    """One worker process and the run it is executing (None: idle)."""
 
-    A crashed worker breaks the whole pool (BrokenProcessPool for every pending future). The
-    runs that were in flight are those with a ``.tmp-<run_id>-*`` folder; they are charged one
-    crash and retried, recorded as failed after ``max_crashes``; the runs that had not started
-    are resubmitted to a fresh pool free of charge.
+    process: Any
+    conn: Any
+    spec: RunSpec | None = None
+    #: when the run started (worker's "started"), or was sent while the worker starts up
+    started: float = 0.0
+    running: bool = False
+
+
+def _start_slot(ctx: Any, config: Config, runs_dir: Path, run_fn: RunFunction | None) -> _Slot:
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_worker_main, args=(child, config, runs_dir, run_fn),
+                       name="recon-run-worker")
+    proc.start()
+    child.close()
+    return _Slot(proc, parent)
+
+
+def _kill(slot: _Slot) -> None:
+    if slot.process.is_alive():
+        slot.process.kill()
+    slot.process.join(timeout=10)
+    if not slot.conn.closed:
+        slot.conn.close()
+
+
+def _drop_in_flight(runs_dir: Path, spec: RunSpec) -> bool:
+    """Remove the in-flight folders of ``spec``; whether there were any."""
+    in_flight = list(runs_dir.glob(f".tmp-{spec.run_id}-*"))
+    for tmp in in_flight:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return bool(in_flight)
+
+
+def _run_workers(todo: list[RunSpec], config: Config, runs_dir: Path,
+                 run_fn: RunFunction | None, jobs: int, timeout: float, bar: Any,
+                 max_crashes: int = 2) -> list[RunSpec]:
+    """Run ``todo`` in ``jobs`` reused spawned workers; kill a run that exceeds ``timeout``.
+
+    A worker that dies with a run in flight is replaced; the run is retried and recorded as
+    failed (``failure_kind = "worker_died"``) after ``max_crashes`` deaths. A run past its
+    deadline is killed with its worker and recorded as ``failure_kind = "timeout"``.
     """
     ctx = multiprocessing.get_context("spawn")
-    crashes: dict[RunSpec, int] = {}
-    executed: list[RunSpec] = []
-    pending = list(todo)
-    while pending:
-        broken: list[RunSpec] = []
-        with cf.ProcessPoolExecutor(max_workers=min(jobs, len(pending)), mp_context=ctx,
-                                    initializer=_worker_init) as pool:
-            futures = {pool.submit(execute_run, s, config, runs_dir, run_fn): s for s in pending}
-            for fut in cf.as_completed(futures):
-                spec = futures[fut]
-                try:
-                    fut.result()
-                except BrokenProcessPool:
-                    broken.append(spec)
+    pending, executed, crashes = list(todo), [], {}  # type: ignore[var-annotated]
+    slots: list[_Slot] = []
+    try:
+        while pending or any(s.spec for s in slots):
+            for slot in [s for s in slots if s.spec is None] + [None] * (jobs - len(slots)):
+                if not pending:
+                    break
+                if slot is None:
+                    slot = _start_slot(ctx, config, runs_dir, run_fn)
+                    slots.append(slot)
+                slot.spec, slot.started, slot.running = pending.pop(0), time.monotonic(), False
+                slot.conn.send(slot.spec)
+            busy = [s for s in slots if s.spec is not None]
+            wait_s = max(0.0, min(_deadline(s, timeout) for s in busy) - time.monotonic())
+            mp_connection.wait([s.conn for s in busy] + [s.process.sentinel for s in busy],
+                               timeout=min(wait_s, 3600.0))
+            for slot in slots:
+                spec = slot.spec
+                if spec is None:
                     continue
-                except Exception as exc:  # noqa: BLE001 - e.g. unpicklable run function
-                    _record_lost(runs_dir, spec, exc)
-                executed.append(spec)
-                bar.update()
-        pending = []
-        for spec in sorted(broken):
-            in_flight = list(runs_dir.glob(f".tmp-{spec.run_id}-*"))
-            for tmp in in_flight:
-                shutil.rmtree(tmp, ignore_errors=True)
-            if (runs_dir / spec.run_id / "metrics.json").exists():
-                executed.append(spec)
-                bar.update()
-                continue
-            if in_flight:
-                crashes[spec] = crashes.get(spec, 0) + 1
-                if crashes[spec] >= max_crashes:
-                    _record_lost(runs_dir, spec, RuntimeError(
-                        f"the worker process died {crashes[spec]} times during this run"))
+                outcome = _poll_slot(slot, runs_dir, timeout)
+                if outcome is None:
+                    continue
+                slot.spec = None
+                if outcome == "retry":
+                    crashes[spec] = crashes.get(spec, 0) + 1
+                    if crashes[spec] < max_crashes:
+                        pending.append(spec)
+                    else:
+                        _record_failure(runs_dir, spec, "worker_died", "the worker process "
+                                        f"died {crashes[spec]} times during this run")
+                        outcome = "done"
+                if outcome == "done":
                     executed.append(spec)
                     bar.update()
-                    continue
-            pending.append(spec)
-    return executed
+            for slot in [s for s in slots if s.conn.closed or not s.process.is_alive()]:
+                _kill(slot)  # dead or killed: replaced by the next fill
+                slots.remove(slot)
+        return executed
+    finally:
+        _stop_slots(slots, runs_dir)
 
 
-def _record_lost(runs_dir: Path, spec: RunSpec, exc: BaseException) -> None:
-    """A worker process died with the run in flight: record it as failed."""
+def _poll_slot(slot: _Slot, runs_dir: Path, timeout: float) -> str | None:
+    """What happened to the run of ``slot``: None (still running), "done" or "retry"."""
+    spec = slot.spec
+    assert spec is not None
+    while slot.conn.poll():
+        try:
+            kind, _, message = slot.conn.recv()
+        except (EOFError, OSError):
+            break
+        if kind == "started":
+            slot.started, slot.running = time.monotonic(), True
+            continue
+        if kind == "done":
+            return "done"
+        if kind == "no_space":
+            raise OutputWriteError(errno.ENOSPC, message)
+        if kind == "error":
+            _drop_in_flight(runs_dir, spec)
+            _record_failure(runs_dir, spec, "worker_error", f"worker process failed: {message}")
+            return "done"
+    if not slot.process.is_alive():
+        slot.process.join()
+        _drop_in_flight(runs_dir, spec)
+        if _read_metrics(runs_dir / spec.run_id / "metrics.json") is not None:
+            return "done"  # it died after moving the finished run into place
+        return "retry"
+    if time.monotonic() >= _deadline(slot, timeout):
+        _kill(slot)
+        _drop_in_flight(runs_dir, spec)
+        _record_failure(runs_dir, spec, "timeout", f"timeout: the run took longer than "
+                        f"experiment.run_timeout_s = {timeout:g} s and was killed")
+        return "done"
+    return None
+
+
+#: seconds a new worker may take to start up (spawn, imports) before its first run starts
+WORKER_STARTUP_S = 300.0
+
+
+def _deadline(slot: _Slot, timeout: float) -> float:
+    return slot.started + (timeout if slot.running else max(timeout, WORKER_STARTUP_S))
+
+
+def _stop_slots(slots: list[_Slot], runs_dir: Path) -> None:
+    """Ask idle workers to exit; kill busy ones (an error or Ctrl-C stopped the sweep)."""
+    for slot in slots:
+        if slot.conn.closed:
+            continue
+        if slot.spec is None and slot.process.is_alive():
+            try:
+                slot.conn.send(None)
+            except OSError:
+                pass
+            slot.process.join(timeout=5)
+        _kill(slot)
+        if slot.spec is not None:
+            _drop_in_flight(runs_dir, slot.spec)
+
+
+def _record_failure(runs_dir: Path, spec: RunSpec, kind: str, reason: str) -> None:
+    """Record ``spec`` as failed (``failure_kind = kind``) unless it has a complete record."""
     final = runs_dir / spec.run_id
-    if (final / "metrics.json").exists():
+    if _read_metrics(final / "metrics.json") is not None:
         return
     tmp = _make_tmp_dir(runs_dir, spec)
-    write_json_atomic(
-        tmp / "metrics.json",
-        failure_metrics(spec, f"worker process failed: {type(exc).__name__}: {exc}"),
-    )
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
+    try:
+        write_json_atomic(tmp / "metrics.json", failure_metrics(spec, reason, failure_kind=kind))
+        if final.exists():
+            _set_aside(final, "no complete metrics.json")
+        os.replace(tmp, final)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise _write_failed(spec, runs_dir, exc) from exc
