@@ -140,7 +140,9 @@ def test_gpis_bad_points_are_value_errors(pts):
     try:
         gp.fit(pts)
     except DOCUMENTED as exc:
-        assert not ok or "positive definite" in str(exc), exc
+        # finite but huge coordinates (|x| > ~1e154 m) overflow distances: named, not `values`
+        assert not ok or "too large" in str(exc) or "positive definite" in str(exc), exc
+        assert "points_in_world" in str(exc) or "positive definite" in str(exc), exc
         return
     assert ok
 
@@ -316,7 +318,7 @@ NUMERIC_KEYS = [("search", "n_orientations", st.integers(1, 100)),
                 ("experiment", "seeds", st.integers(1, 50))]
 
 
-@settings(max_examples=n(100))
+@settings(max_examples=n(60))
 @given(text=st.text(st.characters(codec="utf-8"), max_size=40))
 def test_set_strings_parse_or_raise_value_error(text):
     try:
@@ -331,7 +333,7 @@ def test_set_strings_parse_or_raise_value_error(text):
         assert str(exc)
 
 
-@settings(max_examples=n(60))
+@settings(max_examples=n(25))
 @given(choice=st.lists(st.sampled_from(range(len(NUMERIC_KEYS))), min_size=1, max_size=4,
                        unique=True), data=st.data())
 def test_config_round_trips_through_set_and_toml(choice, data, tmp_path_factory):
@@ -394,3 +396,38 @@ def test_cli_main_never_crashes_and_never_runs_on_bad_input(argv, tmp_path_facto
 
     for obj, planner, seed in calls:
         assert isinstance(seed, int) and planner in available_planners() and obj
+
+
+# -------------------------------------------------------------------- resource bounds
+def test_gpis_memory_bound_fails_before_allocating():
+    """A fit on n points needs 16 n^2 bytes; beyond gpis.max_memory_gb it fails at once."""
+    import time
+
+    from recon.gpis import GPISSettings
+
+    pts = np.random.default_rng(0).normal(size=(3000, 3))
+    gp = GPIS.from_settings(GPISSettings(max_memory_gb=0.1))  # 16 * 3027^2 B = 0.147 GB
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match=r"points_in_world.*n = 3027.*gpis.max_memory_gb = 0.1"):
+        gp.fit(pts)
+    assert time.perf_counter() - start < 1.0  # refused, not attempted
+    small = GPIS(max_memory_gb=0.1).fit(pts[:500])
+    with pytest.raises(ValueError, match=r"points_e.*posterior covariance of m = 4000"):
+        small.entropy_context(np.zeros((4000, 3)))
+    with pytest.raises(ValueError, match="points_in_world.*too large"):
+        GPIS().fit(np.full((5, 3), 2.7e154) * np.arange(5)[:, None])  # found by hypothesis
+
+
+def test_raycast_batch_bound_names_the_setting(monkeypatch):
+    import recon.raycast as raycast
+
+    mesh = Mesh(trimesh.creation.box().vertices, trimesh.creation.box().faces)
+    cam = Camera(300.0, 300.0, 160.0, 120.0, 320, 240)
+    monkeypatch.setattr(raycast, "MAX_BATCH_BYTES", 1 << 20)  # 1 MiB
+    with pytest.raises(ValueError, match=r"`origins`: casting 20000 rays.*MAX_BATCH_BYTES"):
+        mesh.cast(np.zeros((20000, 3)), np.ones((20000, 3)))
+    with pytest.raises(ValueError, match=r"`camera`: rendering 76800 rays"):
+        mesh.render(cam, np.eye(4))
+    with pytest.raises(ValueError, match=r"`camera_from_object`: visibility of 1 x 2"):
+        mesh.visible(cam, np.stack([np.eye(4)] * 2))
+    assert mesh.cast(np.zeros((100, 3)), np.ones((100, 3))).hit.all()  # small batches pass

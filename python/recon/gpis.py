@@ -73,6 +73,9 @@ class GPISSettings:
         Marching-cubes grid spacing of the estimated surface S_e.
     fit_voxel : float, metres
         The segmented cloud is voxel-downsampled to this before fitting (exact GP: O(n^3)).
+    max_memory_gb : float, gigabytes
+        Bound on the memory one GPIS operation may need (``16 n^2`` bytes for a fit on ``n``
+        points); a larger request fails at once with a ValueError naming this setting.
     """
 
     kernel: str = "se"
@@ -82,12 +85,13 @@ class GPISSettings:
     prior_mean: str = "zero"
     surface_resolution: float = 0.005
     fit_voxel: float = 0.01
+    max_memory_gb: float = 8.0
 
     def __post_init__(self) -> None:
         check_choice(self, "kernel", KERNELS)
         check_choice(self, "prior_mean", PRIOR_MEANS)
         check_positive(self, "length_scale", "variance", "noise", "surface_resolution",
-                       "fit_voxel")
+                       "fit_voxel", "max_memory_gb")
 
 
 def _core() -> Any:
@@ -239,6 +243,7 @@ class GPIS:
         prior_mean: str = "zero",
         augment: bool = True,
         exterior_margin: float = 0.05,
+        max_memory_gb: float = 8.0,
     ) -> None:
         if kernel not in KERNELS:
             raise invalid("kernel", f"must be one of {KERNELS}, got {kernel!r}")
@@ -251,6 +256,7 @@ class GPIS:
         self.prior_mean = prior_mean
         self.augment = bool(augment)
         self.exterior_margin = _positive("exterior_margin", exterior_margin)
+        self.max_memory_gb = _positive("max_memory_gb", max_memory_gb)
         self._model: Any = None
         self._prior: dict[str, np.ndarray] | None = None
         self._surface_cache: Any = None
@@ -263,7 +269,7 @@ class GPIS:
     def from_settings(cls, settings: GPISSettings) -> GPIS:
         """An unfitted GPIS with the kernel, hyperparameters and prior mean of ``settings``."""
         return cls(settings.kernel, settings.length_scale, settings.variance, settings.noise,
-                   prior_mean=settings.prior_mean)
+                   prior_mean=settings.prior_mean, max_memory_gb=settings.max_memory_gb)
 
     # ------------------------------------------------------------------ fitting
     def fit(
@@ -324,7 +330,17 @@ class GPIS:
         d_out, _ = tree.query(outer)
         x = np.concatenate([pts, inner, outer])
         y = np.concatenate([np.zeros(len(pts)), -np.asarray(d_in), np.asarray(d_out)])
+        if not np.isfinite(y).all():  # squared distances overflow beyond ~1e154 m
+            raise invalid("points_in_world", "coordinates too large: distances between the "
+                          f"points overflow (largest |x| = {np.abs(pts).max():.3g} m)")
         return np.ascontiguousarray(x), y
+
+    def _check_memory(self, n_bytes: float, what: str, argument: str) -> None:
+        """Fail before allocating when ``what`` needs more than ``max_memory_gb``."""
+        if n_bytes > self.max_memory_gb * 1e9:
+            raise invalid(argument, f"{what} needs {n_bytes / 1e9:.3g} GB, more than the bound "
+                          f"gpis.max_memory_gb = {self.max_memory_gb:g} GB; use fewer points "
+                          "(e.g. a coarser gpis.fit_voxel) or raise gpis.max_memory_gb")
 
     def _fit_prior(self, pts: np.ndarray) -> dict[str, np.ndarray] | None:
         if self.prior_mean == "zero":
@@ -341,6 +357,9 @@ class GPIS:
 
     def _fit_arrays(self, surface: np.ndarray, x: np.ndarray, y: np.ndarray,
                     hyper: tuple[float, float, float]) -> None:
+        n = len(x)
+        self._check_memory(16.0 * n * n, f"a GPIS of n = {n} training points (K and its "
+                           "Cholesky factor, 16 n^2 bytes)", "points_in_world")
         prior = self._prior or {}
         self._model = _core().GpModel.fit(
             x,
@@ -408,7 +427,14 @@ class GPIS:
         """(m, m) float64: posterior covariance at ``points`` (m, 3), with ``noise`` on the
         diagonal if ``add_noise`` (Eq. 18)."""
         model = self._require_fit()
-        return np.asarray(model.posterior_covariance(_as_points("points", points), add_noise))
+        pts = _as_points("points", points)
+        self._check_covariance_memory(len(pts), "points")
+        return np.asarray(model.posterior_covariance(pts, add_noise))
+
+    def _check_covariance_memory(self, m: int, argument: str) -> None:
+        n = int(self._require_fit().n)
+        self._check_memory(8.0 * (n * m + 2.0 * m * m), f"the posterior covariance of m = {m} "
+                           f"points given n = {n} (8 (n m + 2 m^2) bytes)", argument)
 
     # -------------------------------------------------------------- likelihood
     def log_marginal_likelihood(self) -> float:
@@ -629,6 +655,7 @@ class GPIS:
         pts = _as_points("points_c", points_c, min_rows=0)
         if len(pts) == 0:
             return 0.0
+        self._check_covariance_memory(len(pts), "points_c")
         return float(model.conditional_entropy(pts))
 
     def entropy_context(self, points_e: npt.ArrayLike) -> EntropyContext:
@@ -642,6 +669,7 @@ class GPIS:
         """
         model = self._require_fit()
         pts = _as_points("points_e", points_e)
+        self._check_covariance_memory(len(pts), "points_e")
         return EntropyContext(model.entropy_context(pts), pts)
 
     # --------------------------------------------------------------- save/load

@@ -36,6 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 from recon import _core
 
 __all__ = [
+    "MAX_BATCH_BYTES",
     "Camera",
     "DepthRender",
     "Mesh",
@@ -43,6 +44,18 @@ __all__ = [
     "Visibility",
     "render",
 ]
+
+
+#: Bound on the output one batched call may allocate (bytes): a larger request fails at once
+#: with a ValueError naming this setting (``recon.raycast.MAX_BATCH_BYTES = ...`` to change).
+MAX_BATCH_BYTES: int = 4 * 2**30
+
+
+def _check_batch(n_bytes: float, what: str, argument: str) -> None:
+    if n_bytes > MAX_BATCH_BYTES:
+        raise ValueError(f"invalid argument `{argument}`: {what} needs {n_bytes / 2**30:.3g} GiB, "
+                         f"more than recon.raycast.MAX_BATCH_BYTES = {MAX_BATCH_BYTES / 2**30:g} "
+                         "GiB; split the batch or raise the bound")
 
 
 def _array(x: ArrayLike, name: str, dtype: type, shape: tuple[int | None, ...]) -> NDArray[Any]:
@@ -409,6 +422,7 @@ class Mesh:
             ``barycentric (r, 2)``.
         """
         o, d = self._rays(origins, directions, float(min_distance), float(max_distance))
+        _check_batch(80.0 * len(o), f"casting {len(o)} rays (80 bytes of hits each)", "origins")
         dist, face, point, normal, bary = self._core.cast(o, d, float(min_distance),
                                                           float(max_distance))
         return RayHits(dist, face, point, normal, bary)
@@ -503,6 +517,9 @@ class Mesh:
             pts = _finite(_array(points, "points", np.float64, (None, 3)), "points")
             if len(pts) == 0:
                 raise ValueError("invalid argument `points`: empty point set")
+        per_ray = 32.0 if keep_points else 8.0  # worst case: every ray sees the surface
+        _check_batch(per_ray * n_t * n_m * camera.n_rays, f"visibility of {n_t} x {n_m} "
+                     f"waypoints x {camera.n_rays} rays", "camera_from_object")
         raw = _core.ray_visible(self._core, camera._core, poses, n_t, occ_meshes, occ_poses,
                                 pts, bool(footprint), bool(keep_points))
         return Visibility(raw, n_t, n_m)
@@ -546,6 +563,8 @@ def render(camera: Camera, scene: Sequence[tuple[Mesh, ArrayLike]],
         poses.append(_pose(pose, "camera_from_mesh"))
     if not meshes:
         raise ValueError("invalid argument `scene`: no meshes")
+    _check_batch(32.0 * camera.n_rays, f"rendering {camera.n_rays} rays (32 bytes each)",
+                 "camera")
     depth, rng, face, mesh_id = _core.ray_render(camera._core, meshes, np.stack(poses),
                                                  bool(footprint))
     return DepthRender(depth, rng, face, mesh_id)
