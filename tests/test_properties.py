@@ -15,7 +15,7 @@ import os
 import numpy as np
 import pytest
 import trimesh
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -57,7 +57,7 @@ def lattice_points(draw, min_size=1, max_size=40):
     """Points on a coarse lattice (many duplicates, collinear and coplanar sets)."""
     scale, offset = draw(SCALES), draw(OFFSETS)
     ijk = draw(hnp.arrays(np.int64, st.tuples(st.integers(min_size, max_size), st.just(3)),
-                          elements=st.integers(-3, 3)))
+                          elements=st.integers(-3, 3), fill=st.nothing()))
     return offset + scale * ijk.astype(np.float64), scale
 
 
@@ -66,7 +66,7 @@ def meshes(draw):
     """Random triangle soups over lattice vertices; faces may repeat an index (zero area)."""
     pts, scale = draw(lattice_points(3, 20))
     faces = draw(hnp.arrays(np.int64, st.tuples(st.integers(1, 20), st.just(3)),
-                            elements=st.integers(0, len(pts) - 1)))
+                            elements=st.integers(0, len(pts) - 1), fill=st.nothing()))
     return pts, faces, scale
 
 
@@ -96,6 +96,7 @@ def test_gpis_regression_is_bounded(data, values, kernel, length_scale, noise):
     try:
         gp.fit(pts, values=y)
     except DOCUMENTED:
+        event("regression: not positive definite")
         assert kernel == "thin_plate"  # SE and Matern + noise are always positive definite
         return
     q = pts[: min(len(pts), 10)] + 0.3 * length_scale
@@ -118,8 +119,10 @@ def test_gpis_surface_and_entropy(data, prior):
     gp.fit(pts)
     try:
         mesh = gp.surface(resolution=max(scale, 0.01))
-    except DOCUMENTED:
+    except DOCUMENTED as exc:
+        event(f"surface: {type(exc).__name__}")
         return
+    event("surface: mesh")
     assert np.isfinite(mesh.vertices).all() and (mesh.vertex_attributes["variance"] >= 0).all()
     k = min(len(mesh.vertices), 12)
     sub = mesh.vertices[:k]
@@ -157,8 +160,11 @@ def test_cast_hits_lie_on_their_faces(m, data):
     try:
         mesh = Mesh(v, f)
     except ValueError as exc:  # all faces degenerate
+        event("cast: mesh rejected (all faces degenerate)")
         assert "degenerate" in str(exc) or "faces" in str(exc)
         return
+    event(f"cast: {mesh.n_degenerate} degenerate face(s)" if mesh.n_degenerate
+          else "cast: no degenerate face")
     r = data.draw(st.integers(1, 30))
     centre = v.mean(axis=0)
     o = centre + scale * data.draw(hnp.arrays(np.float64, (r, 3), elements=st.floats(-4, 4)))
@@ -243,8 +249,10 @@ def test_segmentation_returns_a_subset_or_a_value_error(data, n_table, n_obj, no
     try:
         seg = segment_object(pts, seed=0)
     except ValueError as exc:
+        event("segmentation: ValueError")
         assert str(exc)
         return
+    event("segmentation: object found")
     idx = seg.object_indices
     assert len(idx) > 0 and len(np.unique(idx)) == len(idx)
     assert ((idx >= 0) & (idx < len(pts))).all()
@@ -275,8 +283,10 @@ def test_fusion_of_views_of_a_sphere(data, n_frames, icp):
     try:
         fused = fuse_clouds(clouds, np.array(centres), settings_)
     except ValueError as exc:
+        event("fusion: ValueError")
         assert str(exc)
         return
+    event("fusion: fused")
     pts, nrm = fused.points_in_object, fused.normals_in_object
     assert np.isfinite(pts).all() and pts.shape == nrm.shape
     if len(pts):
@@ -318,18 +328,33 @@ NUMERIC_KEYS = [("search", "n_orientations", st.integers(1, 100)),
                 ("experiment", "seeds", st.integers(1, 50))]
 
 
-@settings(max_examples=n(60))
-@given(text=st.text(st.characters(codec="utf-8"), max_size=40))
+SET_KEYS = st.sampled_from(["search.n_samples", "gpis.length_scale", "fusion.voxel_size",
+                            "experiment.planners", "experiment.run_timeout_s", "world.gui",
+                            "planner.n_o", "planner.eta", "gpis.lenght_scale", "nosuch.key",
+                            "gpis", "a.b.c", ".x", "search."])
+SET_VALUES = st.one_of(st.sampled_from(["3", "-1", "0", "1e400", "nan", "inf", "true", "[1, 2]",
+                                        '"direct"', "direct", "[\"direct\", \"x\"]", "",
+                                        "0.01", "1_000", "{a = 1}", "'x'"]),
+                       st.text(max_size=12))
+
+
+@settings(max_examples=n(80))
+@given(text=st.one_of(st.text(st.characters(codec="utf-8"), max_size=40),
+                      st.builds(lambda k, v, sp: f"{k}{sp}={sp}{v}", SET_KEYS, SET_VALUES,
+                                st.sampled_from(["", " "]))))
 def test_set_strings_parse_or_raise_value_error(text):
     try:
         section, key, _ = parse_override(text)
     except ValueError as exc:
+        event("--set: malformed")
         assert "override" in str(exc)
         return
     assert section and key and "=" in text
     try:
         apply_overrides(Config(), [text])
+        event("--set: applied")
     except ValueError as exc:
+        event("--set: unknown key or bad value")
         assert str(exc)
 
 
@@ -367,8 +392,20 @@ def test_cli_arguments_parse_or_exit_2(argv, capsys):
     assert args.command in ("run", "experiment", "demo", "report", "objects")
 
 
-@settings(max_examples=n(60))
-@given(argv=st.lists(st.one_of(ARGV_WORDS, st.text(max_size=6)), max_size=7))
+STRUCTURED_ARGV = st.builds(
+    lambda cmd, opts: [cmd, *[w for pair in opts for w in pair]],
+    st.sampled_from(["run", "demo", "experiment", "report"]),
+    st.lists(st.tuples(st.sampled_from(["--object", "--objects", "--planner", "--planners",
+                                        "--seed", "--seeds", "--out", "--set", "--preset",
+                                        "--run-timeout"]),
+                       st.one_of(ARGV_WORDS, st.sampled_from(["055_baseball", "recon-aware",
+                                                              "2", "1e9", "paper"]))),
+             max_size=5))
+
+
+@settings(max_examples=n(80))
+@given(argv=st.one_of(st.lists(st.one_of(ARGV_WORDS, st.text(max_size=6)), max_size=7),
+                      STRUCTURED_ARGV))
 def test_cli_main_never_crashes_and_never_runs_on_bad_input(argv, tmp_path_factory):
     """main() returns 0/1/2 or exits 0/2; a recording run function sees only valid input."""
     calls = []
@@ -387,10 +424,12 @@ def test_cli_main_never_crashes_and_never_runs_on_bad_input(argv, tmp_path_facto
     try:
         status = main(argv, run_fn=run)
     except SystemExit as exc:
+        event(f"main: SystemExit({exc.code})")
         assert exc.code in (0, 2)
         return
     finally:
         os.chdir(here)
+    event(f"main: returned {status}, {len(calls)} run(s)")
     assert status in (0, 1, 2)
     from recon.planning import available_planners
 

@@ -9,7 +9,7 @@
 use gpis_core::{EntropyContext, Gp, GpisError, Kernel, KernelKind, PriorMean};
 use proptest::prelude::*;
 
-const CASES: u32 = 64;
+const CASES: u32 = 128;
 const LN_2PI_E: f64 = 2.837_877_066_409_345_3;
 
 #[derive(Debug, Clone)]
@@ -53,7 +53,15 @@ fn case_strategy() -> impl Strategy<Value = Case> {
         })
         .prop_map(|(kind, length_scale, variance, noise, x, y, q)| {
             let y = y[..x.len()].to_vec();
-            Case { kind, length_scale, variance, noise, x, y, q }
+            Case {
+                kind,
+                length_scale,
+                variance,
+                noise,
+                x,
+                y,
+                q,
+            }
         })
 }
 

@@ -10,7 +10,7 @@
 use proptest::prelude::*;
 use raycast::{render, visible, Affine, Camera, Occluder, Target, TriMesh, VisibilityOptions};
 
-const CASES: u32 = 96;
+const CASES: u32 = 256;
 
 fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
@@ -30,7 +30,13 @@ fn norm(a: [f64; 3]) -> f64 {
 }
 
 /// Möller–Trumbore on one triangle, unit direction; (t, u, v) without any acceleration.
-fn brute(o: [f64; 3], d: [f64; 3], a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> Option<(f64, f64, f64)> {
+fn brute(
+    o: [f64; 3],
+    d: [f64; 3],
+    a: [f64; 3],
+    b: [f64; 3],
+    c: [f64; 3],
+) -> Option<(f64, f64, f64)> {
     let e1 = sub(b, a);
     let e2 = sub(c, a);
     let p = cross(d, e2);
