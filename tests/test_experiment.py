@@ -23,6 +23,8 @@ from recon.report import render_mesh, summarise
 
 OBJECTS = ["003_cracker_box", "055_baseball"]
 PLANNERS = ["recon-aware", "rotate-180", "direct"]
+#: no run timeout: jobs=1 sweeps run in this process (the worker path: test_reliability.py)
+INF = float("inf")
 RADIUS = {"recon-aware": 0.04, "rotate-180": 0.05, "direct": 0.06}
 
 
@@ -83,7 +85,8 @@ def _finished(out: Path) -> set[str]:
 def test_sweep_in_process_writes_runs_tables_and_figures(tmp_path):
     config = apply_overrides(Config(), ["search.n_orientations=7"])
     res = run_sweep(config, tmp_path, objects=OBJECTS + ["bad_object"], planners=PLANNERS,
-                    seeds=2, jobs=1, run_fn=fake_run, progress=False)
+                    seeds=2, jobs=1, run_fn=fake_run, progress=False,
+                    run_timeout_s=INF)
     assert len(res.rows) == 3 * 3 * 2 and len(res.executed) == 18 and not res.skipped
     for row in res.rows:
         assert set(REQUIRED_METRIC_KEYS) <= set(row)
@@ -131,18 +134,19 @@ def test_rerun_skips_finished_and_retry_failed_redoes_failures(tmp_path, monkeyp
     monkeypatch.setenv("RECON_TEST_LOG", str(log))
     kw = dict(objects=["003_cracker_box"], planners=PLANNERS, seeds=2, run_fn=fake_run,
               progress=False, report=False)
-    run_sweep(Config(), tmp_path / "out", jobs=1, **kw)
+    run_sweep(Config(), tmp_path / "out", jobs=1, run_timeout_s=INF, **kw)
     assert len(log.read_text().split()) == 6
-    res = run_sweep(Config(), tmp_path / "out", jobs=1, **kw)
+    res = run_sweep(Config(), tmp_path / "out", jobs=1, run_timeout_s=INF, **kw)
     assert len(log.read_text().split()) == 6 and len(res.skipped) == 6 and not res.executed
-    res = run_sweep(Config(), tmp_path / "out", jobs=1, retry_failed=True, **kw)
+    res = run_sweep(Config(), tmp_path / "out", jobs=1, retry_failed=True, run_timeout_s=INF,
+                    **kw)
     assert [s.run_id for s in res.executed] == ["003_cracker_box__direct__seed1"]
 
 
 def test_sweep_with_worker_processes_matches_in_process(tmp_path):
     kw = dict(objects=OBJECTS, planners=PLANNERS, seeds=2, run_fn=fake_run, progress=False,
               report=False)
-    a = run_sweep(Config(), tmp_path / "a", jobs=1, **kw).rows
+    a = run_sweep(Config(), tmp_path / "a", jobs=1, run_timeout_s=INF, **kw).rows
     b = run_sweep(Config(), tmp_path / "b", jobs=2, **kw).rows
     strip = [{k: v for k, v in r.items() if k not in ("run_dir", "timings_s")} for r in a]
     assert strip == [{k: v for k, v in r.items() if k not in ("run_dir", "timings_s")}
@@ -201,6 +205,7 @@ def test_killed_sweep_resumes_without_redoing_or_losing_runs(tmp_path):
     os.environ["RECON_TEST_LOG"] = str(log)
     try:
         res = run_sweep(Config(), out, objects=OBJECTS, planners=PLANNERS, seeds=2, jobs=1,
+                        run_timeout_s=INF,
                         run_fn=fake_run, progress=False)
     finally:
         del os.environ["RECON_TEST_LOG"]
@@ -238,14 +243,15 @@ def test_summarise_and_render_mesh():
 def test_resuming_with_another_config_is_refused_naming_the_keys(tmp_path):
     kw = dict(objects=["003_cracker_box"], planners=["direct"], seeds=1, run_fn=fake_run,
               progress=False, report=False)
-    run_sweep(Config(), tmp_path, jobs=1, **kw)
+    run_sweep(Config(), tmp_path, jobs=1, run_timeout_s=INF, **kw)
     changed = apply_overrides(Config(), ["gpis.noise=0.2", "search.n_samples=9"])
     with pytest.raises(ValueError, match=r"differing keys: gpis\.noise, search\.n_samples"):
-        run_sweep(changed, tmp_path, jobs=1, **kw)
+        run_sweep(changed, tmp_path, jobs=1, run_timeout_s=INF, **kw)
     # the object list may grow; an explicit flag allows a changed config
     more = apply_overrides(Config(), ["experiment.seeds=2"])
-    assert len(run_sweep(more, tmp_path, jobs=1, **{**kw, "seeds": 2}).executed) == 1
-    res = run_sweep(changed, tmp_path, jobs=1, allow_config_change=True,
+    res = run_sweep(more, tmp_path, jobs=1, run_timeout_s=INF, **{**kw, "seeds": 2})
+    assert len(res.executed) == 1
+    res = run_sweep(changed, tmp_path, jobs=1, allow_config_change=True, run_timeout_s=INF,
                     **{**kw, "seeds": 3})
     assert len(res.executed) == 1
 
