@@ -318,6 +318,7 @@ def _comparable(rows):
             for r in rows}
 
 
+@pytest.mark.slow  # 4 fake-world pipeline runs + 3 worker spawns: ~100 s at load 12
 def test_same_spec_same_metrics_at_jobs_1_and_2_fresh_and_reused_workers(tmp_path):
     """jobs=1: seed 1 runs in the worker reused after seed 0; jobs=2: each run in a fresh
     worker. Identical metrics but for the timings. (Vertex sampling in the evaluation: MeshLab's
