@@ -667,8 +667,11 @@ def _run_workers(todo: list[RunSpec], config: Config, runs_dir: Path,
                 if outcome == "done":
                     executed.append(spec)
                     bar.update()
-            for slot in [s for s in slots if s.conn.closed or not s.process.is_alive()]:
-                _kill(slot)  # dead or killed: replaced by the next fill
+            # idle and dead or killed: replaced by the next fill (a busy slot that died just now
+            # keeps its run until _poll_slot has seen it, else the run would be lost)
+            for slot in [s for s in slots if s.spec is None and (
+                    s.conn.closed or not s.process.is_alive())]:
+                _kill(slot)
                 slots.remove(slot)
         return executed
     finally:

@@ -164,7 +164,7 @@ proptest! {
                 let [a, b, c] = tri.map(|i| verts[i as usize]);
                 let area = norm(cross(sub(b, a), sub(c, a)));
                 let longest = norm(sub(b, a)).max(norm(sub(c, a))).max(norm(sub(c, b)));
-                if !(area > 1e-9 * longest * longest) {
+                if area.is_nan() || area <= 1e-9 * longest * longest {
                     continue; // degenerate: never hit by contract
                 }
                 if let Some((t, u, w)) = brute(orig, dir, a, b, c) {
