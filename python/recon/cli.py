@@ -171,6 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="seeds 0..N-1 (default experiment.seeds = 3)")
     exp.add_argument("--jobs", type=int, default=None, metavar="N",
                      help="worker processes (default experiment.jobs = 1)")
+    exp.add_argument("--run-timeout", type=float, default=None, metavar="SECONDS",
+                     help="kill a run that takes longer and record it as failed with "
+                     "failure_kind 'timeout' (default experiment.run_timeout_s = 600; inf: none)")
     exp.add_argument("--out", required=True, help="sweep folder")
     exp.add_argument("--retry-failed", action="store_true", help="re-run failed runs")
     exp.add_argument("--allow-config-change", action="store_true",
@@ -266,6 +269,64 @@ def _view(args: argparse.Namespace) -> int:
         raise CLIError(str(exc)) from exc
 
 
+def _report(args: argparse.Namespace) -> int:
+    """``recon report``: tables and figures of a sweep folder again."""
+    from recon.experiment import collect_results
+    from recon.report import write_report
+
+    out = Path(args.out)
+    rows = collect_results(out)
+    if not rows:
+        raise CLIError(f"no finished runs under {str(out / 'runs')!r}")
+    sweep_file = out / "sweep.json"
+    objects = planners = None
+    if sweep_file.exists():
+        saved = json.loads(sweep_file.read_text())
+        objects, planners = saved.get("objects"), saved.get("planners")
+    for name, path in write_report(rows, _writable(args.out), objects, planners).items():
+        print(f"{name:12s} {path}")
+    return 0
+
+
+def _experiment(args: argparse.Namespace, config: Config,
+                run_fn: Callable[..., dict[str, Any]] | None) -> int:
+    """``recon experiment``: run or resume a sweep."""
+    objects = _check_objects(args.objects or list(config.experiment.objects))
+    planners = _check_planners(args.planners or list(config.experiment.planners))
+    seeds = config.experiment.seeds if args.seeds is None else args.seeds
+    jobs = config.experiment.jobs if args.jobs is None else args.jobs
+    if seeds < 1:
+        raise CLIError(f"--seeds must be >= 1, got {seeds}")
+    if jobs < 1:
+        raise CLIError(f"--jobs must be >= 1, got {jobs}")
+    timeout = config.experiment.run_timeout_s if args.run_timeout is None else (
+        args.run_timeout)
+    if not timeout > 0:
+        raise CLIError(f"--run-timeout must be > 0 seconds, got {timeout}")
+    out = _writable(args.out)
+    from recon.experiment import OutputWriteError, SweepLockedError, run_sweep
+
+    config = _with_backend(config, args)
+    try:
+        res = run_sweep(config, out, objects=objects, planners=planners, seeds=seeds,
+                        jobs=jobs, run_fn=run_fn, retry_failed=args.retry_failed,
+                        progress=not args.no_progress, backend=args.backend,
+                        run_timeout_s=timeout,
+                        allow_config_change=args.allow_config_change)
+    except (SweepLockedError, OutputWriteError) as exc:
+        raise CLIError(str(exc.strerror if isinstance(exc, OSError) else exc)) from exc
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
+    except (ConnectionError, RuntimeError) as exc:  # Ray missing or not answering
+        raise CLIError(str(exc)) from exc
+    n_ok = sum(bool(r.get("success")) for r in res.rows)
+    print(f"{len(res.rows)} runs ({len(res.executed)} now, {len(res.skipped)} "
+          f"finished before), {n_ok} successful")
+    for name, path in res.outputs.items():
+        print(f"{name:12s} {path}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None,
          run_fn: Callable[..., dict[str, Any]] | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 1 failed run, 2 usage error).
@@ -280,22 +341,7 @@ def main(argv: Sequence[str] | None = None,
             print("\n".join(names))
             return 0
         if args.command == "report":
-            from recon.experiment import collect_results
-            from recon.report import write_report
-
-            out = Path(args.out)
-            rows = collect_results(out)
-            if not rows:
-                raise CLIError(f"no finished runs under {str(out / 'runs')!r}")
-            sweep_file = out / "sweep.json"
-            objects = planners = None
-            if sweep_file.exists():
-                saved = json.loads(sweep_file.read_text())
-                objects, planners = saved.get("objects"), saved.get("planners")
-            for name, path in write_report(rows, _writable(args.out), objects, planners).items():
-                print(f"{name:12s} {path}")
-            return 0
-
+            return _report(args)
         if args.command == "view":
             return _view(args)
         config = _config(args)
@@ -312,33 +358,7 @@ def main(argv: Sequence[str] | None = None,
                 config = _with_recording(config)
             return _run_one(config, args.object, args.planner, args.seed, out, run_fn)
         if args.command == "experiment":
-            objects = _check_objects(args.objects or list(config.experiment.objects))
-            planners = _check_planners(args.planners or list(config.experiment.planners))
-            seeds = config.experiment.seeds if args.seeds is None else args.seeds
-            jobs = config.experiment.jobs if args.jobs is None else args.jobs
-            if seeds < 1:
-                raise CLIError(f"--seeds must be >= 1, got {seeds}")
-            if jobs < 1:
-                raise CLIError(f"--jobs must be >= 1, got {jobs}")
-            out = _writable(args.out)
-            from recon.experiment import run_sweep
-
-            config = _with_backend(config, args)
-            try:
-                res = run_sweep(config, out, objects=objects, planners=planners, seeds=seeds,
-                                jobs=jobs, run_fn=run_fn, retry_failed=args.retry_failed,
-                                progress=not args.no_progress, backend=args.backend,
-                                allow_config_change=args.allow_config_change)
-            except ValueError as exc:
-                raise CLIError(str(exc)) from exc
-            except (ConnectionError, RuntimeError) as exc:  # Ray missing or not answering
-                raise CLIError(str(exc)) from exc
-            n_ok = sum(bool(r.get("success")) for r in res.rows)
-            print(f"{len(res.rows)} runs ({len(res.executed)} now, {len(res.skipped)} "
-                  f"finished before), {n_ok} successful")
-            for name, path in res.outputs.items():
-                print(f"{name:12s} {path}")
-            return 0
+            return _experiment(args, config, run_fn)
     except CLIError as exc:
         print(f"recon: error: {exc}", file=sys.stderr)
         return 2
