@@ -294,9 +294,9 @@ def test_a_planner_from_another_package_is_swept_through_its_entry_point(tmp_pat
 
 @pytest.mark.slow
 def test_realistic_world_with_tracking_end_to_end(tmp_path):
-    """The realistic world (calibration and encoder errors, structured-light depth, the
-    self-filter, a grasp that can slip) with in-hand tracking and TSDF meshing, coarse: the
-    run succeeds, records its world and tracking error, and stays within a stated bound."""
+    """The realistic world (calibration and encoder errors, a grasp that can slip) with
+    in-hand tracking and TSDF meshing, coarse: the run succeeds, records its world and
+    tracking error, and stays within a stated bound."""
     config = load_config(preset="coarse", overrides=[
         "world.preset=realistic", "fusion.pose_source=tracking", "meshing.method=tsdf"])
     metrics = run_pipeline(config, "006_mustard_bottle", "recon-aware", 0, tmp_path)
@@ -307,3 +307,4 @@ def test_realistic_world_with_tracking_end_to_end(tmp_path):
     assert metrics["tracking_error_max_mm"] >= metrics["tracking_error_mean_mm"]
     # calibration errors move the whole model: the shape-only error stays small
     assert metrics["aligned_hausdorff_mean_mm"] < 6.0
+    assert metrics["tracking_error_max_mm"] < 20.0
