@@ -337,13 +337,9 @@ def test_same_spec_same_metrics_at_jobs_1_and_2_fresh_and_reused_workers(tmp_pat
         assert a.read_bytes() == b.read_bytes(), name
 
 
-@pytest.mark.xfail(strict=True, reason="pymeshlab's get_hausdorff_distance samples faces with "
-                   "a process-global RNG and takes no seed: a second evaluation in the same "
-                   "process draws other samples (fake-world run: hausdorff_mean 1.347 vs "
-                   "1.280 mm, closed completeness 0.689 vs 0.714). Fix in recon.evaluate: "
-                   "draw the samples with a seeded trimesh.sample.sample_surface and give "
-                   "MeshLab a vertex-only mesh with samplevert=True")
 def test_face_sampled_metrics_repeat_within_a_process():
+    """The surface samples are seeded (MeshLab's own face sampler uses a process-global
+    generator): two evaluations in one process agree exactly."""
     import trimesh
 
     from recon.evaluate import EvaluationSettings, evaluate_reconstruction

@@ -33,6 +33,9 @@ import trimesh
 
 from recon.settings import check_choice, check_positive
 
+#: Seed of the surface samples (metrics are reproducible run to run and within a process).
+_SAMPLE_SEED = 20170710
+
 __all__ = [
     "EvaluationSettings",
     "align_to_ground_truth",
@@ -101,7 +104,7 @@ def directional_distances(
     n_samples : int
         Number of samples (face sampling); with vertex sampling every vertex is used.
     sampling : {"face", "vertex"}
-        "face": area-uniform samples on the triangles (MeshLab's Montecarlo face sampling);
+        "face": area-uniform samples on the triangles (trimesh, seeded; MeshLab measures them);
         "vertex": the mesh's vertices (MeshLab's default).
 
     Returns
@@ -117,7 +120,13 @@ def directional_distances(
     if int(n_samples) < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
     ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(np.asarray(sampled.vertices, np.float64), sampled.faces))
+    if sampling == "face":
+        # area-uniform samples drawn here with a fixed seed: MeshLab's own face sampler uses a
+        # process-global generator, so a second evaluation in one process would differ
+        points = trimesh.sample.sample_surface(sampled, int(n_samples), seed=_SAMPLE_SEED)[0]
+        ms.add_mesh(pymeshlab.Mesh(np.asarray(points, np.float64)))
+    else:
+        ms.add_mesh(pymeshlab.Mesh(np.asarray(sampled.vertices, np.float64), sampled.faces))
     ms.add_mesh(pymeshlab.Mesh(np.asarray(target.vertices, np.float64), target.faces))
     before = ms.mesh_number()
     diag = float(np.linalg.norm(np.ptp(np.vstack([sampled.bounds, target.bounds]), axis=0)))
@@ -125,11 +134,11 @@ def directional_distances(
         sampledmesh=0,
         targetmesh=1,
         savesample=True,
-        samplevert=sampling == "vertex",
+        samplevert=True,
         sampleedge=False,
         samplefauxedge=False,
-        sampleface=sampling == "face",
-        samplenum=int(n_samples) if sampling == "face" else len(sampled.vertices),
+        sampleface=False,
+        samplenum=ms.mesh(0).vertex_number(),
         # every sample counts: MeshLab ignores samples beyond maxdist
         maxdist=pymeshlab.PureValue(10.0 * diag + 1.0),
     )
