@@ -322,7 +322,8 @@ def _tsdf_fusion(run: RunState) -> None:
                              [f.world_from_camera for f in frames], grippers, grippers[0],
                              masks, t.icp(), t.max_lost_frames)
         if res.failure:
-            raise StageFailure(f"tracking_lost at frame {res.lost_at_frame}")
+            why = ", ".join(f"{f.index}: {f.reason}" for f in res.frames if f.status == "skipped")
+            raise StageFailure(f"tracking_lost at frame {res.lost_at_frame} (skipped {why})")
         world_from_object = np.asarray(res.world_from_object)
         run.metrics["frames_skipped"] = int(res.frames_skipped)
     else:
