@@ -15,7 +15,6 @@ that won; failures print their reasons.
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import os
 import time
@@ -51,7 +50,7 @@ def grasp_trial(object_name: str, seed: int, execute: bool = True,
         ``surface``, ``world_from_object_est``, ``q0`` and ``table`` (the planning inputs).
     """
     from recon.gpis import GPIS
-    from recon.perception import segment_object
+    from recon.perception import PerceptionSettings, segment_object
     from recon.planning import GraspSettings, plan_grasp
     from recon.sim import Workcell
     from recon.spatial import backproject, transform_points, voxel_downsample
@@ -62,18 +61,15 @@ def grasp_trial(object_name: str, seed: int, execute: bool = True,
         points0 = transform_points(np.asarray(frame0.world_from_camera),
                                    backproject(frame0.depth, frame0.intrinsics,
                                                ~_dilate(frame0.robot_mask, 2)))
-        seg = segment_object(points0, plane_threshold=0.005, cluster_tolerance=0.01,
-                             min_cluster_size=50, seed=int(seed))
+        seg = segment_object(points0, PerceptionSettings(), seed=int(seed))
         cloud = np.asarray(seg.object_points, dtype=np.float64)
         gp = GPIS(kernel="se", length_scale=0.1, variance=2.0, noise=0.1)
         gp.fit(voxel_downsample(cloud, 0.01)[0])
         surface = gp.surface(resolution=0.005)
         pose = np.asarray(gp.centroid_pose(), dtype=np.float64)
-        extra = ({"surface": surface}
-                 if "surface" in inspect.signature(plan_grasp).parameters else {})
         start, start_cpu = time.perf_counter(), time.process_time()
         plan = plan_grasp(wc.kin, pose, cloud, np.asarray(frame0.q, dtype=np.float64),
-                          wc.table, GraspSettings(p_g=0.5, n_waypoints=8), **extra)
+                          wc.table, GraspSettings(p_g=0.5, n_waypoints=8), surface=surface)
         plan_s, plan_cpu_s = time.perf_counter() - start, time.process_time() - start_cpu
         out = {"plan": plan, "plan_s": plan_s, "plan_cpu_s": plan_cpu_s, "grasp": None,
                "success": False, "reason": plan.reason, "lift_m": 0.0, "wc": wc, "cloud": cloud,
