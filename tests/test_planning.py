@@ -212,14 +212,17 @@ def test_view_cone_sign_and_constraint(scene, problem):
     cents = np.array([model.centroid(q) for q in sol.trajectory])
     assert np.all(cone.signed_distance(cents) <= 1e-3)
     # ... and the checker rejects a trajectory whose centroid leaves the cone
-    bad = sol.trajectory.copy()
-    k = len(bad) // 2
     kin = problem.kin
-    # swing the shoulder towards its farther limit: the object leaves the view
-    far_low = bad[k, 0] - kin.lower[0] > kin.upper[0] - bad[k, 0]
-    bad[k, 0] = kin.lower[0] if far_low else kin.upper[0]
-    c_bad = model.centroid(bad[k])
-    assert cone.signed_distance(c_bad[None])[0] > 0
+    k = len(sol.trajectory) // 2
+    # swing a shoulder or elbow joint to a limit until the object leaves the view
+    candidates = []
+    for j in (0, 1, 3):
+        for limit in (kin.lower[j], kin.upper[j]):
+            bad = sol.trajectory.copy()
+            bad[k, j] = limit
+            candidates.append((float(cone.signed_distance(model.centroid(bad[k])[None])[0]), bad))
+    sd_bad, bad = max(candidates, key=lambda c: c[0])
+    assert sd_bad > 0
     ok, reason = model.check(bad)
     assert not ok and "cone" in reason
 

@@ -102,8 +102,14 @@ try:
         except OSError:
             time.sleep(0.5)
     procs = [viewer.pid, *(c.pid for c in psutil.Process(viewer.pid).children(recursive=True))]
-    listening = sorted({c.laddr.ip for p in procs for c in psutil.Process(p).net_connections()
-                        if c.status == psutil.CONN_LISTEN})
+    listening = set()
+    for pid in procs:  # a short-lived helper process may be gone already
+        try:
+            conns = psutil.Process(pid).net_connections()
+        except psutil.NoSuchProcess:
+            continue
+        listening |= {c.laddr.ip for c in conns if c.status == psutil.CONN_LISTEN}
+    listening = sorted(listening)
 finally:
     viewer.terminate()
     status = viewer.wait(timeout=20)
@@ -141,8 +147,11 @@ def test_recording_holds_the_runs_entities_and_timelines(recorded):
     expected |= {f"/world/plan/elites/{i}" for i in range(N_ELITES)}
     assert expected <= set(res["entities"])
     steps = res["steps"]
-    # the fake robot captures the first view, the lifted view and one frame per waypoint
-    n_camera = 2 + 9
+    # the fake robot captures the first view, the lifted view and the transport frames of the
+    # capture policy (equal frames by default)
+    from recon.capture import CaptureSettings
+
+    n_camera = 2 + CaptureSettings().n_frames
     for entity in ("/world/camera", "/world/camera/depth", "/world/camera/rgb"):
         assert steps[f"{entity} frame"] == n_camera
     for entity in ("/world/gripper", "/world/gripper/model", "/tracking/error_mm"):

@@ -80,9 +80,13 @@ fn check_range(near: f64, far: f64) -> Result<()> {
     Ok(())
 }
 
+/// `d / |d|`, scaled first by its largest component so that huge but finite components do
+/// not overflow the squared norm.
 fn unit(d: Vec3) -> Vec3 {
-    let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-    scale(d, 1.0 / l)
+    let m = d[0].abs().max(d[1].abs()).max(d[2].abs());
+    let e = scale(d, 1.0 / m);
+    let l = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+    scale(e, 1.0 / l)
 }
 
 impl Camera {
@@ -132,6 +136,15 @@ impl Camera {
             ));
         }
         check_range(near, far)?;
+        // the ray directions ((u - cx) / fx, (v - cy) / fy, 1) must be finite at the corners
+        for (name, f, c, n) in [("fx", fx, cx, width), ("fy", fy, cy, height)] {
+            if !((n as f64 + c.abs()) / f).is_finite() {
+                return Err(RaycastError::invalid(
+                    name,
+                    format!("focal length {f} is too small for the image (rays overflow)"),
+                ));
+            }
+        }
         let rows = height.div_ceil(stride);
         let cols = width.div_ceil(stride);
         let mut dirs = Vec::with_capacity(rows * cols);
