@@ -267,10 +267,13 @@ def _inside_table_prism(points: np.ndarray, plane: Plane, above: np.ndarray,
         )
         table_2d = table_2d[patches[0]]
     if len(table_2d) >= 3:
-        from scipy.spatial import ConvexHull, Delaunay
+        from scipy.spatial import ConvexHull, Delaunay, QhullError
 
-        hull = ConvexHull(table_2d)
-        tri = Delaunay(table_2d[hull.vertices])
+        try:
+            hull = ConvexHull(table_2d)
+            tri = Delaunay(table_2d[hull.vertices])
+        except QhullError:  # the table's inliers are collinear: no area to stand on
+            return above
         idx = np.nonzero(above)[0]
         above[idx] = tri.find_simplex(flat[idx]) >= 0
     return above
