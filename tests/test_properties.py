@@ -33,7 +33,9 @@ from recon.gpis import GPIS
 from recon.raycast import Camera, Mesh, render
 
 SCALE = 10 if os.environ.get("HYPOTHESIS_PROFILE") == "thorough" else 1
-settings.register_profile("recon", deadline=None, derandomize=False, print_blob=True,
+# CI draws the same examples every run (a failure there is reproducible); local runs explore
+settings.register_profile("recon", deadline=None, derandomize=bool(os.environ.get("CI")),
+                          print_blob=True,
                           suppress_health_check=[HealthCheck.too_slow,
                                                  HealthCheck.function_scoped_fixture])
 settings.load_profile("recon")
