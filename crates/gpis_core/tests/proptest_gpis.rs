@@ -65,13 +65,36 @@ fn case_strategy() -> impl Strategy<Value = Case> {
         })
 }
 
+/// Largest distance between any two of the points `a` and `b` together.
+fn diameter(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
+    let all: Vec<&[f64; 3]> = a.iter().chain(b).collect();
+    let mut d2: f64 = 0.0;
+    for (i, p) in all.iter().enumerate() {
+        for q in &all[i + 1..] {
+            d2 = d2.max((0..3).map(|k| (p[k] - q[k]).powi(2)).sum());
+        }
+    }
+    d2.sqrt()
+}
+
+/// Fixed seed under CI (a failure there reproduces from the seed); random locally, so local
+/// runs keep exploring. `PROPTEST_RNG_SEED` still overrides both.
+fn config() -> ProptestConfig {
+    let mut cfg = ProptestConfig::with_cases(CASES);
+    if std::env::var_os("CI").is_some() && std::env::var_os("PROPTEST_RNG_SEED").is_none() {
+        cfg.rng_seed = proptest::test_runner::RngSeed::Fixed(0x9e37_79b9_7f4a_7c15);
+    }
+    cfg.failure_persistence = None;
+    cfg
+}
+
 fn fit(c: &Case) -> Result<Gp, GpisError> {
     let k = Kernel::new(c.kind, c.length_scale, c.variance)?;
     Gp::fit(k, c.noise, PriorMean::Zero, c.x.clone(), c.y.clone())
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: CASES, ..ProptestConfig::default() })]
+    #![proptest_config(config())]
 
     /// Fit is total; predictions are finite and variances in [0, variance]; at a training
     /// point the variance is below the one-point posterior.
@@ -136,13 +159,24 @@ proptest! {
         set.sort_unstable();
         set.dedup();
         let k = set.len() as f64;
+        let pts: Vec<[f64; 3]> = set.iter().map(|&i| c.q[i]).collect();
+        // The thin-plate kernel is a covariance only while R >= the largest distance between
+        // the points involved (training and queried); beyond that the joint prior is indefinite
+        // and a NotPositiveDefinite error is the documented answer, so no bound applies.
+        if c.kind == KernelKind::ThinPlate && diameter(&c.x, &pts) > c.length_scale {
+            match ctx.entropy(&idx) {
+                Ok(h) => prop_assert!(h.is_finite()),
+                Err(GpisError::NotPositiveDefinite { .. }) => {}
+                Err(e) => return Err(TestCaseError::fail(format!("unexpected error {e}"))),
+            }
+            return Ok(());
+        }
         let h = match ctx.entropy(&idx) {
             Ok(h) => h,
             // duplicate candidate points make the submatrix singular up to the noise: the
             // noise keeps it PD, so this must not happen
             Err(e) => return Err(TestCaseError::fail(format!("entropy failed: {e}"))),
         };
-        let pts: Vec<[f64; 3]> = set.iter().map(|&i| c.q[i]).collect();
         let direct = gp.conditional_entropy(&pts).unwrap();
         prop_assert!(h.is_finite());
         prop_assert!((h - direct).abs() <= 1e-8 * (1.0 + h.abs()), "{} vs {}", h, direct);

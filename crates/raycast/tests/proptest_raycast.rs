@@ -120,8 +120,19 @@ fn pose_strategy() -> impl Strategy<Value = Affine> {
         })
 }
 
+/// Fixed seed under CI (a failure there reproduces from the seed); random locally, so local
+/// runs keep exploring. `PROPTEST_RNG_SEED` still overrides both.
+fn config() -> ProptestConfig {
+    let mut cfg = ProptestConfig::with_cases(CASES);
+    if std::env::var_os("CI").is_some() && std::env::var_os("PROPTEST_RNG_SEED").is_none() {
+        cfg.rng_seed = proptest::test_runner::RngSeed::Fixed(0x9e37_79b9_7f4a_7c15);
+    }
+    cfg.failure_persistence = None;
+    cfg
+}
+
 proptest! {
-    #![proptest_config(ProptestConfig { cases: CASES, ..ProptestConfig::default() })]
+    #![proptest_config(config())]
 
     /// Building never panics: either a mesh or an error naming `vertices`/`faces`.
     #[test]
