@@ -146,6 +146,16 @@ def stage_segmentation(run: RunState) -> None:
     if len(points) < s.min_cluster_size:
         raise StageFailure(f"only {len(points)} object points segmented")
     run.data["object_points_in_world"] = points
+    # The support plane as measured (believed frame): the camera is static, so it holds for
+    # every later frame, whereas the nominal table box is off by the calibration error (a
+    # 0.5 degree tilt lifts the near table 5-10 mm, above the in-hand table margin).
+    run.data["table_plane"] = seg.table_plane
+
+
+def _table(run: RunState) -> Any:
+    """What separates the table from the held object: the plane measured in the first view,
+    else (a stage replaced by a test) the believed table box."""
+    return run.data.get("table_plane", run.workspace.table)
 
 
 def stage_gpis(run: RunState) -> None:
@@ -242,7 +252,7 @@ def _in_hand_clouds(run: RunState) -> tuple[list[np.ndarray], list[np.ndarray]]:
 
     p = run.config.perception
     clouds, centres = [], []
-    table = run.workspace.table
+    table = _table(run)
     views = [(f, _frame_points_in_world(f, p.robot_mask_dilation), table,
               np.linalg.inv(np.asarray(f.world_from_gripper))) for f in run.data["frames"]]
     if run.config.fusion.use_first_view:
@@ -289,7 +299,7 @@ def _tsdf_inputs(run: RunState) -> tuple[list[Any], list[np.ndarray], list[np.nd
 
     from recon.perception import object_pixels_in_hand
 
-    p, table = run.config.perception, run.workspace.table
+    p, table = run.config.perception, _table(run)
     frames = list(run.data["frames"])
     grippers = [np.asarray(f.world_from_gripper) for f in frames]
     if run.config.fusion.use_first_view:
