@@ -41,10 +41,15 @@ def composite_object() -> trimesh.Trimesh:
 
 
 class Table:
+    """The believed table; ``error`` (m) puts its top that far below the true one."""
+
     top_z = 0.0
 
+    def __init__(self, error: float = 0.0) -> None:
+        self.error = error
+
     def signed_distance(self, points):
-        return np.asarray(points)[:, 2]
+        return np.asarray(points)[:, 2] + self.error
 
 
 class FakeKinematics:
@@ -136,6 +141,8 @@ class FakeCamera:
 
 
 class FakeRobot:
+    lift = 0.25  # metres above the grasp pose after grasping
+
     def __init__(self, scene: FakeScene) -> None:
         self._scene = scene
         self.kinematics = FakeKinematics(scene.gripper)
@@ -155,7 +162,7 @@ class FakeRobot:
     def execute_grasp(self, trajectory, lift_height):
         sc = self._scene
         lifted = sc.grasp_pose.copy()
-        lifted[2, 3] += 0.25
+        lifted[2, 3] += self.lift
         sc.world_from_gripper = lifted
         sc.world_from_ycb = lifted @ sc.gripper_from_ycb
         return GraspOutcome(True, "ok", np.zeros(7), sc.grasp_pose.copy(), 0.02)

@@ -115,6 +115,28 @@ def _run_fake(tmp_path, closed, planner="fake-recon", push=0.0, overrides=(), tr
                         stages=replace_stage(STAGES, "grasp_plan", _grasp_plan_stub))
 
 
+def test_in_hand_points_are_cut_at_the_measured_table_not_the_believed_box(fake_setup,
+                                                                          tmp_path):
+    """The object is carried low (the table inside the in-hand box) and the believed table
+    box is 3 cm too low, as a calibration tilt makes it near the camera: the table must be
+    cut at the plane measured in the first view, else its points join the model."""
+    from fakes import Table, composite_object
+    from scipy.spatial import cKDTree
+
+    def low_and_miscalibrated(world):
+        world.robot.lift = 0.1
+        world.workspace.table = Table(error=0.03)
+
+    _, closed = fake_setup
+    metrics = _run_fake(tmp_path, closed, truth=low_and_miscalibrated)
+    assert metrics["success"], metrics["failure_reason"]
+    points = np.asarray(trimesh.load(tmp_path / "fused_points.ply").vertices)
+    dense = trimesh.sample.sample_surface(composite_object(), 100000, seed=0)[0]
+    distance = cKDTree(dense).query(points)[0]
+    assert np.mean(distance > 0.01) < 0.002, "table points in the in-hand model"
+    assert metrics["hausdorff_mean_mm"] < 1.5
+
+
 def test_fake_world_implements_the_protocols():
     from fakes import FakeWorld
 
