@@ -25,12 +25,20 @@ __all__ = [
     "plot_bars",
     "plot_gallery",
     "render_mesh",
+    "statistics",
     "summarise",
     "write_report",
 ]
 
-#: Metrics aggregated in the tables (lower is better except completeness).
-SUMMARY_METRICS: tuple[str, ...] = HEADLINE_METRICS
+#: Metrics aggregated in the tables (lower is better except completeness and F-scores).
+SUMMARY_METRICS: tuple[str, ...] = (*HEADLINE_METRICS, "fscore_5mm", "aligned_fscore_5mm",
+                                    "closed_fscore_5mm", "tracking_error_mean_mm")
+
+#: The planner the statistics compare against every other one.
+REFERENCE_PLANNER = "recon-aware"
+
+#: Metrics of the paired statistics: the headline F@5 mm and the paper's Hausdorff distance.
+STATISTICS_METRICS: tuple[str, ...] = ("fscore_5mm", "aligned_fscore_5mm", "hausdorff_mean_mm")
 
 RUN_COLUMNS: tuple[str, ...] = (
     "object",
@@ -42,7 +50,8 @@ RUN_COLUMNS: tuple[str, ...] = (
     "time_total_s",
 )
 
-PLANNER_COLOURS = {"recon-aware": "#1f77b4", "rotate-180": "#ff7f0e", "direct": "#2ca02c"}
+PLANNER_COLOURS = {"recon-aware": "#1f77b4", "rotate-180": "#ff7f0e", "direct": "#2ca02c",
+                   "best-seed": "#9467bd"}
 
 
 def _number(value: Any) -> float | None:
@@ -121,6 +130,9 @@ def _markdown(summary: list[dict[str, Any]], objects: list[str], planners: list[
     lookup = {(s["object"], s["planner"]): s for s in summary}
     lines = []
     for metric, title, digits, better in (
+        ("fscore_5mm", "F-score at 5 mm (trimmed mesh, placed by the true pose)", 3, max),
+        ("aligned_fscore_5mm", "F-score at 5 mm after rigid ICP alignment (shape only)", 3,
+         max),
         ("hausdorff_mean_mm", "Hausdorff distance reconstruction → ground truth, mean (mm)",
          2, min),
         ("hausdorff_std_mm", "Hausdorff distance reconstruction → ground truth, std over the "
@@ -326,6 +338,88 @@ def plot_gallery(
     return path
 
 
+def _ci(c: Any, digits: int) -> str:
+    if c.mean_difference is None:
+        return "n/a"
+    return (f"{c.mean_difference:+.{digits}f} [{c.ci_low:+.{digits}f}, {c.ci_high:+.{digits}f}]"
+            f" {c.verdict} (n={c.n})")
+
+
+def statistics(rows: Sequence[dict[str, Any]], objects: Sequence[str],
+               planners: Sequence[str]) -> list[dict[str, Any]]:
+    """Paired comparisons of :data:`REFERENCE_PLANNER` with every other planner
+    (:func:`recon.stats.compare_planners`) on :data:`STATISTICS_METRICS`, with the Wilcoxon
+    signed-rank test across objects of the per-object mean differences.
+
+    Returns
+    -------
+    list of dicts: metric, baseline, comparisons (per object), wins, ties, losses,
+    wilcoxon_p (None with fewer than one object compared), n_objects
+    """
+    from recon.stats import compare_planners, wilcoxon_signed_rank
+
+    out: list[dict[str, Any]] = []
+    if REFERENCE_PLANNER not in planners:
+        return out
+    for metric in STATISTICS_METRICS:
+        for base in planners:
+            if base == REFERENCE_PLANNER:
+                continue
+            comps = compare_planners(rows, REFERENCE_PLANNER, base, metric, objects)
+            diffs = [c.mean_difference for c in comps if c.mean_difference is not None]
+            verdicts = [c.verdict for c in comps]
+            out.append({"metric": metric, "baseline": base, "comparisons": comps,
+                        "wins": verdicts.count("win"), "ties": verdicts.count("tie"),
+                        "losses": verdicts.count("loss"), "n_objects": len(diffs),
+                        "wilcoxon_p": wilcoxon_signed_rank(diffs)[1] if diffs else None})
+    return out
+
+
+def _statistics_markdown(stats: list[dict[str, Any]], objects: Sequence[str]) -> str:
+    """Tables of the paired differences (reference minus baseline), verdicts and tests."""
+    if not stats:
+        return ""
+    lines = [f"## Paired statistics: {REFERENCE_PLANNER} minus each baseline", "",
+             "Per object: mean of the seed-by-seed difference, its 95 % percentile bootstrap "
+             "interval, and the verdict for "
+             f"{REFERENCE_PLANNER} (win / loss only where the interval excludes zero; "
+             "n = seeds where both runs count; see recon.stats for how failures count). "
+             "Across objects: the two-sided Wilcoxon signed-rank test of the per-object mean "
+             "differences.", ""]
+    for metric in STATISTICS_METRICS:
+        group = [st for st in stats if st["metric"] == metric]
+        if not group:
+            continue
+        digits = 3 if "fscore" in metric else 2
+        lines += [f"### {metric}", "", "| object | " + " | ".join(
+            f"vs {st['baseline']}" for st in group) + " |", "|---|" + "---|" * len(group)]
+        for i, obj in enumerate(objects):
+            lines.append(f"| {obj} | " + " | ".join(
+                _ci(st["comparisons"][i], digits) for st in group) + " |")
+        lines.append("| **win / tie / loss** | " + " | ".join(
+            f"{st['wins']} / {st['ties']} / {st['losses']}" for st in group) + " |")
+        lines.append("| **Wilcoxon p (objects)** | " + " | ".join(
+            "n/a" if st["wilcoxon_p"] is None else f"{st['wilcoxon_p']:.3g} "
+            f"(n={st['n_objects']})" for st in group) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _medians(rows: Sequence[dict[str, Any]], planners: Sequence[str]) -> str:
+    """Median over all (object, seed) runs of F@5 mm per planner (failures as in recon.stats)."""
+    from recon.stats import metric_value
+
+    lines = ["| planner | median F@5 mm | median aligned F@5 mm | runs counted |",
+             "|---|---|---|---|"]
+    for plan in planners:
+        mine = [r for r in rows if r.get("planner") == plan]
+        f = [v for v in (metric_value(r, "fscore_5mm") for r in mine) if v is not None]
+        a = [v for v in (metric_value(r, "aligned_fscore_5mm") for r in mine) if v is not None]
+        lines.append(f"| {plan} | {np.median(f) if f else float('nan'):.3f} | "
+                     f"{np.median(a) if a else float('nan'):.3f} | {len(f)} |")
+    return "\n".join(lines)
+
+
 def _wrap(text: str, width: int) -> list[str]:
     import textwrap
 
@@ -367,10 +461,24 @@ def write_report(
                [["" if s.get(h) is None else s.get(h) for h in header] for s in summary])
 
     failures = [r for r in rows if not r.get("success")]
+    stats = statistics(rows, objs, plans)
+    worlds = sorted({str(r.get("world", "unknown")) for r in rows})
+    versions = sorted({str(r.get("code_version")) for r in rows})
     md = ["# Results", "",
           f"{len(rows)} runs, {len(rows) - len(failures)} successful, "
-          f"{len(objs)} objects x {len(plans)} planners.", "",
+          f"{len(objs)} objects x {len(plans)} planners; world: {', '.join(worlds)}; "
+          f"code: {', '.join(versions)}.", "", _medians(rows, plans), "",
+          _statistics_markdown(stats, objs), "## Per planner", "",
           _markdown(summary, objs, plans)]
+    if stats:
+        stat_rows = [[st["metric"], c.object, st["baseline"], c.n, c.mean_difference,
+                      c.ci_low, c.ci_high, c.verdict]
+                     for st in stats for c in st["comparisons"]]
+        outputs["statistics_csv"] = out / "statistics.csv"
+        _write_csv(outputs["statistics_csv"], ["metric", "object", "baseline", "n",
+                                                "mean_difference", "ci_low", "ci_high",
+                                                "verdict"],
+                   [["" if v is None else v for v in row] for row in stat_rows])
     if failures:
         md += ["### Failed runs", "", "| run | reason |", "|---|---|"]
         md += [f"| {r['object']} / {r['planner']} / seed {r['seed']} | "

@@ -26,11 +26,7 @@ WORLD_PRESETS: dict[str, dict[str, Any]] = {
     "realistic": {"camera_translation_sigma": 0.005, "camera_rotation_sigma_deg": 0.5,
                   "encoder_offset_sigma": 0.003, "encoder_noise_sigma": 0.0005,
                   "grasp_model": "friction", "object_mass": "ycb",
-                  # the structured-light sensor and the self-filter work on their own (their
-                  # tests pass) but break in-hand fusion in the pipeline (reconstructions
-                  # 120-150 mm off, being investigated): opt in with depth_source = "sensor",
-                  # self_filter = true
-                  "depth_source": "pybullet", "self_filter": False},
+                  "depth_source": "sensor", "self_filter": True},
 }
 
 _SCALED = ("camera_translation_sigma", "camera_rotation_sigma_deg", "encoder_offset_sigma",
