@@ -80,8 +80,8 @@ impl Pinhole {
         }
     }
 
-    /// Depth at a camera-frame point, bilinear between the 4 surrounding pixels. `None` unless
-    /// all 4 are valid and on one surface seen at most ~75 degrees from face-on (their depths
+    /// Depth at a camera-frame point, bilinear between the 4 surrounding pixels (over the valid
+    /// ones when some are dropped, see `sample_partial`). `None` unless they are on one surface seen at most ~75 degrees from face-on (their depths
     /// change by at most `max_slope` pixel footprints per pixel): grazing and silhouette measurements are
     /// the worst of a depth sensor and would bend the fused surface.
     #[inline]
@@ -108,7 +108,7 @@ impl Pinhole {
             depth[i + self.width + 1],
         ];
         if !q.iter().all(|d| d.is_finite() && *d > 0.0) {
-            return None;
+            return self.sample_partial(&q, fu, fv, max_slope);
         }
         let gu = (q[1] - q[0]).abs().max((q[3] - q[2]).abs()) * self.fx;
         let gv = (q[2] - q[0]).abs().max((q[3] - q[1]).abs()) * self.fy;
@@ -118,6 +118,35 @@ impl Pinhole {
         let top = q[0] * (1.0 - fu) + q[1] * fu;
         let bottom = q[2] * (1.0 - fu) + q[3] * fu;
         Some(top * (1.0 - fv) + bottom * fv)
+    }
+
+    /// Bilinear depth over the valid ones of the 4 pixels `q` (weights renormalised), `None`
+    /// unless they carry at least half of the bilinear weight and span one surface (depths
+    /// within `max_slope` footprints per pixel of each other). A structured-light sensor drops
+    /// scattered pixels inside surfaces; demanding all 4 turns every dropped pixel into a hole
+    /// of 4 cells (and 8 voxel corners downstream), which left a single frame's TSDF with a
+    /// third of its surface.
+    fn sample_partial(&self, q: &[f64; 4], fu: f64, fv: f64, max_slope: f64) -> Option<f64> {
+        let w = [
+            (1.0 - fu) * (1.0 - fv),
+            fu * (1.0 - fv),
+            (1.0 - fu) * fv,
+            fu * fv,
+        ];
+        let (mut acc, mut sum) = (0.0, 0.0);
+        let (mut lo, mut hi) = (f64::INFINITY, 0.0f64);
+        for (d, wi) in q.iter().zip(w) {
+            if d.is_finite() && *d > 0.0 {
+                acc += wi * d;
+                sum += wi;
+                lo = lo.min(*d);
+                hi = hi.max(*d);
+            }
+        }
+        if !(sum >= 0.5) || (hi - lo) * self.fx.max(self.fy) > max_slope * lo {
+            return None;
+        }
+        Some(acc / sum)
     }
 
     pub(crate) fn check_depth(&self, depth: &[f64], name: &'static str) -> Result<()> {

@@ -8,7 +8,9 @@
 //! Gauss-Newton with Huber weights, with a left-multiplied increment `X <- exp(xi) X`,
 //! `xi = (omega, v)`, Jacobian `[(X q) x n, n]`.
 
-use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6,
+};
 use rayon::prelude::*;
 
 use crate::camera::Pinhole;
@@ -122,36 +124,70 @@ impl Normal {
     }
 }
 
-/// Observed points and unit normals (camera frame) of every `stride`-th valid pixel whose right
-/// and lower neighbours at the same stride are valid and on the same surface (no depth jump).
+/// Half-width, in pixels, of the window whose points give an observed normal.
+const NORMAL_RADIUS: isize = 3;
+/// Fewest valid window points (the centre included) for a normal.
+const NORMAL_MIN_POINTS: usize = 8;
+
+/// Observed points and unit normals (camera frame) of every `stride`-th valid pixel. The
+/// normal is the least-squares plane of the valid pixels of the `(2 NORMAL_RADIUS + 1)^2`
+/// window around it that lie on its surface (no depth jump): KinectFusion
+/// smooths depth before taking normals for the same reason. Normals from the two neighbours
+/// alone turned a structured-light sensor's disparity steps (1.4 mm per pixel at 1 m) into
+/// tilts of 20-40 degrees, and the normal test of the association then rejected nearly all
+/// correspondences.
 fn observed(depth: &[f64], cam: &Pinhole, stride: usize) -> Vec<(Vector3<f64>, Vector3<f64>)> {
-    let rows: Vec<usize> = (0..cam.height.saturating_sub(stride))
-        .step_by(stride)
-        .collect();
-    let point = move |u: usize, v: usize| {
-        let d = depth[v * cam.width + u];
+    let rows: Vec<usize> = (0..cam.height).step_by(stride).collect();
+    let point = move |u: isize, v: isize| {
+        if u < 0 || v < 0 || u >= cam.width as isize || v >= cam.height as isize {
+            return None;
+        }
+        let d = depth[v as usize * cam.width + u as usize];
         (d.is_finite() && d > 0.0).then(|| cam.ray(u as f64, v as f64) * d)
     };
     rows.par_iter()
         .flat_map_iter(|&v| {
-            (0..cam.width.saturating_sub(stride))
-                .step_by(stride)
-                .filter_map(move |u| {
-                    let p = point(u, v)?;
-                    let (a, b) = (point(u + stride, v)? - p, point(u, v + stride)? - p);
-                    // A jump over 5 pixel footprints is an occlusion edge, not a surface.
-                    let foot = 5.0 * stride as f64 * p.z / cam.fx.min(cam.fy);
-                    if a.norm() > foot.max(0.005) || b.norm() > foot.max(0.005) {
-                        return None;
+            (0..cam.width).step_by(stride).filter_map(move |u| {
+                let (u, v) = (u as isize, v as isize);
+                let p = point(u, v)?;
+                // A jump over 5 pixel footprints per pixel is an occlusion edge, not a surface.
+                let foot = 5.0 * p.z / cam.fx.min(cam.fy);
+                let (mut sum, mut n) = (Vector3::zeros(), 0usize);
+                let mut window = [Vector3::zeros(); 49];
+                for dv in -NORMAL_RADIUS..=NORMAL_RADIUS {
+                    for du in -NORMAL_RADIUS..=NORMAL_RADIUS {
+                        let Some(q) = point(u + du, v + dv) else {
+                            continue;
+                        };
+                        let pixels = ((du * du + dv * dv) as f64).sqrt();
+                        if (q - p).norm() > (foot * pixels).max(0.005) {
+                            continue;
+                        }
+                        window[n] = q;
+                        sum += q;
+                        n += 1;
                     }
-                    let n = a.cross(&b);
-                    let len = n.norm();
-                    if !(len > 0.0) {
-                        return None;
-                    }
-                    let n = n / len;
-                    Some((p, if n.dot(&p) > 0.0 { -n } else { n }))
-                })
+                }
+                if n < NORMAL_MIN_POINTS {
+                    return None;
+                }
+                let mean = sum / n as f64;
+                let mut cov = Matrix3::zeros();
+                for q in &window[..n] {
+                    let e = q - mean;
+                    cov += e * e.transpose();
+                }
+                let eig = cov.symmetric_eigen();
+                let k = eig.eigenvalues.imin();
+                // a line of points (one row) has no plane
+                let mut sorted = [eig.eigenvalues[0], eig.eigenvalues[1], eig.eigenvalues[2]];
+                sorted.sort_by(f64::total_cmp);
+                if !(sorted[1] > 1.5 * sorted[0]) {
+                    return None;
+                }
+                let nrm: Vector3<f64> = eig.eigenvectors.column(k).into_owned();
+                Some((p, if nrm.dot(&p) > 0.0 { -nrm } else { nrm }))
+            })
         })
         .collect()
 }
@@ -401,6 +437,65 @@ mod tests {
         let err = res.camera_from_object.inverse() * truth;
         assert!(err.translation.vector.norm() < 1e-3, "{err:?}");
         assert!(err.rotation.angle().to_degrees() < 0.2, "{err:?}");
+    }
+
+    /// What a structured-light sensor does to a depth image: depth quantised in disparity
+    /// steps (`z^2 step / (f b)`, Kinect v1: b = 7.5 cm, 1/8 pixel) and scattered pixels
+    /// dropped (a fixed pseudo-random pattern, `drop` of them).
+    fn structured_light(depth: &[f64], f: f64, drop: f64) -> Vec<f64> {
+        let (b, step) = (0.075, 0.125);
+        depth
+            .iter()
+            .enumerate()
+            .map(|(i, &z)| {
+                let hash = (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 40;
+                if !z.is_finite() || (hash as f64 / (1u64 << 24) as f64) < drop {
+                    return f64::NAN;
+                }
+                let disparity = (f * b / z / step).round() * step;
+                f * b / disparity
+            })
+            .collect()
+    }
+
+    #[test]
+    fn tracks_quantised_depth_with_dropped_pixels() {
+        // At 0.9 m a disparity step is 2.6 mm of depth, 1.5 pixel footprints: two-neighbour
+        // normals tilt by tens of degrees there, and with every 4th pixel dropped a TSDF that
+        // needs all 4 pixels and all 8 corners keeps a fraction of the surface.
+        let f = 520.0;
+        let cam = Pinhole::new(f, f, 160.0, 120.0, 320, 240).unwrap();
+        let a = Vector3::new(0.05, 0.035, 0.025);
+        let mut vol = TsdfVolume::new([-0.07; 3], [0.07; 3], VolumeOptions::default()).unwrap();
+        let views = [Vector3::new(0.6, 0.6, 0.0), Vector3::new(0.4, 0.8, 0.2)];
+        for w in views.iter() {
+            let pose = Isometry3::new(Vector3::new(0.0, 0.0, 0.9), *w);
+            let depth = structured_light(&box_depth(&cam, &pose, a), f, 0.25);
+            vol.integrate(&depth, &cam, &pose).unwrap();
+        }
+        let truth = Isometry3::new(Vector3::new(0.0, 0.0, 0.9), Vector3::new(0.5, 0.7, 0.1));
+        let clean = box_depth(&cam, &truth, a);
+        let pred = vol.raycast(&cam, &truth);
+        let seen = clean.iter().filter(|d| d.is_finite()).count();
+        let hit = pred
+            .depth
+            .iter()
+            .zip(&clean)
+            .filter(|(p, c)| p.is_finite() && c.is_finite());
+        assert!(
+            hit.count() as f64 > 0.8 * seen as f64,
+            "the model has holes"
+        );
+        let depth = structured_light(&clean, f, 0.25);
+        let delta = Isometry3::new(
+            Vector3::new(0.003, -0.004, 0.0),
+            Vector3::new(0.0, 0.04, -0.03),
+        );
+        let res = track(&vol, &depth, &cam, &(truth * delta), &IcpOptions::default()).unwrap();
+        assert!(res.status.ok(), "{res:?}");
+        let err = res.camera_from_object.inverse() * truth;
+        assert!(err.translation.vector.norm() < 2e-3, "{err:?}");
+        assert!(err.rotation.angle().to_degrees() < 1.0, "{err:?}");
     }
 
     #[test]

@@ -234,7 +234,9 @@ impl TsdfVolume {
         (self.weight[idx] > 0.0).then(|| self.tsdf[idx])
     }
 
-    /// Trilinear value at a point in grid coordinates; `None` unless all 8 corners are observed.
+    /// Trilinear value at a point in grid coordinates over its observed corners (weights
+    /// renormalised); `None` unless they carry at least half of the trilinear weight. Requiring
+    /// all 8 made every unobserved voxel (a dropped sensor pixel) a hole of 8 cells.
     #[inline]
     fn trilinear(&self, g: &Vector3<f64>) -> Option<f64> {
         let mut c = [0usize; 3];
@@ -247,19 +249,20 @@ impl TsdfVolume {
             c[a] = x as usize;
             f[a] = g[a] - x;
         }
-        let mut acc = 0.0;
+        let (mut acc, mut sum) = (0.0, 0.0);
         for corner in 0..8 {
             let (di, dj, dk) = (corner >> 2 & 1, corner >> 1 & 1, corner & 1);
             let idx = self.index(c[0] + di, c[1] + dj, c[2] + dk);
             if !(self.weight[idx] > 0.0) {
-                return None;
+                continue;
             }
             let w = (if di == 1 { f[0] } else { 1.0 - f[0] })
                 * (if dj == 1 { f[1] } else { 1.0 - f[1] })
                 * (if dk == 1 { f[2] } else { 1.0 - f[2] });
             acc += w * self.tsdf[idx] as f64;
+            sum += w;
         }
-        Some(acc)
+        (sum >= 0.5).then(|| acc / sum)
     }
 
     /// Outward unit normal (TSDF gradient) at a point in grid coordinates.
