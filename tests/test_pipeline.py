@@ -319,11 +319,8 @@ def test_realistic_world_with_tracking_end_to_end(tmp_path):
     """The realistic world (calibration and encoder errors, a grasp that can slip) with
     in-hand tracking and TSDF meshing, coarse: the run succeeds, records its world and
     tracking error, and stays within a stated bound."""
-    # TinyRenderer depth and the simulator's robot mask: tracking on the structured-light
-    # sensor's sparser object pixels still loses track (issue 11, open)
     config = load_config(preset="coarse", overrides=[
-        "world.preset=realistic", "fusion.pose_source=tracking", "meshing.method=tsdf",
-        "world.depth_source=pybullet", "world.self_filter=false"])
+        "world.preset=realistic", "fusion.pose_source=tracking", "meshing.method=tsdf"])
     metrics = run_pipeline(config, "006_mustard_bottle", "recon-aware", 0, tmp_path)
     assert metrics["success"], metrics["failure_reason"]
     assert metrics["world"] == "realistic" and metrics["camera_error_mm"] > 0.0
