@@ -341,3 +341,30 @@ def test_non_positive_definite_escalates_jitter_then_raises_arithmetic_error():
 def test_unfitted_model_raises():
     with pytest.raises(RuntimeError, match="not fitted"):
         GPIS().predict(np.zeros((1, 3)))
+
+
+def test_upright_centroid_pose_keeps_the_table_normal_as_an_axis():
+    """A standing box seen from one side: plain PCA of the seen half tilts the axes towards
+    the camera; with ``up`` one axis is the normal and the others follow the box's yaw."""
+    from scipy.spatial.transform import Rotation
+
+    box = trimesh.creation.box((0.16, 0.06, 0.21))
+    yaw = Rotation.from_euler("z", 25, degrees=True).as_matrix()
+    box.apply_transform(np.block([[yaw, np.zeros((3, 1))], [np.zeros((1, 3)), 1.0]]))
+    # the half seen by a camera up and to the side: faces whose normal has a positive
+    # component towards it
+    view = np.array([0.3, -1.0, 0.8])
+    seen = box.submesh([np.nonzero(box.face_normals @ view > 0)[0]], append=True)
+    gp = GPIS()
+    plain = gp.centroid_pose(seen)[:3, :3]
+    up = gp.centroid_pose(seen, up=[0.0, 0.0, 1.0])[:3, :3]
+    assert np.linalg.det(up) == pytest.approx(1.0)
+    vertical = np.argmax(np.abs(up[2]))
+    assert abs(up[2, vertical]) == pytest.approx(1.0)  # an axis is the normal
+    assert np.allclose(np.delete(up[2], vertical), 0.0, atol=1e-12)  # the others horizontal
+    assert np.max(np.abs(plain[2])) < 0.999  # plain PCA is tilted here (why `up` exists)
+    long_axis = up[:, 0] if vertical != 0 else up[:, 1]
+    angle = np.degrees(np.arccos(abs(long_axis @ yaw[:, 0])))
+    assert angle < 15.0  # the box's long side, seen foreshortened
+    with pytest.raises(ValueError, match="up"):
+        gp.centroid_pose(seen, up=[0.0, 0.0, 0.0])

@@ -76,6 +76,10 @@ class GPISSettings:
     max_memory_gb : float, gigabytes
         Bound on the memory one GPIS operation may need (``16 n^2`` bytes for a fit on ``n``
         points); a larger request fails at once with a ValueError naming this setting.
+    object_frame : {"pca", "upright"}
+        The estimated object pose x_c* (Alg. 1 line 2): the paper's PCA of the estimated
+        surface, or "upright": one axis along the measured table normal and PCA in the table
+        plane (see :meth:`GPIS.centroid_pose`).
     """
 
     kernel: str = "se"
@@ -86,8 +90,10 @@ class GPISSettings:
     surface_resolution: float = 0.005
     fit_voxel: float = 0.01
     max_memory_gb: float = 8.0
+    object_frame: str = "pca"
 
     def __post_init__(self) -> None:
+        check_choice(self, "object_frame", ("pca", "upright"))
         check_choice(self, "kernel", KERNELS)
         check_choice(self, "prior_mean", PRIOR_MEANS)
         check_positive(self, "length_scale", "variance", "noise", "surface_resolution",
@@ -124,15 +130,32 @@ def _as_indices(name: str, a: npt.ArrayLike) -> np.ndarray:
     return np.ascontiguousarray(arr, dtype=np.int64)
 
 
-def _pca_frame(points: np.ndarray, weights: np.ndarray | None = None):
+def _pca_frame(points: np.ndarray, weights: np.ndarray | None = None,
+               up: np.ndarray | None = None):
     """Weighted centroid, right-handed rotation (columns = principal axes, decreasing variance)
-    and the variances along those axes."""
+    and the variances along those axes.
+
+    With ``up`` (a unit vector, e.g. the table normal) one axis is ``up`` and the other two are
+    the principal axes of the points projected on the plane normal to it: an object resting on
+    a table stands on a face, whereas the PCA of a one-view surface tilts the axes towards the
+    side that was seen (a standing cracker box got a closing axis 29 degrees off horizontal and
+    the jaws closed over its edge).
+    """
     w = np.ones(len(points)) if weights is None else weights
     w = w / w.sum()
     centre = w @ points
     d = points - centre
     cov = (d * w[:, None]).T @ d
-    evals, evecs = np.linalg.eigh(cov)
+    if up is None:
+        evals, evecs = np.linalg.eigh(cov)
+    else:
+        u = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        e1 = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        basis = np.column_stack([e1, np.cross(u, e1)])
+        h_evals, h_vecs = np.linalg.eigh(basis.T @ cov @ basis)
+        evecs = np.column_stack([basis @ h_vecs, u])
+        evals = np.append(h_evals, u @ cov @ u)
     order = np.argsort(evals)[::-1]
     evals = np.clip(evals[order], 0.0, None)
     axes = evecs[:, order]
@@ -608,13 +631,16 @@ class GPIS:
         self._surface_cache = mesh
         return mesh
 
-    def centroid_pose(self, mesh: Any = None) -> np.ndarray:
+    def centroid_pose(self, mesh: Any = None, up: npt.ArrayLike | None = None) -> np.ndarray:
         """World-from-object pose from PCA of the estimated surface (Alg. 1 line 2).
 
         Parameters
         ----------
         mesh : trimesh.Trimesh, optional
             Surface to use; default the last :meth:`surface` (computed at 5 mm if none).
+        up : (3,) float, optional
+            The support's normal: one axis is then ``up`` and the PCA is taken in the plane
+            normal to it (see ``_pca_frame``); default the paper's plain PCA.
 
         Returns
         -------
@@ -632,7 +658,11 @@ class GPIS:
             np.add.at(area, faces[:, c], fa / 3.0)
         if area.sum() <= 0:
             raise invalid("mesh", "has no area: cannot compute a centroid pose")
-        centre, axes, _ = _pca_frame(verts, area)
+        if up is not None:
+            up = as_array(up, "up", (3,))
+            if not np.linalg.norm(up) > 0:
+                raise invalid("up", "must be a non-zero vector")
+        centre, axes, _ = _pca_frame(verts, area, up)
         pose = np.eye(4)
         pose[:3, :3] = axes
         pose[:3, 3] = centre

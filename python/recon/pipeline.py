@@ -169,8 +169,10 @@ def stage_gpis(run: RunState) -> None:
     gp.fit(fit_points)
     surface = gp.surface(resolution=g.surface_resolution)
     run.metrics["gpis_surface_vertices"] = int(len(surface.vertices))
+    plane = run.data.get("table_plane")
+    up = plane.normal if (g.object_frame == "upright" and plane is not None) else None
     run.data.update(gpis=gp, surface_in_object=surface,
-                    world_from_object_est=np.asarray(gp.centroid_pose(), dtype=np.float64))
+                    world_from_object_est=np.asarray(gp.centroid_pose(up=up), dtype=np.float64))
 
 
 def stage_grasp_plan(run: RunState) -> None:
