@@ -252,3 +252,37 @@ def test_parser_knows_the_planners():
     parser = build_parser()
     args = parser.parse_args(["run", "--object", "x", "--planner", "direct", "--out", "o"])
     assert args.planner in BUILTIN_PLANNERS and args.seed == 0
+
+
+def scale_run(config, object_name, planner, seed, out_dir):
+    """A run whose F-score falls with the world's error scale (and is better for one planner)."""
+    metrics = fake_run(config, object_name, planner, seed, out_dir)
+    x = config.world.error_scale
+    metrics.update(success=True, fscore_5mm=0.9 - 0.1 * x + (0.05 if planner == "direct" else 0),
+                   aligned_fscore_5mm=0.95 - 0.02 * x, tracking_error_mean_mm=2.0 + 3.0 * x)
+    return metrics
+
+
+def test_error_scales_sweep_one_folder_per_scale_and_plot(tmp_path, capsys):
+    argv = ["experiment", "--objects", "003_cracker_box", "--planners", "recon-aware", "direct",
+            "--seeds", "1", "--out", str(tmp_path), "--no-progress", "--error-scales", "0", "2",
+            "4"]
+    assert main(argv, run_fn=scale_run) == 2  # the ideal world has nothing to scale
+    assert "world.preset=realistic" in capsys.readouterr().err
+    assert main([*argv, "--set", "world.preset=realistic"], run_fn=scale_run) == 0
+    for x in ("0", "2", "4"):
+        saved = json.loads((tmp_path / f"error_scale_{x}" / "config.json").read_text())
+        assert saved["world"]["error_scale"] == float(x)
+    from recon.report import error_scale_summary
+
+    summary = error_scale_summary(tmp_path)
+    assert [(e["scale"], e["planner"]) for e in summary][:2] == [(0.0, "direct"),
+                                                                  (0.0, "recon-aware")]
+    got = {(e["scale"], e["planner"]): e["fscore_5mm_mean"] for e in summary}
+    assert got[(4.0, "recon-aware")] == pytest.approx(0.5)
+    assert got[(2.0, "direct")] == pytest.approx(0.75)
+    assert (tmp_path / "fig_error_scale.png").stat().st_size > 0
+    (tmp_path / "error_scale.md").unlink()
+    assert main(["report", "--out", str(tmp_path)]) == 0  # the report again, from the folders
+    assert "| 4 | recon-aware | 0.500 ± 0.000 (n=1)" in (tmp_path / "error_scale.md").read_text()
+    assert main([*argv[:-3], "-1", "--set", "world.preset=realistic"], run_fn=scale_run) == 2

@@ -179,12 +179,18 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--allow-config-change", action="store_true",
                      help="resume a sweep folder whose runs were made with another config")
     exp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    exp.add_argument("--error-scales", type=float, nargs="+", default=None, metavar="X",
+                     help="error as a controlled variable: one sweep per world.error_scale "
+                     "(OUT/error_scale_X; realistic world only), then OUT/error_scale.md and "
+                     "fig_error_scale.png against the scale")
     _add_ray_options(exp)
     _add_view(sub)
 
     rep = sub.add_parser("report", help="rewrite the tables and figures of a sweep folder",
                          description="Collect runs/*/metrics.json of a sweep folder and write "
-                         "results.csv, results.md, fig_hausdorff.png and fig_gallery.png.")
+                         "results.csv, results.md, statistics.csv, fig_hausdorff.png and "
+                         "fig_gallery.png (of a folder of --error-scales sweeps: "
+                         "error_scale.md and fig_error_scale.png).")
     rep.add_argument("--out", required=True, help="sweep folder")
 
     objs = sub.add_parser("objects", help="list the objects",
@@ -276,6 +282,12 @@ def _report(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     rows = collect_results(out)
+    from recon.report import ERROR_SCALE_PREFIX, write_error_scale_report
+
+    if not rows and any(out.glob(f"{ERROR_SCALE_PREFIX}*/runs")):
+        for name, path in write_error_scale_report(out).items():
+            print(f"{name:12s} {path}")
+        return 0
     if not rows:
         raise CLIError(f"no finished runs under {str(out / 'runs')!r}")
     sweep_file = out / "sweep.json"
@@ -288,9 +300,36 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _error_scale_sweeps(args: argparse.Namespace, config: Config,
+                        run_fn: Callable[..., dict[str, Any]] | None) -> int:
+    """``recon experiment --error-scales ...``: one sweep per scale, then the scale report."""
+    from recon.config import apply_overrides
+    from recon.report import ERROR_SCALE_PREFIX, write_error_scale_report
+
+    scales = list(dict.fromkeys(args.error_scales))
+    if any(not (x >= 0 and x < float("inf")) for x in scales):
+        raise CLIError(f"--error-scales must be finite and >= 0, got {scales}")
+    if config.world.preset != "realistic":
+        raise CLIError("--error-scales needs --set world.preset=realistic: the "
+                       f"{config.world.preset!r} world has no errors to scale")
+    root = _writable(args.out)
+    status = 0
+    for x in scales:
+        sub = argparse.Namespace(**{**vars(args), "out": str(root / f"{ERROR_SCALE_PREFIX}{x:g}"),
+                                    "error_scales": None})
+        print(f"== world.error_scale = {x:g} -> {sub.out}")
+        status = max(status, _experiment(sub, apply_overrides(
+            config, {"world.error_scale": float(x)}), run_fn))
+    for name, path in write_error_scale_report(root).items():
+        print(f"{name:12s} {path}")
+    return status
+
+
 def _experiment(args: argparse.Namespace, config: Config,
                 run_fn: Callable[..., dict[str, Any]] | None) -> int:
     """``recon experiment``: run or resume a sweep."""
+    if getattr(args, "error_scales", None):
+        return _error_scale_sweeps(args, config, run_fn)
     objects = _check_objects(args.objects or list(config.experiment.objects))
     planners = _check_planners(args.planners or list(config.experiment.planners))
     seeds = config.experiment.seeds if args.seeds is None else args.seeds

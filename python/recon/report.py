@@ -25,8 +25,10 @@ __all__ = [
     "plot_bars",
     "plot_gallery",
     "render_mesh",
+    "error_scale_summary",
     "statistics",
     "summarise",
+    "write_error_scale_report",
     "write_report",
 ]
 
@@ -492,4 +494,94 @@ def write_report(
     if any(r.get("success") for r in rows):
         outputs["bars_png"] = plot_bars(summary, out / "fig_hausdorff.png", objs, plans)
         outputs["gallery_png"] = plot_gallery(rows, out / "fig_gallery.png", objs, plans)
+    return outputs
+
+
+#: Sub-folder prefix of the sweeps of ``recon experiment --error-scales``.
+ERROR_SCALE_PREFIX = "error_scale_"
+
+#: Metrics plotted against the error scale.
+ERROR_SCALE_METRICS: tuple[tuple[str, str], ...] = (
+    ("fscore_5mm", "F-score at 5 mm"),
+    ("aligned_fscore_5mm", "F-score at 5 mm after alignment"),
+    ("tracking_error_mean_mm", "tracking error, mean ADD (mm)"),
+)
+
+
+def error_scale_summary(root: str | Path) -> list[dict[str, Any]]:
+    """Per (scale, planner): mean, std and n over the (object, seed) runs of each metric of
+    :data:`ERROR_SCALE_METRICS` (failures as in :mod:`recon.stats`).
+
+    ``root`` holds one sweep folder per scale, ``error_scale_<x>`` (``recon experiment
+    --error-scales``).
+    """
+    from recon.experiment import collect_results
+    from recon.stats import metric_value
+
+    out: list[dict[str, Any]] = []
+    folders = []
+    for folder in Path(root).glob(f"{ERROR_SCALE_PREFIX}*"):
+        try:
+            folders.append((float(folder.name.removeprefix(ERROR_SCALE_PREFIX)), folder))
+        except ValueError:
+            continue
+    for scale, folder in sorted(folders):
+        rows = collect_results(folder)
+        for plan in _ordered([str(r["planner"]) for r in rows], None):
+            entry: dict[str, Any] = {"scale": scale, "planner": plan}
+            mine = [r for r in rows if r["planner"] == plan]
+            for metric, _ in ERROR_SCALE_METRICS:
+                vals = [v for v in (metric_value(r, metric) for r in mine) if v is not None]
+                entry[f"{metric}_mean"] = float(np.mean(vals)) if vals else None
+                entry[f"{metric}_std"] = float(np.std(vals)) if vals else None
+                entry[f"{metric}_n"] = len(vals)
+            out.append(entry)
+    return out
+
+
+def write_error_scale_report(root: str | Path) -> dict[str, Path]:
+    """``error_scale.md`` (a table) and ``fig_error_scale.png`` (each metric against the
+    scale, one line per planner) in ``root``; see :func:`error_scale_summary`."""
+    summary = error_scale_summary(root)
+    root = Path(root)
+    if not summary:
+        raise ValueError(f"invalid argument `root`: no finished runs under "
+                         f"{str(root / (ERROR_SCALE_PREFIX + '*'))!r}")
+    lines = ["# Reconstruction and tracking error against the world's error scale", "",
+             "`world.error_scale` multiplies the realistic world's calibration and encoder "
+             "errors; mean ± std over objects and seeds (n runs).", "",
+             "| scale | planner | " + " | ".join(t for _, t in ERROR_SCALE_METRICS) + " |",
+             "|---|---|" + "---|" * len(ERROR_SCALE_METRICS)]
+    for e in summary:
+        cells = [f"{_fmt(e[f'{m}_mean'], e[f'{m}_std'], 3 if 'fscore' in m else 2)} "
+                 f"(n={e[f'{m}_n']})" for m, _ in ERROR_SCALE_METRICS]
+        lines.append(f"| {e['scale']:g} | {e['planner']} | " + " | ".join(cells) + " |")
+    outputs = {"error_scale_md": root / "error_scale.md"}
+    tmp = root / ".error_scale.md.tmp"
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(outputs["error_scale_md"])
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(ERROR_SCALE_METRICS), figsize=(4.2 * len(ERROR_SCALE_METRICS),
+                                                                   3.6))
+    for ax, (metric, title) in zip(axes, ERROR_SCALE_METRICS, strict=True):
+        for plan in _ordered([e["planner"] for e in summary], None):
+            pts = [(e["scale"], e[f"{metric}_mean"], e[f"{metric}_std"]) for e in summary
+                   if e["planner"] == plan and e[f"{metric}_mean"] is not None]
+            if pts:
+                x, y, err = (np.array(v, dtype=float) for v in zip(*pts, strict=True))
+                ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=plan,
+                            color=PLANNER_COLOURS.get(plan))
+        ax.set_xlabel("world.error_scale")
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    outputs["error_scale_png"] = root / "fig_error_scale.png"
+    fig.savefig(outputs["error_scale_png"], dpi=120)
+    plt.close(fig)
     return outputs
