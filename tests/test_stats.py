@@ -103,6 +103,7 @@ def test_failures_score_zero_only_when_the_planner_is_responsible():
     (c,) = compare_planners(_rows(a, b), "a", "b", "fscore_5mm", ["o"])
     assert c.n == 3  # the grasp failure drops its pair, the execution failure counts as 0
     assert c.mean_difference == pytest.approx((0.1 - 0.8 + 0.1) / 3)
+    assert c.verdict == "too few"  # 3 pairs: no verdict
     (none,) = compare_planners(_rows(a, b), "a", "b", "fscore_5mm", ["other"])
     assert none.verdict == "n/a" and none.n == 0
 

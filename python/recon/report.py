@@ -385,7 +385,8 @@ def _statistics_markdown(stats: list[dict[str, Any]], objects: Sequence[str]) ->
              "Per object: mean of the seed-by-seed difference, its 95 % percentile bootstrap "
              "interval, and the verdict for "
              f"{REFERENCE_PLANNER} (win / loss only where the interval excludes zero; "
-             "n = seeds where both runs count; see recon.stats for how failures count). "
+             "n = seeds where both runs count, no verdict below 4; see recon.stats for how "
+             "failures count). "
              "Across objects: the two-sided Wilcoxon signed-rank test of the per-object mean "
              "differences.", ""]
     for metric in STATISTICS_METRICS:

@@ -28,6 +28,7 @@ import numpy as np
 from recon.validation import invalid
 
 __all__ = [
+    "MIN_PAIRS",
     "PLANNER_STAGES",
     "PairedComparison",
     "bootstrap_mean_ci",
@@ -36,6 +37,10 @@ __all__ = [
     "metric_value",
     "wilcoxon_signed_rank",
 ]
+
+#: Fewest pairs for a verdict: a percentile bootstrap of 3 values has 10 distinct resamples
+#: and an interval far narrower than 95 % coverage needs, so fewer pairs are "too few".
+MIN_PAIRS = 4
 
 #: Stages whose failure is the planner's doing (a failed run scores 0 on bounded metrics).
 PLANNER_STAGES = ("transition_plan", "execution", "fusion", "meshing", "evaluation")
@@ -158,7 +163,8 @@ class PairedComparison:
     n : number of seeds where both runs count (see the module's failure rule)
     mean_difference : mean of ``planner - baseline`` (None for n = 0)
     ci_low, ci_high : 95 % percentile bootstrap interval of it
-    verdict : "win" / "tie" / "loss" for ``planner``, or "n/a" for n = 0
+    verdict : "win" / "tie" / "loss" for ``planner``; "too few" for n < MIN_PAIRS (the
+        interval is still given for n >= 1); "n/a" for n = 0
     """
 
     object: str
@@ -197,7 +203,9 @@ def compare_planners(rows: Sequence[dict[str, Any]], planner: str, baseline: str
                                         "n/a"))
             continue
         low, high = bootstrap_mean_ci(diffs, confidence)
-        if sign * low > 0 and sign * high > 0:
+        if len(diffs) < MIN_PAIRS:
+            verdict = "too few"
+        elif sign * low > 0 and sign * high > 0:
             verdict = "win"
         elif sign * low < 0 and sign * high < 0:
             verdict = "loss"
