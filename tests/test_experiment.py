@@ -118,8 +118,8 @@ def test_sweep_in_process_writes_runs_tables_and_figures(tmp_path):
     assert table[("bad_object", "direct")]["hausdorff_mean_mm_mean"] == ""
     md = res.outputs["summary_md"].read_text()
     assert "| 003_cracker_box |" in md and "±" in md and "simulated stage failure" in md
-    hausdorff_section = md.split("### ")[1]
-    assert hausdorff_section.startswith("Hausdorff distance reconstruction → ground truth, mean")
+    (hausdorff_section,) = [part for part in md.split("### ") if part.startswith(
+        "Hausdorff distance reconstruction → ground truth, mean")]
     # the smallest fake radius (recon-aware) has the smallest error on both objects
     assert "Best on: recon-aware 2, rotate-180 0, direct 0" in hausdorff_section
     with open(res.outputs["runs_csv"]) as fh:

@@ -114,6 +114,31 @@ def _add_view(sub: Any) -> None:
                       "127.0.0.1: this machine only; 0.0.0.0 exposes it to the network)")
 
 
+def _add_experiment_options(exp: argparse.ArgumentParser) -> None:
+    """The options of ``recon experiment`` (besides the configuration and Ray ones)."""
+    exp.add_argument("--objects", nargs="+", default=None, metavar="NAME",
+                     help="default: the paper's 11 objects (or experiment.objects)")
+    exp.add_argument("--planners", nargs="+", default=None, metavar="NAME",
+                     help=f"default: {' '.join(BUILTIN_PLANNERS)} (any registered planner, "
+                     "also from the recon.planners entry-point group)")
+    exp.add_argument("--seeds", type=int, default=None, metavar="N",
+                     help="seeds 0..N-1 (default experiment.seeds = 3)")
+    exp.add_argument("--jobs", type=int, default=None, metavar="N",
+                     help="worker processes (default experiment.jobs = 1)")
+    exp.add_argument("--run-timeout", type=float, default=None, metavar="SECONDS",
+                     help="kill a run that takes longer and record it as failed with "
+                     "failure_kind 'timeout' (default experiment.run_timeout_s = 600; inf: none)")
+    exp.add_argument("--out", required=True, help="sweep folder")
+    exp.add_argument("--retry-failed", action="store_true", help="re-run failed runs")
+    exp.add_argument("--allow-config-change", action="store_true",
+                     help="resume a sweep folder whose runs were made with another config")
+    exp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    exp.add_argument("--error-scales", type=float, nargs="+", default=None, metavar="X",
+                     help="error as a controlled variable: one sweep per world.error_scale "
+                     "(OUT/error_scale_X; realistic world only), then OUT/error_scale.md and "
+                     "fig_error_scale.png against the scale")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``recon`` (subcommands demo, run, experiment, report, objects)."""
     common = argparse.ArgumentParser(add_help=False)
@@ -162,27 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Sweep objects x planners x seeds in worker processes. "
                          "Finished runs are kept and skipped when the same command is run "
                          "again; failed runs are recorded and the sweep goes on.")
-    exp.add_argument("--objects", nargs="+", default=None, metavar="NAME",
-                     help="default: the paper's 11 objects (or experiment.objects)")
-    exp.add_argument("--planners", nargs="+", default=None, metavar="NAME",
-                     help=f"default: {' '.join(BUILTIN_PLANNERS)} (any registered planner, "
-                     "also from the recon.planners entry-point group)")
-    exp.add_argument("--seeds", type=int, default=None, metavar="N",
-                     help="seeds 0..N-1 (default experiment.seeds = 3)")
-    exp.add_argument("--jobs", type=int, default=None, metavar="N",
-                     help="worker processes (default experiment.jobs = 1)")
-    exp.add_argument("--run-timeout", type=float, default=None, metavar="SECONDS",
-                     help="kill a run that takes longer and record it as failed with "
-                     "failure_kind 'timeout' (default experiment.run_timeout_s = 600; inf: none)")
-    exp.add_argument("--out", required=True, help="sweep folder")
-    exp.add_argument("--retry-failed", action="store_true", help="re-run failed runs")
-    exp.add_argument("--allow-config-change", action="store_true",
-                     help="resume a sweep folder whose runs were made with another config")
-    exp.add_argument("--no-progress", action="store_true", help="no progress bar")
-    exp.add_argument("--error-scales", type=float, nargs="+", default=None, metavar="X",
-                     help="error as a controlled variable: one sweep per world.error_scale "
-                     "(OUT/error_scale_X; realistic world only), then OUT/error_scale.md and "
-                     "fig_error_scale.png against the scale")
+    _add_experiment_options(exp)
     _add_ray_options(exp)
     _add_view(sub)
 

@@ -65,6 +65,8 @@ from typing import TYPE_CHECKING, Any
 from recon.planning.registry import BUILTIN_PLANNERS
 from recon.records import (
     RunSpec,
+    _read_metrics,
+    collect_results,
     config_differences,
     failure_metrics,
     normalise_metrics,
@@ -267,39 +269,6 @@ def _move_into_place(tmp: Path, final: Path, metrics: dict[str, Any]) -> dict[st
 def _worker_init() -> None:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-
-
-#: keys a metrics.json must hold to count as a finished run
-_IDENTITY_KEYS = ("object", "planner", "seed", "success")
-
-
-def _read_metrics(path: Path) -> dict[str, Any] | None:
-    """The record at ``path`` if it is complete (valid JSON, identity keys), else None."""
-    try:
-        row = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        return None
-    if not isinstance(row, dict) or not all(k in row for k in _IDENTITY_KEYS):
-        return None
-    return row
-
-
-def collect_results(out_dir: str | Path) -> list[dict[str, Any]]:
-    """Metrics of every finished run under ``out_dir/runs`` (sorted by object, planner, seed).
-
-    Unreadable or incomplete ``metrics.json`` files are not finished runs and are left out.
-    """
-    rows = []
-    for path in sorted((Path(out_dir) / "runs").glob("*/metrics.json")):
-        if path.parent.name.startswith("."):
-            continue
-        row = _read_metrics(path)
-        if row is None:
-            continue
-        row["run_dir"] = str(path.parent)
-        rows.append(row)
-    rows.sort(key=lambda r: (str(r.get("object")), str(r.get("planner")), r.get("seed") or 0))
-    return rows
 
 
 def _specs(objects: Iterable[str], planners: Iterable[str], seeds: Iterable[int]) -> list[RunSpec]:

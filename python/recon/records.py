@@ -22,6 +22,7 @@ import numpy as np
 __all__ = [
     "HEADLINE_METRICS",
     "code_version",
+    "collect_results",
     "config_hash",
     "config_differences",
     "REQUIRED_METRIC_KEYS",
@@ -154,3 +155,36 @@ def config_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
         sa, sb = a.get(section) or {}, b.get(section) or {}
         keys |= {f"{section}.{k}" for k in set(sa) | set(sb) if sa.get(k) != sb.get(k)}
     return sorted(keys)
+
+
+#: keys a metrics.json must hold to count as a finished run
+_IDENTITY_KEYS = ("object", "planner", "seed", "success")
+
+
+def _read_metrics(path: Path) -> dict[str, Any] | None:
+    """The record at ``path`` if it is complete (valid JSON, identity keys), else None."""
+    try:
+        row = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    if not isinstance(row, dict) or not all(k in row for k in _IDENTITY_KEYS):
+        return None
+    return row
+
+
+def collect_results(out_dir: str | Path) -> list[dict[str, Any]]:
+    """Metrics of every finished run under ``out_dir/runs`` (sorted by object, planner, seed).
+
+    Unreadable or incomplete ``metrics.json`` files are not finished runs and are left out.
+    """
+    rows = []
+    for path in sorted((Path(out_dir) / "runs").glob("*/metrics.json")):
+        if path.parent.name.startswith("."):
+            continue
+        row = _read_metrics(path)
+        if row is None:
+            continue
+        row["run_dir"] = str(path.parent)
+        rows.append(row)
+    rows.sort(key=lambda r: (str(r.get("object")), str(r.get("planner")), r.get("seed") or 0))
+    return rows

@@ -516,7 +516,7 @@ def error_scale_summary(root: str | Path) -> list[dict[str, Any]]:
     ``root`` holds one sweep folder per scale, ``error_scale_<x>`` (``recon experiment
     --error-scales``).
     """
-    from recon.experiment import collect_results
+    from recon.records import collect_results
     from recon.stats import metric_value
 
     out: list[dict[str, Any]] = []
