@@ -502,6 +502,11 @@ def fuse_clouds(
     for i, cloud in enumerate(clouds):
         if len(cloud) == 0:
             continue
+        if i in refine and aligned:
+            # the model of the frames fused so far, built only for a frame to refine (the
+            # first view alone, by default: rebuilding it after every frame cost ~0.5 s each)
+            model = voxel_downsample(np.concatenate(aligned), s.voxel_size)[0]
+            model_normals = estimate_normals(model, s.normal_k) if len(model) >= 3 else None
         if (i in refine and model is not None and model_normals is not None
                 and len(model) >= 20 and len(cloud) >= 20):
             t, accept, log = _icp_refine(cloud, model, model_normals, s)
@@ -519,9 +524,6 @@ def fuse_clouds(
         d = centre - cloud
         view_dirs.append(d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12))
         aligned.append(cloud)
-        if refine:
-            model = voxel_downsample(np.concatenate(aligned), s.voxel_size)[0]
-            model_normals = estimate_normals(model, s.normal_k) if len(model) >= 3 else None
     points, normals, counts = _finish_fusion(aligned, view_dirs, s)
     return FusedCloud(points_in_object=points, normals_in_object=normals,
                       icp_corrections=corrections,
