@@ -267,9 +267,10 @@ def test_error_scales_sweep_one_folder_per_scale_and_plot(tmp_path, capsys):
     argv = ["experiment", "--objects", "003_cracker_box", "--planners", "recon-aware", "direct",
             "--seeds", "1", "--out", str(tmp_path), "--no-progress", "--error-scales", "0", "2",
             "4"]
-    assert main(argv, run_fn=scale_run) == 2  # the ideal world has nothing to scale
+    # the ideal world has nothing to scale
+    assert main([*argv, "--set", "world.preset=ideal"], run_fn=scale_run) == 2
     assert "world.preset=realistic" in capsys.readouterr().err
-    assert main([*argv, "--set", "world.preset=realistic"], run_fn=scale_run) == 0
+    assert main(argv, run_fn=scale_run) == 0  # the realistic world is the default
     for x in ("0", "2", "4"):
         saved = json.loads((tmp_path / f"error_scale_{x}" / "config.json").read_text())
         assert saved["world"]["error_scale"] == float(x)
@@ -285,4 +286,4 @@ def test_error_scales_sweep_one_folder_per_scale_and_plot(tmp_path, capsys):
     (tmp_path / "error_scale.md").unlink()
     assert main(["report", "--out", str(tmp_path)]) == 0  # the report again, from the folders
     assert "| 4 | recon-aware | 0.500 ± 0.000 (n=1)" in (tmp_path / "error_scale.md").read_text()
-    assert main([*argv[:-3], "-1", "--set", "world.preset=realistic"], run_fn=scale_run) == 2
+    assert main([*argv[:-3], "-1"], run_fn=scale_run) == 2

@@ -9,7 +9,8 @@ from recon.sim.settings import WorldSettings
 
 
 def test_presets_and_knobs_resolve():
-    ideal, real = WorldSettings(), WorldSettings(preset="realistic")
+    ideal, real = WorldSettings(preset="ideal"), WorldSettings(preset="realistic")
+    assert WorldSettings() == real  # the honest world is the default
     assert ideal.value("camera_translation_sigma") == 0.0
     assert real.value("camera_translation_sigma") == 0.005
     assert real.value("grasp_model") == "friction"
@@ -42,7 +43,7 @@ def test_believed_values_differ_from_the_truth_by_the_drawn_errors():
         frame = world.camera.capture()
         assert np.allclose(frame.world_from_camera, believed)
         assert np.allclose(frame.world_from_gripper, world.robot.kinematics.gripper_pose(frame.q))
-    with SimWorld("003_cracker_box", 3, WorldSettings()) as ideal:
+    with SimWorld("003_cracker_box", 3, WorldSettings(preset="ideal")) as ideal:
         assert np.array_equal(ideal.camera.world_from_camera, ideal.workcell.world_from_camera)
         assert np.array_equal(ideal.robot.joint_state(), ideal.workcell.measured_q())
 

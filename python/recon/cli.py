@@ -392,7 +392,8 @@ def main(argv: Sequence[str] | None = None,
         if args.command == "demo":
             _check_objects([args.object])
             out = _writable(args.out)
-            print(f"recon demo: {args.object}, planner {DEMO_PLANNER}, seed 0 -> {out}")
+            print(f"recon demo: {args.object}, planner {DEMO_PLANNER}, seed 0, "
+                  f"{config.world.preset} world -> {out}")
             return _run_one(config, args.object, DEMO_PLANNER, 0, out, run_fn)
         if args.command == "run":
             _check_objects([args.object])

@@ -39,7 +39,7 @@ class WorldSettings:
 
     Attributes
     ----------
-    preset : {"ideal", "realistic"}
+    preset : {"realistic", "ideal"}, default "realistic" (the honest world; "ideal" is the control)
     gui : bool, open PyBullet's GUI instead of running headless
     depth_noise : bool, seeded Kinect-like axial noise on every depth frame
     error_scale : float
@@ -68,7 +68,7 @@ class WorldSettings:
     self_filter_margin : float, metres
     """
 
-    preset: str = "ideal"
+    preset: str = "realistic"
     gui: bool = False
     depth_noise: bool = True
     error_scale: float = 1.0
