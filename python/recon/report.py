@@ -39,8 +39,11 @@ SUMMARY_METRICS: tuple[str, ...] = (*HEADLINE_METRICS, "fscore_5mm", "aligned_fs
 #: The planner the statistics compare against every other one.
 REFERENCE_PLANNER = "recon-aware"
 
-#: Metrics of the paired statistics: the headline F@5 mm and the paper's Hausdorff distance.
-STATISTICS_METRICS: tuple[str, ...] = ("fscore_5mm", "aligned_fscore_5mm", "hausdorff_mean_mm")
+#: Metrics of the paired statistics: the headline F@5 mm, the paper's Hausdorff distance, and
+#: the shape coverage (recall at 5 mm after the rigid alignment) that the planners optimise: in
+#: the realistic world the pose error of turning the object can hide a coverage gain from F@5.
+STATISTICS_METRICS: tuple[str, ...] = ("fscore_5mm", "aligned_fscore_5mm", "aligned_recall_5mm",
+                                       "hausdorff_mean_mm")
 
 RUN_COLUMNS: tuple[str, ...] = (
     "object",
@@ -393,7 +396,7 @@ def _statistics_markdown(stats: list[dict[str, Any]], objects: Sequence[str]) ->
         group = [st for st in stats if st["metric"] == metric]
         if not group:
             continue
-        digits = 3 if "fscore" in metric else 2
+        digits = 2 if "hausdorff" in metric else 3  # mm to 0.01, shares to 0.001
         lines += [f"### {metric}", "", "| object | " + " | ".join(
             f"vs {st['baseline']}" for st in group) + " |", "|---|" + "---|" * len(group)]
         for i, obj in enumerate(objects):
