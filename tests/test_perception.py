@@ -148,3 +148,50 @@ def test_bad_input_raises_value_error_naming_argument():
     flat = np.column_stack([np.random.default_rng(1).random((500, 2)), np.zeros(500)])
     with pytest.raises(ValueError, match="no cluster"):
         segment_object(flat)
+
+
+def test_depth_edges_mark_a_step_and_its_flying_pixel_not_a_slanted_plane():
+    from recon.perception import depth_edges
+
+    step = np.full((20, 20), 1.5)
+    step[:, :10] = 1.0
+    step[5, 10] = 1.25  # a flying pixel between foreground and background
+    edges = depth_edges(step, 0.02)
+    assert edges[5, 10] and edges[5, 9]  # the flying pixel and the rim next to it
+    assert edges[:, 9].all() and edges[:, 10].all()  # both sides of the step
+    assert not edges[:, :8].any() and not edges[:, 12:].any()
+    # a plane at 80 degrees incidence: 1.1 % per pixel at 1 m (2 mm pixels) is no edge
+    slanted = 1.0 + 0.011 * np.arange(20)[None, :].repeat(20, axis=0)
+    assert not depth_edges(slanted, 0.02).any()
+    holes = np.where(np.arange(20)[None, :] % 3 == 0, np.inf, 1.0).repeat(20, axis=0)
+    assert not depth_edges(holes, 0.02).any()  # invalid pixels are never neighbours
+    assert not depth_edges(step, 0.0).any()  # 0 disables
+    with pytest.raises(ValueError, match="depth"):
+        depth_edges(np.ones(5), 0.02)
+    with pytest.raises(ValueError, match="jump"):
+        depth_edges(step, float("nan"))
+
+
+def test_depth_edges_remove_the_structured_light_sensors_flying_pixels():
+    """The Kinect-v1 model with every discontinuity pixel flying: the filter finds them."""
+    import trimesh
+
+    from recon.perception import depth_edges
+    from recon.raycast import Camera
+    from recon.sensor import STATUS, Scene, SensorModel
+
+    scene = Scene([trimesh.creation.box((2.0, 2.0, 0.01)), trimesh.creation.box((0.2, 0.2, 0.2))])
+    cam = Camera(fx=580.0, fy=580.0, cx=159.5, cy=119.5, width=320, height=240, near=0.3)
+    wall, box = np.eye(4), np.eye(4)
+    wall[2, 3], box[2, 3] = 1.5, 1.0
+    frame = SensorModel("kinect-v1", seed=3, edge_invalid=0.0, edge_mixed=1.0).capture(
+        scene, cam, np.eye(4), np.stack([wall, box]))
+    mixed = frame.status == STATUS["mixed"]
+    assert mixed.sum() > 50  # the box's silhouette
+    edges = depth_edges(frame.depth, 0.02)
+    assert edges[mixed].mean() > 0.95
+    plain = frame.valid & ~mixed
+    assert edges[plain].mean() < 0.05  # mostly the rims next to them
+    # what survives lies on the wall or the box, not between them
+    z = frame.depth[frame.valid & ~edges]
+    assert np.all((np.abs(z - 1.5) < 0.05) | (np.abs(z - 0.9) < 0.05))

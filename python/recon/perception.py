@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from recon.settings import check_non_negative, check_positive
 from recon.spatial import transform_points
-from recon.validation import as_array, as_points
+from recon.validation import as_array, as_points, invalid
 
 __all__ = [
     "PerceptionSettings",
@@ -32,6 +32,7 @@ __all__ = [
     "Segmentation",
     "euclidean_clusters",
     "fit_plane_ransac",
+    "depth_edges",
     "object_pixels_in_hand",
     "object_points_in_hand",
     "segment_object",
@@ -64,6 +65,11 @@ class PerceptionSettings:
         the jaw tips, +z).
     robot_mask_dilation : int
         Pixels dilated around the robot mask before dropping them (mask edges are mixed).
+    edge_jump : float
+        Pixels whose depth differs from one of their 8 neighbours' by more than this share of
+        their own depth are dropped before anything else (:func:`depth_edges`): the flying
+        pixels a structured-light sensor produces between a silhouette and the background
+        (0 disables).
     """
 
     plane_threshold: float = 0.005
@@ -77,11 +83,13 @@ class PerceptionSettings:
     gripper_box_half_extents: tuple[float, float, float] = (0.16, 0.16, 0.20)
     gripper_box_centre: tuple[float, float, float] = (0.0, 0.0, 0.08)
     robot_mask_dilation: int = 2
+    edge_jump: float = 0.02
 
     def __post_init__(self) -> None:
         check_positive(self, "plane_threshold", "max_height", "cluster_tolerance",
                        "min_cluster_size")
-        check_non_negative(self, "support_tolerance", "merge_distance", "robot_mask_dilation")
+        check_non_negative(self, "support_tolerance", "merge_distance", "robot_mask_dilation",
+                           "edge_jump")
 
 
 @dataclass
@@ -375,6 +383,37 @@ def object_points_in_hand(
     in_gripper = transform_points(gripper_from_world, pts)
     offset = np.abs(in_gripper - np.asarray(s.gripper_box_centre))
     return in_gripper[np.all(offset <= np.asarray(s.gripper_box_half_extents), axis=1)]
+
+
+def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
+    """(H, W) bool: valid pixels at a depth discontinuity, to be dropped.
+
+    A pixel is marked when the depth of one of its 8 valid neighbours differs from its own by
+    more than ``jump * depth``: the "veil" or "shadow" points of range sensors (PCL's
+    ``ShadowPoints`` filter does the same with normals). Flying pixels lie between the
+    foreground and the background, so they differ from both; the object's own one-pixel rim
+    goes too. Invalid pixels (0, NaN, inf) are never neighbours.
+
+    Parameters
+    ----------
+    depth : (H, W) float, metres
+    jump : float >= 0, relative; 0 marks nothing
+    """
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    d = np.asarray(depth, dtype=np.float64)
+    if d.ndim != 2:
+        raise invalid("depth", f"must be a 2-D image, got shape {d.shape}")
+    if not (np.isfinite(jump) and jump >= 0):
+        raise invalid("jump", f"must be a finite number >= 0, got {jump}")
+    valid = np.isfinite(d) & (d > 0)
+    if jump == 0 or not valid.any():
+        return np.zeros(d.shape, dtype=bool)
+    high = maximum_filter(np.where(valid, d, -np.inf), size=3, mode="constant", cval=-np.inf)
+    low = minimum_filter(np.where(valid, d, np.inf), size=3, mode="constant", cval=np.inf)
+    z = np.where(valid, d, 0.0)
+    with np.errstate(invalid="ignore"):
+        return valid & (((high - z) > jump * z) | ((z - low) > jump * z))
 
 
 def object_pixels_in_hand(

@@ -107,14 +107,23 @@ class RunState:
     artifacts: dict[str, str] = field(default_factory=dict)
 
 
-def _frame_points_in_world(frame: Any, dilation: int) -> np.ndarray:
-    """Valid, non-robot pixels of a frame as points in the world (believed extrinsics)."""
+def _usable_pixels(frame: Any, p: Any) -> np.ndarray:
+    """(H, W) bool: pixels that are neither the robot (its mask dilated by
+    ``robot_mask_dilation``) nor at a depth discontinuity (flying pixels, ``edge_jump``)."""
     from scipy.ndimage import binary_dilation
 
+    from recon.perception import depth_edges
+
     robot = np.asarray(frame.robot_mask, dtype=bool)
-    if dilation > 0 and robot.any():
-        robot = binary_dilation(robot, iterations=dilation)
-    points_in_camera = backproject(frame.depth, frame.intrinsics, ~robot)
+    if p.robot_mask_dilation > 0 and robot.any():
+        robot = binary_dilation(robot, iterations=p.robot_mask_dilation)
+    return ~robot & ~depth_edges(frame.depth, p.edge_jump)
+
+
+def _frame_points_in_world(frame: Any, p: Any) -> np.ndarray:
+    """The usable pixels of a frame (:func:`_usable_pixels`) as points in the world
+    (believed extrinsics)."""
+    points_in_camera = backproject(frame.depth, frame.intrinsics, _usable_pixels(frame, p))
     return transform_points(np.asarray(frame.world_from_camera), points_in_camera)
 
 
@@ -129,7 +138,7 @@ def stage_scene(run: RunState) -> None:
 def stage_first_view(run: RunState) -> None:
     """One frame before grasping, as points in the world."""
     frame = run.camera.capture()
-    points = _frame_points_in_world(frame, run.config.perception.robot_mask_dilation)
+    points = _frame_points_in_world(frame, run.config.perception)
     if len(points) == 0:
         raise StageFailure("the first view has no valid depth")
     run.data.update(frame0=frame, points0_in_world=points)
@@ -255,7 +264,7 @@ def _in_hand_clouds(run: RunState) -> tuple[list[np.ndarray], list[np.ndarray]]:
     p = run.config.perception
     clouds, centres = [], []
     table = _table(run)
-    views = [(f, _frame_points_in_world(f, p.robot_mask_dilation), table,
+    views = [(f, _frame_points_in_world(f, p), table,
               np.linalg.inv(np.asarray(f.world_from_gripper))) for f in run.data["frames"]]
     if run.config.fusion.use_first_view:
         # last, so that ICP aligns it to the in-hand model (the grasp may have moved the
@@ -296,9 +305,8 @@ def _point_fusion(run: RunState) -> None:
 
 def _tsdf_inputs(run: RunState) -> tuple[list[Any], list[np.ndarray], list[np.ndarray]]:
     """Frames for the TSDF (the first view last), their believed gripper poses and the object
-    pixels of each (robot removed, above the table, in the box around the gripper)."""
-    from scipy.ndimage import binary_dilation
-
+    pixels of each (robot and flying pixels removed, above the table, in the box around the
+    gripper)."""
     from recon.perception import object_pixels_in_hand
 
     p, table = run.config.perception, _table(run)
@@ -309,11 +317,9 @@ def _tsdf_inputs(run: RunState) -> tuple[list[Any], list[np.ndarray], list[np.nd
         grippers.append(run.data["world_from_gripper_at_grasp"])
     masks = []
     for frame, world_from_gripper in zip(frames, grippers, strict=True):
-        robot = np.asarray(frame.robot_mask, dtype=bool)
-        if p.robot_mask_dilation > 0 and robot.any():
-            robot = binary_dilation(robot, iterations=p.robot_mask_dilation)
         masks.append(object_pixels_in_hand(
-            frame.depth, frame.intrinsics, ~robot, np.asarray(frame.world_from_camera),
+            frame.depth, frame.intrinsics, _usable_pixels(frame, p),
+            np.asarray(frame.world_from_camera),
             table, np.linalg.inv(world_from_gripper), p))
     return frames, grippers, masks
 
