@@ -19,9 +19,11 @@ from recon.reconstruct import (
     fuse_clouds,
     fuse_frames,
     icp_point_to_plane,
+    most_supported_component,
     orient_normals,
     poisson_reconstruct,
     statistical_outlier_mask,
+    trim_surface,
 )
 from recon.spatial import backproject, transform_points, voxel_downsample
 
@@ -253,6 +255,27 @@ def test_poisson_distance_trim_removes_unsupported_surface():
         mesh7, trim="density", trim_density_quantile=0.3))
     assert dens.area < closed.area
     assert "density" in closed.vertex_attributes
+
+
+def test_the_kept_component_is_the_one_the_points_support_not_the_largest():
+    """A small densely sampled sphere and a large balloon around a few stray points (what
+    Poisson makes of robot leftovers next to a small object): the sphere is kept."""
+    small = trimesh.creation.icosphere(3, radius=0.03)
+    balloon = trimesh.creation.icosphere(3, radius=0.12)
+    balloon.apply_translation([0.3, 0.0, 0.0])
+    both = trimesh.util.concatenate([small, balloon])
+    assert balloon.area > 10 * small.area
+    pts = np.concatenate([trimesh.sample.sample_surface(small, 3000, seed=1)[0],
+                          trimesh.sample.sample_surface(balloon, 40, seed=2)[0]])
+    kept = most_supported_component(both, pts)
+    assert kept.area == pytest.approx(small.area)
+    assert np.allclose(kept.bounds, small.bounds)
+    trimmed = trim_surface(both, pts, MeshingSettings(trim="none"))
+    assert trimmed.area == pytest.approx(small.area)
+    alone = most_supported_component(small, pts)
+    assert alone is small  # one component: unchanged
+    with pytest.raises(ValueError, match="points"):
+        most_supported_component(both, np.zeros((0, 3)))
 
 
 def test_fuse_clouds_and_poisson_reject_bad_input():

@@ -33,6 +33,7 @@ __all__ = [
     "FusionSettings",
     "MeshingSettings",
     "estimate_normals",
+    "most_supported_component",
     "fuse_clouds",
     "fuse_frames",
     "icp_point_to_plane",
@@ -134,7 +135,10 @@ class MeshingSettings:
         1 cm keeps hole fills near the data and cuts Poisson's balloons over unseen regions.
     trim_density_quantile : float, share
     keep_largest_component : bool
-        Keep only the connected component of largest area after trimming.
+        Keep only the connected component with the largest support after trimming: the one
+        that the most input points lie nearest to (:func:`most_supported_component`). Not the
+        largest area: Poisson wraps a few stray points (robot or table leftovers) in closed
+        balloons larger than a small object.
     """
 
     method: str = "poisson"
@@ -580,6 +584,29 @@ def fuse_frames(
 # ----------------------------------------------------------------------------- meshing
 
 
+def most_supported_component(mesh: trimesh.Trimesh, points: np.ndarray) -> trimesh.Trimesh:
+    """The connected component of ``mesh`` that the most ``points`` lie nearest to.
+
+    Each point votes for the component of its nearest vertex; ties go to the larger area. A
+    mesh of one component comes back as it is.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    points : (n, 3) float, metres, n >= 1 (the points the mesh was reconstructed from)
+    """
+    p = as_points(points, "points", min_count=1)
+    parts = mesh.split(only_watertight=False)
+    if len(parts) <= 1:
+        return mesh
+    vertices = np.concatenate([np.asarray(part.vertices) for part in parts])
+    labels = np.concatenate([np.full(len(part.vertices), i) for i, part in enumerate(parts)])
+    _, nearest = cKDTree(vertices).query(p)
+    votes = np.bincount(labels[nearest], minlength=len(parts))
+    best = max(range(len(parts)), key=lambda i: (votes[i], parts[i].area))
+    return parts[best]
+
+
 def trim_surface(
     mesh: trimesh.Trimesh, points: np.ndarray, settings: MeshingSettings | None = None
 ) -> trimesh.Trimesh:
@@ -618,9 +645,7 @@ def trim_surface(
                           process=False)
     out.remove_unreferenced_vertices()
     if s.keep_largest_component and len(out.faces):
-        parts = out.split(only_watertight=False)
-        if len(parts) > 1:
-            out = max(parts, key=lambda m: m.area)
+        out = most_supported_component(out, p)
     if len(out.faces) == 0:
         raise ValueError("trimming removed the whole Poisson surface")
     out.metadata.update(mesh.metadata)
