@@ -401,6 +401,15 @@ def test_cross_entropy_minimises_a_constrained_multimodal_function():
     assert np.all(np.diff(best) <= 0)
     assert out.best_cost < 0.01 and np.linalg.norm(out.best - a) < 0.1
     assert out.best_cost <= cost(init).min()
+    # each iteration's elites (drawn by the recording): at iteration 1 (gamma = inf) the whole
+    # initial population plus the incumbent; later the previous samples at or below gamma
+    first = out.history[1]["elites"]
+    assert first.shape == (len(init) + 1, 3) and np.allclose(first[:-1], init)
+    assert cost(first[-1:])[0] == pytest.approx(cost(init).min())
+    for prev, entry in zip(out.history[1:-1], out.history[2:], strict=True):
+        elites = entry["elites"]
+        assert len(elites) >= settings.min_elites
+        assert np.all(cost(elites) <= prev["gamma"] + 1e-12)
 
 
 def test_farthest_points_cover_the_set():

@@ -499,7 +499,9 @@ def stage_artifacts(run: RunState) -> None:
     trajectory = {
         "frame_of_ply_files": "ycb", "joint_names": list(run.robot.kinematics.joint_names),
         "grasp_trajectory": d["grasp_plan"].trajectory, "transition_trajectory": plan.trajectory,
-        "q_grasp": d["grasp"].q_grasp, "planner": run.planner, "planner_history": plan.history,
+        "q_grasp": d["grasp"].q_grasp, "planner": run.planner,
+        "planner_history": [{k: v for k, v in e.items() if k != "elites"}  # in the recording
+                            for e in plan.history],
         "planner_timings": plan.timings, "gripper_from_ycb_true": d["gripper_from_ycb_true"],
         "icp": fused.icp,
     }

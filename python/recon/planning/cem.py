@@ -204,7 +204,10 @@ def sample_gmm_constrained(
 @dataclass
 class CEMResult:
     """Output of :func:`cross_entropy`: best sample (D,), its cost, per-iteration history,
-    whether the sampler ran dry in the first iteration, and the stop reason."""
+    whether the sampler ran dry in the first iteration, and the stop reason.
+
+    Each history entry after the first holds ``elites`` (k, D): the elite set the GMM of that
+    iteration was fitted to (the recording draws them)."""
 
     best: np.ndarray
     best_cost: float
@@ -278,7 +281,7 @@ def cross_entropy(
         if len(new) < settings.min_samples:
             history.append({"iteration": it, "best": best_cost, "mean": float("nan"),
                             "set_best": float("nan"), "n_rejected": n_rej,
-                            "n_samples": len(new), "gamma": float(gamma)})
+                            "n_samples": len(new), "gamma": float(gamma), "elites": elite})
             sampler_failed_first = it == 1
             stop = (f"rejection sampling produced {len(new)} < {settings.min_samples} "
                     f"samples in {settings.max_tries_factor * n} draws")
@@ -295,7 +298,7 @@ def cross_entropy(
         worst_elite = float(costs[costs <= gamma].max())
         history.append({"iteration": it, "best": best_cost, "mean": float(costs.mean()),
                         "set_best": set_best, "n_rejected": n_rej, "n_samples": len(pop),
-                        "gamma": gamma})
+                        "gamma": gamma, "elites": elite})
         if abs(set_best - prev_set_best) < settings.eps_c * max(1.0, abs(prev_set_best)):
             stop = "best cost converged"
             break
