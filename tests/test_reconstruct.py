@@ -160,6 +160,24 @@ def test_icp_recovers_a_known_perturbation():
     assert res.inlier_fraction > 0.95
 
 
+def test_icp_nearest_cache_equals_a_full_query_per_iteration():
+    """The cached correspondences of ICP are those of a fresh KD-tree query at every step,
+    for steps large and small and points on either side of the distance bound."""
+    from recon.reconstruct import _NearestCache
+
+    rng = np.random.default_rng(3)
+    target = rng.uniform(-0.05, 0.05, (3000, 3))
+    tree = cKDTree(target)
+    points = rng.uniform(-0.07, 0.07, (2000, 3))
+    cache = _NearestCache(tree, 0.004)
+    for step in (3e-3, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 0.0, 2e-3, 1e-6):
+        points = points + rng.normal(0.0, step, points.shape)
+        ok, idx = cache.query(points)
+        dist, ref = tree.query(points, distance_upper_bound=0.004)
+        np.testing.assert_array_equal(ok, np.isfinite(dist))
+        np.testing.assert_array_equal(idx[ok], ref[ok])
+
+
 def test_icp_leaves_exact_poses_alone():
     """With exact poses a correction cannot lower the residual much: none is applied (ICP on
     a box would otherwise slide along its faces)."""

@@ -247,14 +247,14 @@ def align_to_ground_truth(
     normals = np.asarray(ground_truth.face_normals)[faces]
     src_normals = np.asarray(reconstruction.face_normals)[src_faces]
     correction = np.eye(4)
+    tree = cKDTree(dst)  # one tree of the fixed target for both ICP stages and the check
     # coarse to fine; pairs whose normals differ by > 30 degrees are rejected, so the border of
     # a partial reconstruction is not pulled onto the faces it never saw
     for max_distance in (s.align_max_distance, s.align_max_distance / 4):
         res = icp_point_to_plane(src, dst, normals, init=correction,
                                  max_iterations=s.align_iterations, max_distance=max_distance,
-                                 source_normals=src_normals)
+                                 source_normals=src_normals, target_tree=tree)
         correction = res.target_from_source
-    tree = cKDTree(dst)
     moved = src @ correction[:3, :3].T + correction[:3, 3]
     if tree.query(moved)[0].mean() >= tree.query(src)[0].mean():
         return reconstruction.copy(), np.eye(4)

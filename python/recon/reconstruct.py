@@ -295,6 +295,62 @@ def _point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, damping: f
     return step, rmse, float(np.linalg.norm(omega) + np.linalg.norm(t))
 
 
+class _NearestCache:
+    """Nearest neighbours within ``max_distance`` of points that move a little per query.
+
+    Equal to ``tree.query(points, distance_upper_bound=max_distance)`` for every call (ties of
+    exactly equal distances aside), at the cost of a full query only for the points whose
+    neighbour could have changed. Each point keeps the anchor where it was last queried, with
+    its nearest and second-nearest distances ``d1 <= d2`` within a wider radius ``reach``
+    (``d2 = reach`` when there is no second). A point moved by ``delta`` from its anchor is
+    closer to its old neighbour (<= d1 + delta) than to any other target point
+    (>= d2 - delta) when ``d1 + delta < d2 - delta`` (triangle inequality), so its neighbour
+    is unchanged; one without a neighbour within ``reach`` still has none within
+    ``max_distance`` while ``reach - delta > max_distance``. Only the other points are
+    queried again. ICP moves its points by ever smaller steps, so after the first iterations
+    few are.
+    """
+
+    #: metres of slack in the reuse tests, far above the rounding error of the distances
+    _SLACK = 1e-12
+
+    def __init__(self, tree: cKDTree, max_distance: float) -> None:
+        self.tree, self.radius = tree, float(max_distance)
+        self.reach = 2.0 * self.radius
+        self.anchor: np.ndarray | None = None
+
+    def _requery(self, points: np.ndarray, rows: np.ndarray | slice) -> None:
+        assert self.anchor is not None
+        dist, idx = self.tree.query(points[rows], k=2, distance_upper_bound=self.reach)
+        self.anchor[rows] = points[rows]
+        self.d1[rows], self.idx[rows] = dist[:, 0], idx[:, 0]
+        self.d2[rows] = np.minimum(dist[:, 1], self.reach)
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) bool: a neighbour lies within ``max_distance``; (n,) int: its index (any
+        value where there is none)."""
+        if self.anchor is None or len(self.anchor) != len(points):
+            n = len(points)
+            self.anchor = np.empty((n, 3))
+            self.d1, self.d2 = np.empty(n), np.empty(n)
+            self.idx = np.empty(n, dtype=np.intp)
+            self._requery(points, slice(None))
+        else:
+            delta = np.sqrt(np.einsum("ij,ij->i", points - self.anchor, points - self.anchor))
+            found = np.isfinite(self.d1)
+            keep = np.where(found, self.d1 + delta + self._SLACK < self.d2 - delta,
+                            self.reach - delta > self.radius + self._SLACK)
+            stale = np.flatnonzero(~keep)
+            if len(stale):
+                self._requery(points, stale)
+        found = np.isfinite(self.d1)
+        idx = np.where(found, self.idx, 0)
+        diff = points - self.tree.data[idx]
+        # the tree's own test: squared distance, summed over x, y, z in order, below r^2
+        d_sq = (diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1]) + diff[:, 2] * diff[:, 2]
+        return found & (d_sq < self.radius * self.radius), idx
+
+
 def icp_point_to_plane(
     source: np.ndarray,
     target: np.ndarray,
@@ -307,6 +363,7 @@ def icp_point_to_plane(
     degeneracy_ratio: float = 1e-2,
     source_normals: np.ndarray | None = None,
     max_normal_angle: float = np.deg2rad(30.0),
+    target_tree: cKDTree | None = None,
 ) -> ICPResult:
     """Rigid point-to-plane ICP (Chen & Medioni; linearised Gauss-Newton, Low 2004).
 
@@ -330,10 +387,19 @@ def icp_point_to_plane(
         Unoriented normals of source; when given, pairs whose normals differ by more than
         ``max_normal_angle`` (radians) are rejected. This keeps source points outside the
         overlap from pulling towards the target's boundary (partial overlap).
+    target_tree : cKDTree, optional
+        A KD-tree of ``target`` already built by the caller (reused, not rebuilt).
 
     Returns
     -------
     ICPResult
+
+    Notes
+    -----
+    The nearest neighbours are those of a KD-tree query at every iteration, but a point's
+    neighbour is re-queried only when the point has moved far enough since its last query that
+    the neighbour could have changed (:class:`_NearestCache`); the correspondences, and so the
+    result, are the same as with a full query per iteration.
     """
     src = as_points(source, "source", min_count=1)
     tgt = as_points(target, "target", min_count=1)
@@ -347,12 +413,13 @@ def icp_point_to_plane(
         if src_n.shape != src.shape:
             raise ValueError("source_normals must have the shape of source")
     cos_max = float(np.cos(max_normal_angle))
-    tree = cKDTree(tgt)
+    if target_tree is not None and target_tree.n != len(tgt):
+        raise invalid("target_tree", f"holds {target_tree.n} points, target {len(tgt)}")
+    nearest = _NearestCache(cKDTree(tgt) if target_tree is None else target_tree, max_distance)
     rmse, inlier_fraction, converged, it = float("inf"), 0.0, False, 0
     for it in range(1, max_iterations + 1):  # noqa: B007
         moved = transform_points(transform, src)
-        dist, idx = tree.query(moved, distance_upper_bound=max_distance)
-        ok = np.isfinite(dist)
+        ok, idx = nearest.query(moved)
         if src_n is not None:
             rotated_n = src_n @ transform[:3, :3].T
             cos = np.abs(np.einsum("ij,ij->i", rotated_n, nrm[np.minimum(idx, len(tgt) - 1)]))
