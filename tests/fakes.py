@@ -114,7 +114,7 @@ class FakeCamera:
     def world_from_camera(self) -> np.ndarray:
         return self._scene.camera_pose.copy()
 
-    def capture(self) -> DepthFrame:
+    def capture(self, colour: bool = True) -> DepthFrame:
         sc, intr = self._scene, Intrinsics()
         u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
         d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy,
@@ -167,7 +167,7 @@ class FakeRobot:
         sc.world_from_ycb = lifted @ sc.gripper_from_ycb
         return GraspOutcome(True, "ok", np.zeros(7), sc.grasp_pose.copy(), 0.02)
 
-    def execute(self, trajectory, camera, capture):
+    def execute(self, trajectory, camera, capture, colour=None):
         sc, frames = self._scene, []
         lifted = sc.world_from_gripper.copy()
         for k in np.nonzero(capture)[0]:
@@ -176,7 +176,7 @@ class FakeRobot:
                 "zx", [k * 45.0, 35.0 * np.sin(k)], degrees=True).as_matrix()
             sc.world_from_gripper = lifted @ turn
             sc.world_from_ycb = sc.world_from_gripper @ sc.gripper_from_ycb
-            frames.append(camera.capture())
+            frames.append(camera.capture(colour=colour is None or bool(colour[k])))
         return MotionOutcome(True, "ok", frames)
 
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from recon.settings import check_non_negative
 
-__all__ = ["OutputSettings", "save_frames", "write_ply_points"]
+__all__ = ["OutputSettings", "frames_in_colour", "save_frames", "write_ply_points"]
 
 
 @dataclass(frozen=True)
@@ -48,12 +48,27 @@ def write_ply_points(path: Path, points: np.ndarray, normals: np.ndarray | None 
         fh.write(data.tobytes())
 
 
+def _picks(n_frames: int, count: int) -> np.ndarray:
+    """Positions of ``min(count, n_frames)`` frames evenly spread over ``n_frames``."""
+    return np.linspace(0, n_frames - 1, min(count, n_frames)).round().astype(int)
+
+
+def frames_in_colour(n_frames: int, settings: OutputSettings) -> np.ndarray:
+    """(n_frames,) bool: the frames :func:`save_frames` writes (PNG or strip), by position."""
+    wanted = np.zeros(n_frames, dtype=bool)
+    if n_frames > 0:
+        wanted[_picks(n_frames, settings.n_png_frames)] = True
+        wanted[_picks(n_frames, settings.n_strip_frames)] = True
+    return wanted
+
+
 def save_frames(frames: list[Any], out: Path, settings: OutputSettings) -> list[str]:
     """A few RGB frames as PNG and an image strip of the motion; returns the file names.
 
     Parameters
     ----------
-    frames : frames with an ``rgb`` (H, W, 3) uint8 image, in capture order
+    frames : frames in capture order; those of :func:`frames_in_colour` with an ``rgb``
+        (H, W, 3) uint8 image
     out : folder to write into
     settings : OutputSettings
     """
@@ -65,15 +80,13 @@ def save_frames(frames: list[Any], out: Path, settings: OutputSettings) -> list[
     names: list[str] = []
     if not frames:
         return names
-    n = min(settings.n_png_frames, len(frames))
-    for k, i in enumerate(np.linspace(0, len(frames) - 1, n).round().astype(int)):
+    for k, i in enumerate(_picks(len(frames), settings.n_png_frames)):
         name = f"frame_{k:02d}.png"
         plt.imsave(out / name, np.asarray(frames[i].rgb, dtype=np.uint8))
         names.append(name)
-    m = min(settings.n_strip_frames, len(frames))
-    if m == 0:
+    picks = _picks(len(frames), settings.n_strip_frames)
+    if len(picks) == 0:
         return names
-    picks = np.linspace(0, len(frames) - 1, m).round().astype(int)
     thumbs = [np.asarray(frames[i].rgb, dtype=np.uint8)[::2, ::2] for i in picks]
     height = min(t.shape[0] for t in thumbs)
     plt.imsave(out / "strip.png", np.concatenate([t[:height] for t in thumbs], axis=1))

@@ -43,7 +43,8 @@ class DepthFrame:
 
     Attributes
     ----------
-    rgb : (H, W, 3) uint8
+    rgb : (H, W, 3) uint8, or None when the capture was asked for without colour (a
+        simulator then skips its colour render; a real camera may fill it anyway)
     depth : (H, W) float64, metres along the optical axis; inf = no return
     robot_mask : (H, W) bool
         Pixels the robot's own tracker/self-filter attributes to the robot.
@@ -55,7 +56,7 @@ class DepthFrame:
     index : int, capture counter (0, 1, ...), the key under which a simulator logs its truth
     """
 
-    rgb: np.ndarray
+    rgb: np.ndarray | None
     depth: np.ndarray
     robot_mask: np.ndarray
     world_from_camera: np.ndarray
@@ -154,10 +155,11 @@ class Robot(Protocol):
         ...
 
     def execute(self, trajectory: np.ndarray, camera: DepthCamera,
-                capture: np.ndarray) -> MotionOutcome:
+                capture: np.ndarray, colour: np.ndarray | None = None) -> MotionOutcome:
         """Follow ``trajectory`` (M, 7) carrying the object; ``camera`` records a frame after
         reaching waypoint m wherever ``capture[m]`` (M,) bool is set (see
-        :func:`recon.capture.capture_schedule`)."""
+        :func:`recon.capture.capture_schedule`), as ``camera.capture(colour=colour[m])``
+        ((M,) bool; default colour everywhere)."""
         ...
 
 
@@ -175,8 +177,9 @@ class DepthCamera(Protocol):
         """(4, 4) float64: the believed extrinsic calibration."""
         ...
 
-    def capture(self) -> DepthFrame:
-        """One frame now."""
+    def capture(self, colour: bool = True) -> DepthFrame:
+        """One frame now; ``colour=False``: the caller needs no colour image (``rgb`` may be
+        None)."""
         ...
 
 

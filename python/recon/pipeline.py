@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from recon.artifacts import save_frames, write_ply_points
+from recon.artifacts import frames_in_colour, save_frames, write_ply_points
 from recon.evaluate import evaluate_reconstruction
 from recon.records import (
     REQUIRED_METRIC_KEYS,
@@ -233,13 +233,24 @@ def stage_transition_plan(run: RunState) -> None:
     run.data["plan"] = plan
 
 
+def _colour_wanted(run: RunState, capture: np.ndarray) -> np.ndarray:
+    """(P,) bool: the waypoints whose frames need colour: those the artifacts save (of
+    frame0, frame_lifted and the motion's frames, in this order) or every one for a recording."""
+    n_motion = int(np.count_nonzero(capture))
+    wanted = (np.ones(2 + n_motion, dtype=bool) if run.config.viz.record
+              else frames_in_colour(2 + n_motion, run.config.output))
+    colour = np.zeros(len(capture), dtype=bool)
+    colour[np.flatnonzero(capture)] = wanted[2:]
+    return colour
+
+
 def stage_execution(run: RunState) -> None:
     """Carry the object along the plan while the camera records (the capture policy)."""
     from recon.capture import capture_schedule
 
     path, capture = capture_schedule(np.asarray(run.data["frame_lifted"].q),
                                      run.data["plan"].trajectory, run.config.capture)
-    motion = run.robot.execute(path, run.camera, capture)
+    motion = run.robot.execute(path, run.camera, capture, _colour_wanted(run, capture))
     run.metrics["execution_success"] = bool(motion.success)
     run.metrics["execution_reason"] = str(motion.reason)
     run.data["frames"] = [run.data["frame_lifted"], *motion.frames]

@@ -193,7 +193,8 @@ class RunRecorder:
         depth = np.asarray(frame.depth, dtype=np.float32)
         self.rec.log("world/camera/depth", rr.DepthImage(
             np.where(np.isfinite(depth), depth, 0.0).astype(np.float32), meter=1.0))
-        self.rec.log("world/camera/rgb", rr.Image(np.asarray(frame.rgb, dtype=np.uint8)))
+        if frame.rgb is not None:  # frames captured without colour have none
+            self.rec.log("world/camera/rgb", rr.Image(np.asarray(frame.rgb, dtype=np.uint8)))
 
     def _frames(self, run: Any) -> None:
         """Every camera frame on the ``frame`` timeline: camera, gripper, model, truth."""

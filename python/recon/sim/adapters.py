@@ -44,7 +44,8 @@ class SimTruth:
     ----------
     object_name : str
     world_from_ycb : dict of frame index -> (4, 4), the true pose of the ycb mesh frame
-    object_masks : dict of frame index -> (H, W) bool, the object's true pixels
+    object_masks : dict of frame index -> (H, W) bool, the object's true pixels (TinyRenderer's
+        segmentation; frames captured without colour in a sensor-model world have none)
     gripper_from_ycb_after_lift : (4, 4) or None, true object pose in the gripper after lift
     lift_m : float, measured rise of the object during the lift (m)
     slip : (metres, radians) the object moved in the gripper during transport
@@ -115,20 +116,27 @@ class SimCamera:
         """(4, 4) the believed extrinsic calibration."""
         return self._world_from_camera.copy()
 
-    def capture(self) -> DepthFrame:
-        """Render one frame now."""
-        return self.record(self._wc.capture())
+    def capture(self, colour: bool = True) -> DepthFrame:
+        """Render one frame now (without colour if ``colour`` is False, see :meth:`record`)."""
+        return self.record(self._wc.capture(colour=self.renders(colour)))
+
+    def renders(self, colour: bool) -> bool:
+        """Whether a frame asked for with ``colour`` needs the simulator's colour render:
+        without the self-filter, its segmentation gives the robot mask of every frame."""
+        return bool(colour) or self._self_filter is None
 
     def record(self, frame: Frame) -> DepthFrame:
         """Log the truth of a workcell frame and return what a robot system would see."""
         index = self._count
         self._count += 1
         self._truth.world_from_ycb[index] = np.asarray(frame.world_from_object_true).copy()
-        self._truth.object_masks[index] = np.asarray(frame.object_mask_true)
+        if frame.object_mask_true is not None:  # frames rendered in colour
+            self._truth.object_masks[index] = np.asarray(frame.object_mask_true)
         q = self._encoders.read(frame.q)
         robot_mask = frame.robot_mask
         if self._self_filter is not None:  # what a real system does: no simulator mask
             robot_mask = self._self_filter(frame.depth, q, self.world_from_camera)
+        assert robot_mask is not None  # rendered whenever there is no self-filter (renders)
         return DepthFrame(rgb=frame.rgb, depth=frame.depth, robot_mask=robot_mask,
                           world_from_camera=self.world_from_camera, intrinsics=frame.intrinsics,
                           world_from_gripper=np.asarray(self._wc.kin.gripper_pose(q)),
@@ -175,13 +183,19 @@ class SimRobot:
         return GraspOutcome(res.success, res.reason, q, self.forward_kinematics(q),
                             float(res.finger_position))
 
-    def execute(self, trajectory: np.ndarray, camera: Any, capture: np.ndarray) -> MotionOutcome:
+    def execute(self, trajectory: np.ndarray, camera: Any, capture: np.ndarray,
+                colour: np.ndarray | None = None) -> MotionOutcome:
         """Carry the object along ``trajectory`` (M, 7); ``camera`` (a :class:`SimCamera` of
-        the same world) records a frame after waypoint m where ``capture[m]``."""
+        the same world) records a frame after waypoint m where ``capture[m]``, with colour
+        where ``colour[m]`` (default everywhere)."""
         if not isinstance(camera, SimCamera) or camera._wc is not self._wc:
             raise ValueError("invalid argument `camera`: a SimRobot records with the SimCamera "
                              "of its own world")
-        res = self._wc.execute_transition(self._encoders.command(trajectory), capture=capture)
+        capture = np.asarray(capture, dtype=bool)
+        render = None if colour is None else np.array(
+            [camera.renders(c) for c in np.asarray(colour, dtype=bool).ravel()])
+        res = self._wc.execute_transition(self._encoders.command(trajectory), capture=capture,
+                                          colour=render)
         self._truth.slip = self._wc.slip()
         return MotionOutcome(res.success, res.reason, [camera.record(f) for f in res.frames])
 

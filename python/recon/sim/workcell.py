@@ -113,11 +113,11 @@ class Frame:
 
     Attributes
     ----------
-    rgb : (H, W, 3) uint8
+    rgb : (H, W, 3) uint8, or None (captured with ``colour=False``, see :meth:`capture`)
     depth : (H, W) float64, metres along the optical axis; inf = no return
-    robot_mask : (H, W) bool
+    robot_mask : (H, W) bool, or None as ``rgb``
         Robot pixels (simulator segmentation; stands in for the paper's DART tracker).
-    object_mask_true : (H, W) bool
+    object_mask_true : (H, W) bool, or None as ``rgb``
         Object pixels from the simulator (evaluation/tests only; never for perception).
     world_from_camera : (4, 4) float64
     intrinsics : CameraIntrinsics
@@ -129,10 +129,10 @@ class Frame:
     time : float, seconds of simulated time
     """
 
-    rgb: np.ndarray
+    rgb: np.ndarray | None
     depth: np.ndarray
-    robot_mask: np.ndarray
-    object_mask_true: np.ndarray
+    robot_mask: np.ndarray | None
+    object_mask_true: np.ndarray | None
     world_from_camera: np.ndarray
     intrinsics: CameraIntrinsics
     world_from_object_true: np.ndarray
@@ -521,9 +521,11 @@ class Workcell:
         steps_between: int = 0,
         snap: bool = False,
         capture_mask: np.ndarray | None = None,
+        colour_mask: np.ndarray | None = None,
     ) -> list[Frame]:
         """Move through the waypoints; optionally capture at each waypoint and in between
-        (or, with ``capture_mask``, after the waypoints it marks, and nowhere else).
+        (or, with ``capture_mask``, after the waypoints it marks, and nowhere else; those of
+        ``colour_mask``, if given, with colour, the others without: see :meth:`capture`).
 
         ``snap``: keep an attached object exactly at its grasp-time pose in the gripper
         (rigid attachment) by resetting its pose after every physics step.
@@ -549,7 +551,7 @@ class Workcell:
             q_prev = q
             self._q_target = q.copy()
             if capture_every is not None and (capture_mask is None or capture_mask[i]):
-                frames.append(self.capture())
+                frames.append(self.capture(colour=colour_mask is None or bool(colour_mask[i])))
         return frames
 
     # ------------------------------------------------------------------ sensing
@@ -557,35 +559,45 @@ class Workcell:
     #: TinyRenderer's depth and ``depth_noise`` when set
     depth_renderer: Any = None
 
-    def capture(self) -> Frame:
-        """Render one RGB-D frame from the fixed camera (see :class:`Frame`)."""
+    def capture(self, colour: bool = True) -> Frame:
+        """Render one RGB-D frame from the fixed camera (see :class:`Frame`).
+
+        TinyRenderer draws the colour image and the segmentation (and the depth unless a
+        ``depth_renderer`` is set). With a ``depth_renderer`` and ``colour=False`` it is
+        skipped: the frame has depth only (``rgb``, ``robot_mask`` and ``object_mask_true``
+        are None), for the frames nothing looks at in colour.
+        """
         intr = self.camera_intrinsics
-        cid = self.client_id
-        _, _, rgba, zbuf, seg = p.getCameraImage(
-            intr.width,
-            intr.height,
-            viewMatrix=self._view,
-            projectionMatrix=self._proj,
-            renderer=p.ER_TINY_RENDERER,
-            shadow=0,
-            lightDirection=[0.6, -0.2, 1.0],
-            physicsClientId=cid,
-        )
-        rgba = np.asarray(rgba, dtype=np.uint8).reshape(intr.height, intr.width, 4)
-        zbuf = np.asarray(zbuf, dtype=np.float64).reshape(intr.height, intr.width)
-        seg = np.asarray(seg).reshape(intr.height, intr.width)
-        depth = depth_buffer_to_metres(zbuf, intr)
+        rgb = robot_mask = object_mask = None
+        if colour or self.depth_renderer is None:
+            _, _, rgba, zbuf, seg = p.getCameraImage(
+                intr.width,
+                intr.height,
+                viewMatrix=self._view,
+                projectionMatrix=self._proj,
+                renderer=p.ER_TINY_RENDERER,
+                shadow=0,
+                lightDirection=[0.6, -0.2, 1.0],
+                physicsClientId=self.client_id,
+            )
+            rgba = np.asarray(rgba, dtype=np.uint8).reshape(intr.height, intr.width, 4)
+            zbuf = np.asarray(zbuf, dtype=np.float64).reshape(intr.height, intr.width)
+            seg = np.asarray(seg).reshape(intr.height, intr.width)
+            rgb = np.ascontiguousarray(rgba[:, :, :3])
+            robot_mask, object_mask = seg == self.robot_id, seg == self.object_id
         if self.depth_renderer is not None:
             depth = np.asarray(self.depth_renderer(), dtype=np.float64)
-        elif self.depth_noise:
-            depth = add_kinect_noise(depth, self._rng)
+        else:
+            depth = depth_buffer_to_metres(zbuf, intr)
+            if self.depth_noise:
+                depth = add_kinect_noise(depth, self._rng)
         depth[(depth < intr.near) | (depth > intr.far)] = np.inf
         q = self.measured_q()
         return Frame(
-            rgb=np.ascontiguousarray(rgba[:, :, :3]),
+            rgb=rgb,
             depth=depth,
-            robot_mask=seg == self.robot_id,
-            object_mask_true=seg == self.object_id,
+            robot_mask=robot_mask,
+            object_mask_true=object_mask,
             world_from_camera=self.world_from_camera.copy(),
             intrinsics=intr,
             world_from_object_true=self.world_from_object_true(),
@@ -827,12 +839,15 @@ class Workcell:
         p.resetBaseVelocity(self.object_id, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
 
     def execute_transition(self, trajectory: np.ndarray, steps_between: int = 0,
-                           capture: np.ndarray | None = None) -> ExecutionResult:
+                           capture: np.ndarray | None = None,
+                           colour: np.ndarray | None = None) -> ExecutionResult:
         """Carry the attached object along ``trajectory`` (M, 7), capturing frames.
 
         With ``capture`` ((M,) bool) a frame is captured after reaching waypoint m wherever
         ``capture[m]``; without it, at every waypoint and at ``steps_between`` evenly spaced
-        configurations between consecutive waypoints.
+        configurations between consecutive waypoints. ``colour`` ((M,) bool, with
+        ``capture``): the frames of the waypoints it marks are captured with colour, the others
+        without (``capture(colour=False)``); default all with colour.
         """
         traj = _check_trajectory("trajectory", trajectory)
         if int(steps_between) < 0:
@@ -842,13 +857,17 @@ class Workcell:
             if capture.shape != (len(traj),):
                 raise ValueError(f"invalid argument `capture`: must have shape ({len(traj)},), "
                                  f"got {capture.shape}")
+        if colour is not None:
+            colour = np.asarray(colour, dtype=bool)
+            if capture is None or colour.shape != capture.shape:
+                raise ValueError("invalid argument `colour`: needs `capture` and its shape")
         if not self.attached:
             return ExecutionResult(False, "no object attached (grasp first)")
         if not all(self.kin.within_limits(q) for q in traj):
             return ExecutionResult(False, "trajectory violates the joint limits")
         self._com_history = self._rest_history()  # the arm starts from rest
         frames = self._follow(traj, capture_every=1, steps_between=int(steps_between), snap=True,
-                              capture_mask=capture)
+                              capture_mask=capture, colour_mask=colour)
         drift, _ = self.slip()
         if drift > (0.02 if self.grasp_physics.model == "rigid" else 0.05):
             return ExecutionResult(
