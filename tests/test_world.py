@@ -47,6 +47,29 @@ def test_believed_values_differ_from_the_truth_by_the_drawn_errors():
         assert np.array_equal(ideal.robot.joint_state(), ideal.workcell.measured_q())
 
 
+def test_frames_without_colour_skip_the_colour_render_only_where_nothing_needs_it():
+    """Realistic world (sensor depth, self-filter): a frame asked for without colour has no
+    rgb but the same depth as one with colour would (the sensor draws depend on the frame
+    index only); the ideal world always renders (its depth and robot mask come from it)."""
+    from recon.artifacts import OutputSettings, frames_in_colour
+    from recon.sim.adapters import SimWorld
+
+    with SimWorld("003_cracker_box", 3, WorldSettings(preset="realistic")) as world:
+        plain = world.camera.capture(colour=False)
+        assert plain.rgb is None and plain.robot_mask.shape == plain.depth.shape
+        assert plain.index not in world.truth.object_masks
+    with SimWorld("003_cracker_box", 3, WorldSettings(preset="realistic")) as world:
+        full = world.camera.capture()
+        assert full.rgb is not None and full.index in world.truth.object_masks
+    np.testing.assert_array_equal(plain.depth, full.depth)
+    np.testing.assert_array_equal(plain.robot_mask, full.robot_mask)
+    with SimWorld("003_cracker_box", 3, WorldSettings()) as ideal:
+        assert ideal.camera.capture(colour=False).rgb is not None
+    wanted = frames_in_colour(22, OutputSettings(n_png_frames=4, n_strip_frames=8))
+    assert np.flatnonzero(wanted).tolist() == [0, 3, 6, 7, 9, 12, 14, 15, 18, 21]
+    assert not frames_in_colour(5, OutputSettings(n_png_frames=0, n_strip_frames=0)).any()
+
+
 def _turn_slip(mass: float, friction: float, speed: float, joint: int = 5) -> float:
     """Grasp the cracker box top-down and lift it slowly, then turn wrist joint ``joint`` (w1
     pitches the object about the wrist) by up to 180 degrees at ``speed`` rad/s: the slip in
