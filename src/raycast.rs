@@ -114,6 +114,19 @@ impl PyRayMesh {
         ))
     }
 
+    /// Distance of each point (n, 3) to the nearest point of the surface: (n,).
+    fn distance<'py>(
+        &self,
+        py: Python<'py>,
+        points: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        check_cols(points.shape(), 3, "points")?;
+        let p = slice(&points, "points")?;
+        let mesh = &*self.inner;
+        let d = py.detach(|| mesh.distance_batch(p)).map_err(raycast_err)?;
+        Ok(d.into_pyarray(py))
+    }
+
     /// Any-hit within [min_distance, max_distance]: (r,) bool.
     fn occluded<'py>(
         &self,

@@ -127,3 +127,32 @@ def test_alignment_removes_a_rigid_offset():
     after = evaluate_reconstruction(aligned, box, settings)
     assert before["fscore_2mm"] < 0.8 and after["fscore_2mm"] > 0.99
     assert after["hausdorff_mean_mm"] < 0.3 < before["hausdorff_mean_mm"]
+
+
+@pytest.mark.parametrize("sampling", ["face", "vertex"])
+def test_bvh_distances_equal_meshlabs_hausdorff_filter(sampling):
+    """The BVH's closest points are exact (a brute force over all triangles agrees) and give
+    MeshLab's distances but for the few samples where MeshLab's grid search returns a farther
+    triangle, on a YCB mesh and a noisy, partial, rotated copy of it (both directions)."""
+    from recon.evaluate import _meshlab_distances
+    from recon.sim.assets import object_mesh
+
+    gt = object_mesh("003_cracker_box")
+    rng = np.random.default_rng(0)
+    rec = trimesh.Trimesh(gt.vertices + rng.normal(0.0, 2e-3, gt.vertices.shape),
+                          gt.faces[gt.triangles_center[:, 2] > 0.02], process=False)
+    rec.apply_transform(trimesh.transformations.rotation_matrix(0.1, [1, 2, 3], [0, 0, 0.1]))
+    for a, b in ((rec, gt), (gt, rec)):
+        ours = directional_distances(a, b, 5000, sampling)
+        ref = _meshlab_distances(a, b, 5000, sampling)
+        assert ours.shape == ref.shape
+        same = np.isclose(ours, ref, rtol=1e-9, atol=1e-12)
+        assert same.mean() > 0.99 and np.all(ours <= ref + 1e-12)
+        points = (a.vertices if sampling == "vertex" else
+                  trimesh.sample.sample_surface(a, 5000, seed=20170710)[0])
+        check = np.concatenate([np.flatnonzero(~same)[:20], np.arange(0, len(ours), 500)])
+        for i in check:
+            nearest = trimesh.triangles.closest_point(
+                b.triangles, np.repeat(points[i][None], len(b.faces), axis=0))
+            exact = np.linalg.norm(nearest - points[i], axis=1).min()
+            assert ours[i] == pytest.approx(exact, rel=1e-12, abs=1e-15)

@@ -468,3 +468,15 @@ def test_object_out_of_view_or_clipped_sees_nothing(cracker_mesh, planner_camera
         vis = cracker_mesh.visible(planner_camera, p)
         assert vis.counts.tolist() == [0] and vis.rays.sum() == 0
         assert len(vis.indices(0)) == 0
+
+
+def test_distance_to_a_box_is_exact_inside_outside_and_at_corners():
+    import trimesh
+
+    box = Mesh.from_trimesh(trimesh.creation.box((1.0, 2.0, 4.0)))
+    points = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 3.0], [2.0, 0.0, 0.0], [1.5, 2.0, 3.0],
+                       [0.2, -0.3, 0.1]])
+    expected = [0.5, 1.0, 1.5, np.sqrt(3.0), 0.3]
+    np.testing.assert_allclose(box.distance(points), expected, rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="`points`"):
+        box.distance(np.array([[np.nan, 0.0, 0.0]]))

@@ -382,6 +382,22 @@ class Mesh:
         lo, hi = self._core.bounds
         return np.array([lo, hi], dtype=np.float64)
 
+    def distance(self, points: ArrayLike) -> NDArray[np.float64]:
+        """Distance from each point to the nearest point of the surface (its non-degenerate
+        triangles), exact in double precision (BVH, Ericson's closest point on a triangle);
+        in parallel with the GIL released.
+
+        Parameters
+        ----------
+        points : (n, 3) float64, metres, mesh frame
+
+        Returns
+        -------
+        distances : (n,) float64, metres
+        """
+        p = _finite(_array(points, "points", np.float64, (None, 3)), "points")
+        return np.asarray(self._core.distance(p), dtype=np.float64)
+
     def _rays(self, origins: ArrayLike, directions: ArrayLike, min_distance: float,
               max_distance: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         o = _finite(_array(origins, "origins", np.float64, (None, 3)), "origins")

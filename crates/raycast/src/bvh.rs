@@ -8,7 +8,7 @@ use std::ops::{ControlFlow, Range};
 
 use arrayvec::ArrayVec;
 
-use crate::geom::{cross, dot, norm, sub, Aabb, Vec3};
+use crate::geom::{add, cross, dot, norm, scale, sub, Aabb, Vec3};
 
 /// Bins per axis for the SAH sweep.
 const BINS: usize = 16;
@@ -43,6 +43,43 @@ pub(crate) struct Tri {
 }
 
 impl Tri {
+    /// The point of the triangle nearest to `p` (Ericson, Real-Time Collision Detection,
+    /// Section 5.1.5: Voronoi regions of the vertices, then of the edges, then the face).
+    #[inline(always)]
+    pub fn closest_point(&self, p: Vec3) -> Vec3 {
+        let (a, ab, ac) = (self.v0, self.e1, self.e2);
+        let ap = sub(p, a);
+        let (d1, d2) = (dot(ab, ap), dot(ac, ap));
+        if d1 <= 0.0 && d2 <= 0.0 {
+            return a;
+        }
+        let bp = sub(ap, ab);
+        let (d3, d4) = (dot(ab, bp), dot(ac, bp));
+        if d3 >= 0.0 && d4 <= d3 {
+            return add(a, ab);
+        }
+        let vc = d1 * d4 - d3 * d2;
+        if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+            return add(a, scale(ab, d1 / (d1 - d3)));
+        }
+        let cp = sub(ap, ac);
+        let (d5, d6) = (dot(ab, cp), dot(ac, cp));
+        if d6 >= 0.0 && d5 <= d6 {
+            return add(a, ac);
+        }
+        let vb = d5 * d2 - d1 * d6;
+        if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+            return add(a, scale(ac, d2 / (d2 - d6)));
+        }
+        let va = d3 * d6 - d5 * d4;
+        if va <= 0.0 && d4 - d3 >= 0.0 && d5 - d6 >= 0.0 {
+            let b = add(a, ab);
+            return add(b, scale(sub(ac, ab), (d4 - d3) / ((d4 - d3) + (d5 - d6))));
+        }
+        let denom = 1.0 / (va + vb + vc);
+        add(a, add(scale(ab, vb * denom), scale(ac, vc * denom)))
+    }
+
     pub fn new(a: Vec3, b: Vec3, c: Vec3) -> Self {
         let e1 = sub(b, a);
         let e2 = sub(c, a);
@@ -405,6 +442,60 @@ impl Bvh {
         }
     }
 
+    /// The triangle nearest to `p` (index into [`Bvh::tris`]) and its squared distance, among
+    /// those closer than `sqrt(limit_sq)`: depth first, the nearer child box first, pruning
+    /// every box at or beyond the best distance found (boxes are rounded outwards, so the
+    /// pruning never drops the nearest triangle).
+    pub fn nearest(&self, p: Vec3, limit_sq: f64) -> Option<(usize, f64)> {
+        let mut best = (usize::MAX, limit_sq);
+        if box_dist_sq(&self.nodes[0], p) >= best.1 {
+            return None;
+        }
+        let mut stack = ArrayVec::<(u32, f64), STACK>::new();
+        let mut node = 0usize;
+        loop {
+            let nd = &self.nodes[node];
+            if nd.count > 0 {
+                let s = nd.start as usize;
+                for i in s..s + nd.count as usize {
+                    let d = sub(self.tris[i].closest_point(p), p);
+                    let d_sq = dot(d, d);
+                    if d_sq < best.1 {
+                        best = (i, d_sq);
+                    }
+                }
+            } else {
+                let l = nd.start as usize;
+                let (dl, dr) = (
+                    box_dist_sq(&self.nodes[l], p),
+                    box_dist_sq(&self.nodes[l + 1], p),
+                );
+                let (near, far, dn, df) = if dl <= dr {
+                    (l, l + 1, dl, dr)
+                } else {
+                    (l + 1, l, dr, dl)
+                };
+                if dn < best.1 {
+                    if df < best.1 {
+                        stack.push((far as u32, df));
+                    }
+                    node = near;
+                    continue;
+                }
+            }
+            loop {
+                match stack.pop() {
+                    None => return (best.0 != usize::MAX).then_some(best),
+                    Some((n, d)) if d < best.1 => {
+                        node = n as usize;
+                        break;
+                    }
+                    Some(_) => {}
+                }
+            }
+        }
+    }
+
     /// Closest hit with `tmin <= t < tlim`.
     #[inline]
     pub fn closest(&self, r: &RayInv, tmin: f64, tlim: f64) -> Option<RawHit> {
@@ -445,6 +536,18 @@ impl Bvh {
         })
         .is_some()
     }
+}
+
+/// Squared distance from `p` to a node's box (0 inside).
+#[inline(always)]
+fn box_dist_sq(nd: &Node, p: Vec3) -> f64 {
+    let mut d_sq = 0.0;
+    for k in 0..3 {
+        let (lo, hi) = (nd.bmin[k] as f64, nd.bmax[k] as f64);
+        let e = (lo - p[k]).max(p[k] - hi).max(0.0);
+        d_sq += e * e;
+    }
+    d_sq
 }
 
 /// Binned SAH over all three axes. Returns the partition point and the split's cost in units of
@@ -542,6 +645,30 @@ fn partition(v: &mut [u32], pred: impl Fn(u32) -> bool) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn closest_point_is_nearer_than_every_sample_of_the_triangle() {
+        let t = Tri::new([0.1, -0.2, 0.3], [1.0, 0.2, -0.1], [-0.3, 0.9, 0.4]);
+        let mut seed = 12345u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 4.0 - 2.0
+        };
+        let n = 40;
+        for _ in 0..300 {
+            let p = [rnd(), rnd(), rnd()];
+            let dq = norm(sub(t.closest_point(p), p));
+            for i in 0..=n {
+                for j in 0..=(n - i) {
+                    let (u, v) = (i as f64 / n as f64, j as f64 / n as f64);
+                    let s = add(t.v0, add(scale(t.e1, u), scale(t.e2, v)));
+                    assert!(dq <= norm(sub(s, p)) + 1e-12);
+                }
+            }
+        }
+    }
 
     #[test]
     fn outward_rounding_brackets() {

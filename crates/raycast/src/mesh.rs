@@ -284,6 +284,35 @@ impl TriMesh {
         Ok(out)
     }
 
+    /// Distance from each point (`(n, 3)` row-major) to the nearest point of the mesh's
+    /// surface (its non-degenerate triangles), exact in `f64`, in parallel.
+    ///
+    /// Errors name `points`: a length not a multiple of 3, or NaN/inf coordinates.
+    pub fn distance_batch(&self, points: &[f64]) -> Result<Vec<f64>> {
+        if !points.len().is_multiple_of(3) {
+            return Err(RaycastError::invalid(
+                "points",
+                "length is not a multiple of 3",
+            ));
+        }
+        if points.iter().any(|x| !x.is_finite()) {
+            return Err(RaycastError::invalid("points", "contains NaN or inf"));
+        }
+        let mut out = vec![0.0; points.len() / 3];
+        out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, dist)| {
+            for (k, d) in dist.iter_mut().enumerate() {
+                let r = 3 * (c * CHUNK + k);
+                let p = [points[r], points[r + 1], points[r + 2]];
+                // a mesh has at least one triangle, so the nearest exists
+                *d = self
+                    .bvh
+                    .nearest(p, f64::INFINITY)
+                    .map_or(f64::INFINITY, |(_, d_sq)| d_sq.sqrt());
+            }
+        });
+        Ok(out)
+    }
+
     /// Any-hit for many rays in parallel: `true` where something lies within
     /// `[min_distance, max_distance]` (directions normalised).
     pub fn occluded_batch(
