@@ -392,14 +392,7 @@ def icp_point_to_plane(
 
     Returns
     -------
-    ICPResult
-
-    Notes
-    -----
-    The nearest neighbours are those of a KD-tree query at every iteration, but a point's
-    neighbour is re-queried only when the point has moved far enough since its last query that
-    the neighbour could have changed (:class:`_NearestCache`); the correspondences, and so the
-    result, are the same as with a full query per iteration.
+    ICPResult, the same as with a full KD-tree query per iteration (:class:`_NearestCache`)
     """
     src = as_points(source, "source", min_count=1)
     tgt = as_points(target, "target", min_count=1)
