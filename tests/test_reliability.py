@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_experiment import PLANNERS, fake_run
 
@@ -350,16 +351,46 @@ def test_face_sampled_metrics_repeat_within_a_process():
     assert evaluate_reconstruction(a, b, s) == evaluate_reconstruction(a, b, s)
 
 
+class _Garbage(dict):
+    """A truth log that stores garbage: NaN poses, or masks that claim every pixel."""
+
+    def __setitem__(self, key, value):
+        value = np.asarray(value)
+        super().__setitem__(key, np.full(value.shape, np.nan) if value.dtype.kind == "f"
+                            else np.ones(value.shape, dtype=value.dtype))
+
+
+#: Metrics read from the simulator's truth (evaluation and the truth-side reports).
+_TRUTH_METRICS = ("slip_mm", "slip_deg", "tracking_error_mean_mm", "tracking_error_max_mm",
+                  "tracking_rot_error_max_deg")
+
+
 @pytest.mark.slow
-def test_real_simulator_run_is_deterministic(tmp_path):
-    """The PyBullet pipeline (coarse preset, one object) twice in one process."""
+def test_real_simulator_run_is_deterministic_and_blind_to_the_truth(tmp_path):
+    """The PyBullet pipeline (coarse preset, realistic world, one object) twice in one
+    process; the second time the simulator's truth log (true object poses and masks) is
+    garbage from the start. Planning, perception and fusion must not change at all: only the
+    evaluation reads the truth, so it alone fails (issue 10: the pipeline cannot read truth)."""
     from recon.config import load_config
-    from recon.pipeline import run_pipeline
+    from recon.pipeline import _sim_world, run_pipeline
+
+    def liar(object_name, seed, config):
+        world = _sim_world(object_name, seed, config)
+        world.truth.world_from_ycb = _Garbage(world.truth.world_from_ycb)
+        world.truth.object_masks = _Garbage(world.truth.object_masks)
+        return world
 
     config = load_config(preset="coarse")
+    assert config.world.preset == "realistic"
     a = run_pipeline(config, "006_mustard_bottle", "direct", 0, tmp_path / "a")
-    b = run_pipeline(config, "006_mustard_bottle", "direct", 0, tmp_path / "b")
+    b = run_pipeline(config, "006_mustard_bottle", "direct", 0, tmp_path / "b",
+                     world_factory=liar)
     assert a["success"], a["failure_reason"]
-    drop = {"timings_s"}
-    assert {k: v for k, v in a.items() if k not in drop} == {
-        k: v for k, v in b.items() if k not in drop}
+    assert not b["success"] and b["failed_stage"] == "evaluation", b["failure_reason"]
+    drop = {"timings_s", "success", "failure_reason", "failed_stage", "failure_kind", "artifacts",
+            *_TRUTH_METRICS}
+    # what b has (the evaluation's metrics are None there) must equal a's
+    compared = {k: v for k, v in b.items() if k not in drop and v is not None}
+    assert {"n_segmented_points", "entropy_planned", "n_fused_points", "points_per_frame",
+            "camera_error_mm"} <= set(compared)
+    assert compared == {k: a[k] for k in compared}
