@@ -174,3 +174,75 @@ def test_standing_cracker_box_is_grasped_near_its_top():
     """Seed 2: 21 cm tall; the only axis that fits the jaws leaves the palm in its top."""
     trial = _load_sweep().grasp_trial("003_cracker_box", 2)
     _check_lifted(trial)
+
+
+# ------------------------------------------------------------------------------------------
+# a single view of a standing box: two faces whose PCA is degenerate (issue 12, realistic
+# world, 003_cracker_box seeds 2 and 3)
+# ------------------------------------------------------------------------------------------
+BOX_DIMS = (0.072, 0.164, 0.213)   # a cracker box: thin, long, tall
+
+
+def _standing_box_view(yaw: float, tilt: float, face: str = "end",
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What one view gives of a standing box: points of its top face and of one side face,
+    the narrow ``"end"`` face (as the realistic world's camera saw 003_cracker_box at seeds
+    2 and 3, ~4 times denser than the top) or the large ``"side"`` face (world frame); the
+    box's true rotation; and an x_c* whose first two axes are rotated by ``tilt`` (rad) in
+    the box's long-vertical plane (the PCA of the L-shaped cloud runs along its diagonal)."""
+    rng = np.random.default_rng(0)
+    t, length, h = BOX_DIMS
+    top = np.column_stack([rng.uniform(-t / 2, t / 2, 800), rng.uniform(-length / 2,
+                           length / 2, 800), np.full(800, h / 2)])
+    height = rng.uniform(-h / 2 + 0.02, h / 2, 2800)              # the bottom edge occluded
+    if face == "end":
+        side = np.column_stack([rng.uniform(-t / 2, t / 2, 2800), np.full(2800, -length / 2),
+                                height])
+    else:
+        side = np.column_stack([np.full(2800, -t / 2), rng.uniform(-length / 2, length / 2,
+                                                                   2800), height])
+    c, s = np.cos(yaw), np.sin(yaw)
+    true_rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    origin = np.array([0.64, -0.33, TOP + h / 2])
+    cloud = np.vstack([top, side]) @ true_rot.T + origin
+    ct, st = np.cos(tilt), np.sin(tilt)
+    # columns: the tilted "vertical", the tilted "long" axis, the thin axis (right-handed)
+    est = np.column_stack([[0.0, st, ct], [0.0, ct, -st], [-1.0, 0.0, 0.0]])
+    pose = np.eye(4)
+    pose[:3, :3] = true_rot @ est
+    pose[:3, 3] = cloud.mean(axis=0)
+    return cloud, true_rot, pose
+
+
+@pytest.mark.parametrize(("tilt", "face"), [(0.5, "end"), (0.6, "end"), (0.77, "end"),
+                                             (0.5, "side")])
+def test_box_axes_of_a_degenerate_two_face_view_are_upright(tilt, face):
+    """x_c* tilted 29-44 degrees in the box's long-vertical plane (as the GPIS PCA of a
+    standing cracker box came out in the realistic world): the box axes used for the
+    closing axes are the upright box's, not x_c*'s; a frame that is already level is kept,
+    and ``upright_box=False`` keeps x_c*'s."""
+    from recon.planning.grasp import _box_axes
+
+    cloud, true_rot, pose = _standing_box_view(yaw=0.4, tilt=tilt, face=face)
+    axes = _box_axes(cloud, pose[:3, 3], pose[:3, :3], GraspSettings().level_angle)
+    assert np.allclose(axes.T @ axes, np.eye(3), atol=1e-9) and np.linalg.det(axes) > 0
+    for f in range(3):  # each box axis is one of the true box's, within 3 degrees
+        assert np.max(np.abs(true_rot.T @ axes[:, f])) > np.cos(np.radians(3.0))
+    level = _standing_box_view(yaw=0.4, tilt=0.0)[2][:3, :3]
+    assert np.allclose(_box_axes(cloud, pose[:3, 3], level, 0.26), level, atol=1e-9)
+    assert np.allclose(_box_axes(cloud, pose[:3, 3], pose[:3, :3], 0.26, upright=False),
+                       pose[:3, :3], atol=1e-9)
+
+
+def test_degenerate_view_of_a_standing_box_closes_across_its_thin_side(kin):
+    """With x_c* tilted 29 degrees in the side face (003_cracker_box, realistic world, seed
+    2), the principal axis that climbed along the side face (true width there 0.20 m, the
+    jaws open 0.126 m) won and the fingers landed on the box. The grasp must close across
+    the thin side, horizontally."""
+    cloud, true_rot, pose = _standing_box_view(yaw=0.4, tilt=0.5)
+    plan = plan_grasp(kin, pose, cloud, kin.q_home, TABLE, GraspSettings(n_antipodal=0))
+    assert plan.success, plan.reason
+    won = [a for a in plan.attempts if a.get("success") and a["cost"] == plan.cost][0]
+    closing = np.asarray(won["closing_axis"])
+    assert abs(closing[2]) < 0.05                                # horizontal
+    assert abs(closing @ true_rot[:, 0]) > np.cos(np.radians(5.0))   # the thin axis

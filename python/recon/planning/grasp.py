@@ -32,18 +32,21 @@ unseen side too. Initialisation: IK of the pre-grasp and grasp poses (both jaw-a
 Axes along which the cloud is wider than the open jaws are skipped.
 
 The single view gives an object box: the axes of x_c* (the one nearest vertical levelled, as
-the object rests on the table) with half extents symmetric about x_c* from the cloud. Per axis
-two approach directions are tried, top-down and horizontal (away from the robot base), each
-adapted to the box: when the box reaches deeper than ``palm_reach`` from x_c* along the
-approach the grasp point moves back by the difference (at most ``approach_slack``, else that
-approach is skipped: a tall bottle is taken from the side, not with the palm in its top), a
-top grasp keeps the pads ``pad_table_clearance`` above the table, and the pre-grasp point lies
-``pregrasp_clearance`` outside the box so the fingers do not sweep through the object (which
-toppled tall objects). The cheapest feasible (axis, approach) wins; feasible means limits,
-clearance and Eq. 2 hold, the jaw-tip midpoint is within ``position_tolerance`` of the grasp
-point normal to the approach and at most ``approach_slack`` short of it along the approach (the
-wrist spheres may stop it early), and the arm can lift the object 10 cm straight up from the
-grasp configuration (near-singular wrist configurations cannot).
+the object rests on the table; when none is near vertical, the upright box of the cloud's
+minimum-area footprint replaces them: a view of two faces of a box makes the PCA degenerate
+and its axes tilt along their diagonal) with half extents symmetric about x_c* from the
+cloud. Per axis two approach directions are tried, top-down and horizontal (away from the
+robot base), each adapted to the box: when the box reaches deeper than ``palm_reach`` from
+x_c* along the approach the grasp point moves back by the difference (at most
+``approach_slack``, else that approach is skipped: a tall bottle is taken from the side, not
+with the palm in its top), a top grasp keeps the pads ``pad_table_clearance`` above the
+table, and the pre-grasp point lies ``pregrasp_clearance`` outside the box so the fingers do
+not sweep through the object (which toppled tall objects). The cheapest feasible (axis,
+approach) wins; feasible means limits, clearance and Eq. 2 hold, the jaw-tip midpoint is
+within ``position_tolerance`` of the grasp point normal to the approach and at most
+``approach_slack`` short of it along the approach (the wrist spheres may stop it early), and
+the arm can lift the object 10 cm straight up from the grasp configuration (near-singular
+wrist configurations cannot).
 """
 
 from __future__ import annotations
@@ -118,6 +121,10 @@ class GraspSettings:
     level_angle : float
         A box axis within this angle (radians) of vertical is snapped to vertical before
         planning: the object rests on the table (see ``_level_axes``).
+    upright_box : bool
+        When no axis of x_c* is within ``level_angle`` of vertical, use the upright box (one
+        axis vertical, the footprint's minimum-area rectangle) instead of x_c*'s axes, which
+        a single view of two faces of a box tilts along their diagonal (``_box_axes``).
     maxiter : int
         SLSQP iteration cap.
     ftol : float
@@ -156,6 +163,7 @@ class GraspSettings:
     pregrasp_clearance: float = 0.04
     pad_table_clearance: float = 0.022
     level_angle: float = 0.26
+    upright_box: bool = True
     maxiter: int = 100
     ftol: float = 1e-4
     n_antipodal: int = 3
@@ -229,6 +237,61 @@ def _level_axes(rotation: np.ndarray, max_angle: float) -> np.ndarray:
     out[:, g] = v / np.linalg.norm(v)
     out[:, h] = np.cross(out[:, f], out[:, g])
     return out
+
+
+def _near(cloud: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """The cloud's points within 0.3 m of x_c* (the object box's support)."""
+    return cloud[np.linalg.norm(cloud - centre, axis=1) < 0.3] if len(cloud) else cloud
+
+
+def _upright_axes(near: np.ndarray, rotation: np.ndarray, yaw_steps: int = 90) -> np.ndarray:
+    """(3, 3) box axes with the column nearest vertical made vertical and the other two the
+    minimum-area footprint rectangle of the points (n, 3) on the table plane.
+
+    The footprint's yaw is searched in ``yaw_steps`` steps over 90 degrees (areas of the
+    2.5-97.5 percentile rectangle); the wider of the two horizontal axes takes the lower
+    column index (PCA's order, by decreasing extent); the handedness is kept.
+    """
+    f = int(np.argmax(np.abs(rotation[2])))
+    yaw = 0.5 * np.pi * np.arange(yaw_steps) / yaw_steps
+    u = np.column_stack([np.cos(yaw), np.sin(yaw)])                     # (k, 2)
+    xy = near[:, :2]
+    pu, pv = xy @ u.T, xy @ np.column_stack([-u[:, 1], u[:, 0]]).T      # (n, k)
+    ru = np.percentile(pu, 97.5, axis=0) - np.percentile(pu, 2.5, axis=0)
+    rv = np.percentile(pv, 97.5, axis=0) - np.percentile(pv, 2.5, axis=0)
+    k = int(np.argmin(ru * rv))
+    wide = np.array([u[k, 0], u[k, 1], 0.0]) if ru[k] >= rv[k] else np.array(
+        [-u[k, 1], u[k, 0], 0.0])
+    out = np.zeros((3, 3))
+    out[:, f] = np.array([0.0, 0.0, 1.0 if rotation[2, f] >= 0.0 else -1.0])
+    g, h = (f + 1) % 3, (f + 2) % 3
+    if g < h:
+        out[:, g] = wide
+        out[:, h] = np.cross(out[:, f], out[:, g])
+    else:
+        out[:, h] = wide
+        out[:, g] = np.cross(out[:, h], out[:, f])
+    return out
+
+
+def _box_axes(cloud: np.ndarray, centre: np.ndarray, rotation: np.ndarray,
+              level_angle: float, upright: bool = True) -> np.ndarray:
+    """(3, 3) axes of the object box: x_c*'s, levelled (``_level_axes``), or upright.
+
+    The object rests on the table, so its box stands on it. Within ``level_angle`` the axis
+    of x_c* nearest vertical is snapped to vertical and the other two are kept. Beyond it
+    (and with ``upright``) x_c*'s axes are not the object's: a single view of a box sees two
+    faces (the top and one side), the PCA of such an L-shaped cloud is degenerate and its
+    axes run along the L's diagonal (a standing cracker box's came out 29-44 degrees off
+    vertical), so that a "principal" closing axis climbs along the box and spans far more
+    than the jaws. The box is then the upright one: vertical, and the minimum-area
+    rectangle of the cloud's footprint on the table (``_upright_axes``).
+    """
+    rot = _level_axes(rotation, level_angle)
+    near = _near(cloud, centre)
+    if not upright or np.max(np.abs(rot[2])) >= 1.0 - 1e-12 or len(near) < 10:
+        return rot
+    return _upright_axes(near, rot)
 
 
 def _box_half_extents(cloud: np.ndarray, centre: np.ndarray, rotation: np.ndarray) -> np.ndarray:
@@ -723,7 +786,7 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
                       (None, 3))
     down = voxel_downsample(cloud, cfg.cloud_voxel)[0]
     centre = pose_obj[:3, 3]
-    rot_obj = _level_axes(pose_obj[:3, :3], cfg.level_angle)
+    rot_obj = _box_axes(cloud, centre, pose_obj[:3, :3], cfg.level_angle, cfg.upright_box)
     half = _box_half_extents(cloud, centre, rot_obj)
     has_jaws = hasattr(kin, "jaw_half_gap")
     sc = _Scene(kin, cache, q0, centre, table, cKDTree(down) if len(down) else None,
