@@ -234,15 +234,25 @@ def test_box_axes_of_a_degenerate_two_face_view_are_upright(tilt, face):
                        pose[:3, :3], atol=1e-9)
 
 
-def test_degenerate_view_of_a_standing_box_closes_across_its_thin_side(kin):
-    """With x_c* tilted 29 degrees in the side face (003_cracker_box, realistic world, seed
-    2), the principal axis that climbed along the side face (true width there 0.20 m, the
-    jaws open 0.126 m) won and the fingers landed on the box. The grasp must close across
-    the thin side, horizontally."""
+def test_degenerate_view_of_a_standing_box_is_grasped_from_above_across_its_thin_side(kin):
+    """x_c* tilted 29 degrees along the L of the top and end faces (003_cracker_box,
+    realistic world, seed 2): the principal axis that climbed along the box (true width in
+    the finger slab 0.20 m, the jaws open 0.126 m) won and the fingers landed on the box.
+    The box is upright and stands on the table, so the plan closes horizontally across the
+    thin side from above, with the palm clear of the top."""
+    from recon.planning.grasp import _object_box
+
     cloud, true_rot, pose = _standing_box_view(yaw=0.4, tilt=0.5)
+    centre, axes, half = _object_box(cloud, pose[:3, 3], pose[:3, :3], TABLE, GraspSettings())
+    assert centre[2] - half[np.argmax(np.abs(axes[2]))] == pytest.approx(TOP, abs=1e-9)
+    assert centre[2] + half[np.argmax(np.abs(axes[2]))] == pytest.approx(TOP + BOX_DIMS[2],
+                                                                            abs=1e-3)
     plan = plan_grasp(kin, pose, cloud, kin.q_home, TABLE, GraspSettings(n_antipodal=0))
     assert plan.success, plan.reason
     won = [a for a in plan.attempts if a.get("success") and a["cost"] == plan.cost][0]
     closing = np.asarray(won["closing_axis"])
-    assert abs(closing[2]) < 0.05                                # horizontal
-    assert abs(closing @ true_rot[:, 0]) > np.cos(np.radians(5.0))   # the thin axis
+    assert abs(closing[2]) < 0.05                                     # horizontal
+    assert abs(closing @ true_rot[:, 0]) > np.cos(np.radians(5.0))    # the thin axis
+    assert won["approach"][2] < -0.99                                 # from above
+    box_top = TOP + BOX_DIMS[2]
+    assert box_top - won["grasp_point"][2] <= GraspSettings().palm_reach + 1e-6

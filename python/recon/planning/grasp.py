@@ -35,18 +35,19 @@ The single view gives an object box: the axes of x_c* (the one nearest vertical 
 the object rests on the table; when none is near vertical, the upright box of the cloud's
 minimum-area footprint replaces them: a view of two faces of a box makes the PCA degenerate
 and its axes tilt along their diagonal) with half extents symmetric about x_c* from the
-cloud. Per axis two approach directions are tried, top-down and horizontal (away from the
-robot base), each adapted to the box: when the box reaches deeper than ``palm_reach`` from
-x_c* along the approach the grasp point moves back by the difference (at most
-``approach_slack``, else that approach is skipped: a tall bottle is taken from the side, not
-with the palm in its top), a top grasp keeps the pads ``pad_table_clearance`` above the
-table, and the pre-grasp point lies ``pregrasp_clearance`` outside the box so the fingers do
-not sweep through the object (which toppled tall objects). The cheapest feasible (axis,
-approach) wins; feasible means limits, clearance and Eq. 2 hold, the jaw-tip midpoint is
-within ``position_tolerance`` of the grasp point normal to the approach and at most
-``approach_slack`` short of it along the approach (the wrist spheres may stop it early), and
-the arm can lift the object 10 cm straight up from the grasp configuration (near-singular
-wrist configurations cannot).
+cloud (an upright box that replaced x_c*'s axes stands on the table instead: it reaches from
+the table top to the cloud's top). Per axis two approach directions are tried, top-down and
+horizontal (away from the robot base), each adapted to the box: when the box reaches deeper
+than ``palm_reach`` from x_c* along the approach the grasp point moves back by the
+difference (at most ``approach_slack``, else that approach is skipped: a tall bottle is
+taken from the side, not with the palm in its top), a top grasp keeps the pads
+``pad_table_clearance`` above the table, and the pre-grasp point lies ``pregrasp_clearance``
+outside the box so the fingers do not sweep through the object (which toppled tall objects).
+The cheapest feasible (axis, approach) wins; feasible means limits, clearance and Eq. 2
+hold, the jaw-tip midpoint is within ``position_tolerance`` of the grasp point normal to the
+approach and at most ``approach_slack`` short of it along the approach (the wrist spheres
+may stop it early), and the arm can lift the object 10 cm straight up from the grasp
+configuration (near-singular wrist configurations cannot).
 """
 
 from __future__ import annotations
@@ -294,6 +295,30 @@ def _box_axes(cloud: np.ndarray, centre: np.ndarray, rotation: np.ndarray,
     return _upright_axes(near, rot)
 
 
+def _object_box(cloud: np.ndarray, centre: np.ndarray, rotation: np.ndarray, table: Any,
+                cfg: GraspSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The object box: centre (3,), axes (3, 3) (``_box_axes``), half extents (3,), metres.
+
+    Symmetric about x_c* (``_box_half_extents``), except for an upright box that replaced
+    x_c*'s axes: x_c*, the centroid of an L-shaped view, then sits near the seen top corner
+    rather than mid-height, so the box stands on the table: its vertical extent runs from
+    the table top to the cloud's top (99.5th percentile of the heights).
+    """
+    rot = _box_axes(cloud, centre, rotation, cfg.level_angle, cfg.upright_box)
+    half = _box_half_extents(cloud, centre, rot)
+    box_centre = np.array(centre, dtype=np.float64)
+    near = _near(cloud, centre)
+    top_z = getattr(table, "top_z", None)
+    replaced = np.max(np.abs(_level_axes(rotation, cfg.level_angle)[2])) < 1.0 - 1e-12
+    if cfg.upright_box and replaced and len(near) >= 10 and top_z is not None:
+        hi = float(np.percentile(near[:, 2], 99.5))
+        if hi > float(top_z):
+            f = int(np.argmax(np.abs(rot[2])))
+            box_centre[2] = 0.5 * (hi + float(top_z))
+            half[f] = 0.5 * (hi - float(top_z))
+    return box_centre, rot, half
+
+
 def _box_half_extents(cloud: np.ndarray, centre: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """(3,) half extents (m) of the object box along the columns of ``rotation``.
 
@@ -534,14 +559,17 @@ def _approach_name(z: np.ndarray) -> str:
 
 def _principal_candidates(cloud: np.ndarray, centre: np.ndarray, rot_obj: np.ndarray,
                           half: np.ndarray, table: Any, cfg: GraspSettings,
-                          max_opening: float | None) -> tuple[list[_Candidate], list[dict]]:
+                          max_opening: float | None, box_centre: np.ndarray | None = None,
+                          ) -> tuple[list[_Candidate], list[dict]]:
     """Algorithm 1's candidates: each box axis a_f with the top-down and side approaches.
 
-    Eq. 5 targets adapted to the estimated object box: on an object deeper than the palm
-    reach along z the grasp point moves back from x_c* (the jaws still straddle it) and a
-    top grasp keeps the finger tips off the table. Returns the candidates and the skipped
-    (axis, approach) pairs as attempt records.
+    Eq. 5 targets adapted to the estimated object box (centre ``box_centre``, default
+    x_c*): on an object reaching deeper than the palm reach from x_c* along -z the grasp
+    point moves back from x_c* (the jaws still straddle it) and a top grasp keeps the
+    finger tips off the table. Returns the candidates and the skipped (axis, approach)
+    pairs as attempt records.
     """
+    box_centre = centre if box_centre is None else box_centre
     out, skipped = [], []
     for f in range(3):
         axis = rot_obj[:, f] / np.linalg.norm(rot_obj[:, f])
@@ -555,7 +583,8 @@ def _principal_candidates(cloud: np.ndarray, centre: np.ndarray, rot_obj: np.nda
                 continue
         for z in _approach_candidates(axis, centre):
             name = f"axis {f}, {_approach_name(z)} approach"
-            support = float(np.sum(np.abs(rot_obj.T @ z) * half))
+            # how far the box reaches back from x_c* towards the palm
+            support = float(np.sum(np.abs(rot_obj.T @ z) * half) + (box_centre - centre) @ -z)
             shift = float(max(0.0, support - cfg.palm_reach))
             top_z = getattr(table, "top_z", None)
             if top_z is not None and z[2] < -0.3:
@@ -678,7 +707,7 @@ def _grasp_poses(sc: _Scene, cand: _Candidate) -> np.ndarray:
     cfg, z, target = sc.cfg, cand.approach, cand.target
     back = float((sc.centre - target) @ -z)
     if sc.box is not None:
-        back += float(np.sum(np.abs(sc.box[1].T @ z) * sc.box[2]))
+        back = float((sc.box[0] - target) @ -z + np.sum(np.abs(sc.box[1].T @ z) * sc.box[2]))
     offset = max(cfg.approach_offset, back + cfg.pregrasp_clearance)
     out = np.tile(np.eye(4), (2, 2, 1, 1))
     for i, sign in enumerate((1.0, -1.0)):
@@ -786,18 +815,17 @@ def _plan_grasp(kin: Any, world_from_object_est: np.ndarray, cloud_in_world: np.
                       (None, 3))
     down = voxel_downsample(cloud, cfg.cloud_voxel)[0]
     centre = pose_obj[:3, 3]
-    rot_obj = _box_axes(cloud, centre, pose_obj[:3, :3], cfg.level_angle, cfg.upright_box)
-    half = _box_half_extents(cloud, centre, rot_obj)
+    box_centre, rot_obj, half = _object_box(cloud, centre, pose_obj[:3, :3], table, cfg)
     has_jaws = hasattr(kin, "jaw_half_gap")
     sc = _Scene(kin, cache, q0, centre, table, cKDTree(down) if len(down) else None,
                 # transit waypoints keep the open gripper out of the estimated box (Eq. 4)
-                (centre, rot_obj, half) if len(cloud) else None,
+                (box_centre, rot_obj, half) if len(cloud) else None,
                 _gripper_spheres(float(kin.jaw_half_gap())) if has_jaws else None, cfg)
     max_opening = cfg.max_opening
     if max_opening is None and has_jaws:
         max_opening = 2.0 * float(kin.jaw_half_gap()) - 0.005
     candidates, attempts = _principal_candidates(cloud, centre, rot_obj, half, table, cfg,
-                                                 max_opening)
+                                                 max_opening, box_centre)
     if surface is not None and cfg.n_antipodal > 0 and has_jaws and max_opening is not None:
         candidates += _antipodal_candidates(surface, centre, kin, table, cfg, max_opening,
                                             candidates)
