@@ -162,9 +162,12 @@ def test_grasp_ends_at_centroid_within_limits_and_clear(scene):
     # Eq. 1: jaw-tip midpoint on x_c*
     mid = np.mean(kin.jaw_tips(grasp.q_grasp), axis=0)
     assert np.linalg.norm(mid - pose[:3, 3]) < 0.01
-    # Eq. 2: jaws close along the chosen box axis
+    # Eq. 2: jaws close along the chosen box axis (x_c*'s, levelled, or the upright box's)
+    from recon.planning.grasp import _box_axes
+
+    axes = _box_axes(cloud, pose[:3, 3], pose[:3, :3], GraspSettings().level_angle)
     closing = kin.gripper_pose(grasp.q_grasp)[:3, 0]
-    assert abs(closing @ pose[:3, grasp.axis_free]) > np.cos(0.05)
+    assert abs(closing @ axes[:, grasp.axis_free]) > np.cos(0.05)
     # Eq. 3: joint limits at every waypoint
     assert np.all(traj >= kin.lower - 1e-9) and np.all(traj <= kin.upper + 1e-9)
     # Eq. 4 checked independently: arm spheres vs the table box and the full cloud
