@@ -117,7 +117,8 @@ def _usable_pixels(frame: Any, p: Any) -> np.ndarray:
     robot = np.asarray(frame.robot_mask, dtype=bool)
     if p.robot_mask_dilation > 0 and robot.any():
         robot = binary_dilation(robot, iterations=p.robot_mask_dilation)
-    return ~robot & ~depth_edges(frame.depth, p.edge_jump)
+    usable: np.ndarray = ~robot & ~depth_edges(frame.depth, p.edge_jump)
+    return usable
 
 
 def _frame_points_in_world(frame: Any, p: Any) -> np.ndarray:
