@@ -192,9 +192,36 @@ def test_pipeline_drops_a_first_view_the_grasp_displaced(fake_setup, tmp_path):
     assert not metrics["first_view_used"] and metrics["n_frames"] == 21
     assert metrics["hausdorff_mean_mm"] < 1.5
     kept = _run_fake(tmp_path / "kept", closed, push=0.03,
-                     overrides=["fusion.icp_gate_share=0.0"])
+                     overrides=["fusion.icp_gate_share=0.0", "fusion.icp_drop_displaced=false"])
     assert kept["first_view_used"]
     assert kept["hausdorff_mean_mm"] > metrics["hausdorff_mean_mm"] + 1.0
+
+
+def test_a_displaced_first_view_is_dropped_even_when_the_share_gate_passes():
+    """A box's first view (top and one end face) pushed 2.5 cm along the top face: the top
+    still lies on the model, so the share gate passes, but ICP finds the much better fit
+    2.5 cm away, beyond the correction bound. Fused unregistered it would double the end face
+    (the realistic demo met this when the jaws pushed the cracker box by 2.3 cm)."""
+    import dataclasses
+
+    from recon.reconstruct import FusionSettings, fuse_clouds
+
+    box = trimesh.creation.box(extents=(0.16, 0.06, 0.2))
+    model = box.sample(8000, seed=1)
+    seen = box.sample(8000, seed=2)
+    seen = seen[(seen[:, 2] > 0.0999) | (seen[:, 0] > 0.0799)]  # the top and the +x end
+    first_view = seen + [0.025, 0.0, 0.0]
+    centres = np.array([[0.0, -0.5, 0.3], [0.4, 0.0, 0.4]])
+    s = FusionSettings(icp_max_distance=0.04, icp_gate_share=0.3)
+    out = fuse_clouds([model, first_view], centres, s, icp_frames=[1])
+    log = out.icp[0]
+    assert log["share_near_model"] >= 0.3  # the share gate alone keeps it
+    assert log["translation_m"] == pytest.approx(0.025, abs=0.003)  # ICP finds the push
+    assert not log["accepted"] and log["displaced"]  # beyond icp_max_translation = 2 cm
+    assert out.dropped_frames == [1]
+    kept = fuse_clouds([model, first_view], centres,
+                       dataclasses.replace(s, icp_drop_displaced=False), icp_frames=[1])
+    assert kept.dropped_frames == []
 
 
 def test_pipeline_inputs_do_not_depend_on_the_truth(fake_setup, tmp_path):

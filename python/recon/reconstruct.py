@@ -71,6 +71,12 @@ class FusionSettings:
         of the model is left out (the jaws often push the object while closing, so the first
         view no longer matches); ``inf`` disables the gate.
     icp_gate_share : float
+    icp_drop_displaced : bool
+        Leave out a refined frame whose ICP found a much better fit (``icp_min_improvement``,
+        >= 30 % inliers) that lies beyond ``icp_max_translation`` / ``icp_max_rotation``: the
+        frame is displaced by more than the correction may undo (in the realistic world the
+        jaws push objects by 2-3 cm), and fusing it unregistered doubles the surface even when
+        ``icp_gate_share`` of it happens to lie near the model.
     icp_iterations : int
     icp_max_distance : float, metres
         Correspondences farther apart than this are ignored.
@@ -93,6 +99,7 @@ class FusionSettings:
     icp_first_view: bool = True
     icp_gate_distance: float = 0.004
     icp_gate_share: float = 0.3
+    icp_drop_displaced: bool = True
     icp_iterations: int = 20
     icp_max_distance: float = 0.01
     icp_max_translation: float = 0.02
@@ -578,9 +585,13 @@ def fuse_clouds(
             if accept:
                 corrections[i] = t
                 cloud = transform_points(t, cloud)
+            displaced = (not accept and log["inlier_fraction"] >= 0.3
+                         and log["rmse_after_m"]
+                         <= (1.0 - s.icp_min_improvement) * log["rmse_before_m"])
             near = float(np.mean(cKDTree(model).query(cloud)[0] <= s.icp_gate_distance))
             icp_log[-1]["share_near_model"] = near
-            if near < s.icp_gate_share:
+            icp_log[-1]["displaced"] = float(displaced)
+            if near < s.icp_gate_share or (displaced and s.icp_drop_displaced):
                 icp_log[-1]["dropped"] = 1.0
                 dropped.append(i)
                 continue
