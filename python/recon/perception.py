@@ -66,10 +66,11 @@ class PerceptionSettings:
     robot_mask_dilation : int
         Pixels dilated around the robot mask before dropping them (mask edges are mixed).
     edge_jump : float
-        Pixels whose depth differs from one of their 8 neighbours' by more than this share of
-        their own depth are dropped before anything else (:func:`depth_edges`): the flying
-        pixels a structured-light sensor produces between a silhouette and the background
-        (0 disables).
+        In the in-hand frames, pixels whose depth differs from one of their 8 neighbours' by
+        more than this share of their own depth are dropped before anything else
+        (:func:`depth_edges`): the flying pixels a structured-light sensor produces between a
+        silhouette and the background (0 disables). Not in the first view: there the object's
+        rim against the table is such an edge, and the segmentation needs it.
     """
 
     plane_threshold: float = 0.005

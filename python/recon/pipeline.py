@@ -107,9 +107,11 @@ class RunState:
     artifacts: dict[str, str] = field(default_factory=dict)
 
 
-def _usable_pixels(frame: Any, p: Any) -> np.ndarray:
+def _usable_pixels(frame: Any, p: Any, edges: bool = True) -> np.ndarray:
     """(H, W) bool: pixels that are neither the robot (its mask dilated by
-    ``robot_mask_dilation``) nor at a depth discontinuity (flying pixels, ``edge_jump``)."""
+    ``robot_mask_dilation``) nor, with ``edges``, at a depth discontinuity (flying pixels,
+    ``edge_jump``). The first view keeps its edges: a sphere's rim against the table is one,
+    and the segmentation needs the points near the table to find the object resting on it."""
     from scipy.ndimage import binary_dilation
 
     from recon.perception import depth_edges
@@ -117,14 +119,15 @@ def _usable_pixels(frame: Any, p: Any) -> np.ndarray:
     robot = np.asarray(frame.robot_mask, dtype=bool)
     if p.robot_mask_dilation > 0 and robot.any():
         robot = binary_dilation(robot, iterations=p.robot_mask_dilation)
-    usable: np.ndarray = ~robot & ~depth_edges(frame.depth, p.edge_jump)
+    usable: np.ndarray = ~robot & ~depth_edges(frame.depth, p.edge_jump if edges else 0.0)
     return usable
 
 
-def _frame_points_in_world(frame: Any, p: Any) -> np.ndarray:
+def _frame_points_in_world(frame: Any, p: Any, edges: bool = True) -> np.ndarray:
     """The usable pixels of a frame (:func:`_usable_pixels`) as points in the world
     (believed extrinsics)."""
-    points_in_camera = backproject(frame.depth, frame.intrinsics, _usable_pixels(frame, p))
+    points_in_camera = backproject(frame.depth, frame.intrinsics,
+                                   _usable_pixels(frame, p, edges))
     return transform_points(np.asarray(frame.world_from_camera), points_in_camera)
 
 
@@ -139,7 +142,7 @@ def stage_scene(run: RunState) -> None:
 def stage_first_view(run: RunState) -> None:
     """One frame before grasping, as points in the world."""
     frame = run.camera.capture()
-    points = _frame_points_in_world(frame, run.config.perception)
+    points = _frame_points_in_world(frame, run.config.perception, edges=False)
     if len(points) == 0:
         raise StageFailure("the first view has no valid depth")
     run.data.update(frame0=frame, points0_in_world=points)
