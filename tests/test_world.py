@@ -64,7 +64,7 @@ def test_frames_without_colour_skip_the_colour_render_only_where_nothing_needs_i
         assert full.rgb is not None and full.index in world.truth.object_masks
     np.testing.assert_array_equal(plain.depth, full.depth)
     np.testing.assert_array_equal(plain.robot_mask, full.robot_mask)
-    with SimWorld("003_cracker_box", 3, WorldSettings()) as ideal:
+    with SimWorld("003_cracker_box", 3, WorldSettings(preset="ideal")) as ideal:
         assert ideal.camera.capture(colour=False).rgb is not None
     wanted = frames_in_colour(22, OutputSettings(n_png_frames=4, n_strip_frames=8))
     assert np.flatnonzero(wanted).tolist() == [0, 3, 6, 7, 9, 12, 14, 15, 18, 21]
