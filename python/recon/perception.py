@@ -54,7 +54,9 @@ class PerceptionSettings:
     min_cluster_size : int
         Smallest accepted object cluster, points.
     support_tolerance : float, metres
-        A candidate cluster must come within this height of the table (it rests on it).
+        A candidate cluster must come within this height of the table (it rests on it). 3 cm:
+        the structured-light sensor loses a sphere's lower limb to grazing-angle dropouts, and
+        the baseball's lowest measured point then sits 2-3 cm up (realistic seeds 1 and 4).
     merge_distance : float, metres
         Smaller supported clusters within this distance of the chosen one are merged into it
         (surfaces seen at grazing angles break into sparse fragments).
@@ -78,7 +80,7 @@ class PerceptionSettings:
     max_height: float = 0.45
     cluster_tolerance: float = 0.01
     min_cluster_size: int = 50
-    support_tolerance: float = 0.02
+    support_tolerance: float = 0.03
     merge_distance: float = 0.03
     table_margin: float = 0.006
     gripper_box_half_extents: tuple[float, float, float] = (0.16, 0.16, 0.20)
