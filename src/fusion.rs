@@ -137,6 +137,8 @@ impl PyTsdfVolume {
         max_rms: f64,
         min_normal_cos: f64,
         tolerance: f64,
+        prior_rotation_sigma: f64,
+        prior_translation_sigma: f64,
     ) -> PyResult<(Bound<'py, PyArray2<f64>>, &'static str, usize, f64, usize)> {
         let (d, cam) = depth_image(&depth, intrinsics)?;
         let prior = pose(&prior_camera_from_object, "prior_camera_from_object")?;
@@ -148,6 +150,8 @@ impl PyTsdfVolume {
             max_rms,
             min_normal_cos,
             tolerance,
+            prior_rotation_sigma,
+            prior_translation_sigma,
         };
         let vol = &self.inner;
         let r = py

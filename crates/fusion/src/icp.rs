@@ -7,6 +7,13 @@
 //! point-to-plane residual `r = n . (X q - p)` (X = object_from_camera) is minimised by
 //! Gauss-Newton with Huber weights, with a left-multiplied increment `X <- exp(xi) X`,
 //! `xi = (omega, v)`, Jacobian `[(X q) x n, n]`.
+//!
+//! An optional motion prior pulls the estimate towards the starting pose (the believed gripper
+//! motion): `|rotvec(D)|^2 / sigma_r^2 + |t(D)|^2 / sigma_t^2` with `D = X X_prior^-1`, the
+//! point-to-plane residuals counting as independent with standard deviation `huber_delta`. It
+//! decides the directions the depth does not constrain (a bottle's rotation about its axis of
+//! symmetry, a box face sliding in its plane), where ICP alone drifts; elsewhere the thousands
+//! of correspondences outweigh it.
 
 use nalgebra::{
     Isometry3, Matrix3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6,
@@ -34,6 +41,10 @@ pub struct IcpOptions {
     pub min_normal_cos: f64,
     /// Converged when the increment is below this (rotation radians and translation metres).
     pub tolerance: f64,
+    /// Standard deviation of the prior's rotation, radians (`inf`: no rotation prior).
+    pub prior_rotation_sigma: f64,
+    /// Standard deviation of the prior's translation, metres (`inf`: no translation prior).
+    pub prior_translation_sigma: f64,
 }
 
 impl Default for IcpOptions {
@@ -46,6 +57,8 @@ impl Default for IcpOptions {
             max_rms: 0.004,
             min_normal_cos: 0.8,
             tolerance: 1e-6,
+            prior_rotation_sigma: f64::INFINITY,
+            prior_translation_sigma: f64::INFINITY,
         }
     }
 }
@@ -201,40 +214,49 @@ fn linearise(
     object_from_camera: &Isometry3<f64>,
     opts: &IcpOptions,
 ) -> Normal {
-    pts.par_iter()
-        .fold(Normal::zero, |mut acc, (q, nq)| {
-            let s = (object_from_camera * Point3::from(*q)).coords;
-            let c = camera_from_object_pred * Point3::from(s);
-            let Some((u, v)) = level_cam.project(&c.coords) else {
-                return acc;
-            };
-            let i = v * level_cam.width + u;
-            if !pred.depth[i].is_finite() {
-                return acc;
-            }
-            let (p, n) = (pred.points_in_object[i], pred.normals_in_object[i]);
-            let e = s - p;
-            if !(e.norm() < opts.max_distance)
-                || !(n.dot(&(object_from_camera.rotation * nq)) > opts.min_normal_cos)
-            {
-                return acc;
-            }
-            let r = n.dot(&e);
-            let w = if r.abs() <= opts.huber_delta {
-                1.0
-            } else {
-                opts.huber_delta / r.abs()
-            };
-            let sxn = s.cross(&n);
-            let j = Vector6::new(sxn.x, sxn.y, sxn.z, n.x, n.y, n.z);
-            acc.h += j * j.transpose() * w;
-            acc.g += j * (w * r);
-            acc.n += 1;
-            acc.sse += r * r;
-            acc
+    // Fixed chunks summed in order: the result does not depend on how rayon schedules the
+    // work, so a run is reproducible bit for bit (a work-stealing fold/reduce is not).
+    let partial: Vec<Normal> = pts
+        .par_chunks(LINEARISE_CHUNK)
+        .map(|chunk| {
+            chunk.iter().fold(Normal::zero(), |mut acc, (q, nq)| {
+                let s = (object_from_camera * Point3::from(*q)).coords;
+                let c = camera_from_object_pred * Point3::from(s);
+                let Some((u, v)) = level_cam.project(&c.coords) else {
+                    return acc;
+                };
+                let i = v * level_cam.width + u;
+                if !pred.depth[i].is_finite() {
+                    return acc;
+                }
+                let (p, n) = (pred.points_in_object[i], pred.normals_in_object[i]);
+                let e = s - p;
+                if !(e.norm() < opts.max_distance)
+                    || !(n.dot(&(object_from_camera.rotation * nq)) > opts.min_normal_cos)
+                {
+                    return acc;
+                }
+                let r = n.dot(&e);
+                let w = if r.abs() <= opts.huber_delta {
+                    1.0
+                } else {
+                    opts.huber_delta / r.abs()
+                };
+                let sxn = s.cross(&n);
+                let j = Vector6::new(sxn.x, sxn.y, sxn.z, n.x, n.y, n.z);
+                acc.h += j * j.transpose() * w;
+                acc.g += j * (w * r);
+                acc.n += 1;
+                acc.sse += r * r;
+                acc
+            })
         })
-        .reduce(Normal::zero, Normal::add)
+        .collect();
+    partial.into_iter().fold(Normal::zero(), Normal::add)
 }
+
+/// Correspondences per parallel work item of [`linearise`].
+const LINEARISE_CHUNK: usize = 1024;
 
 /// Track a depth frame against the model, starting from `prior_camera_from_object`.
 ///
@@ -267,7 +289,29 @@ pub fn track(
             ));
         }
     }
-    let mut object_from_camera = prior_camera_from_object.inverse();
+    for (name, x) in [
+        ("prior_rotation_sigma", opts.prior_rotation_sigma),
+        ("prior_translation_sigma", opts.prior_translation_sigma),
+    ] {
+        if !(x > 0.0) {
+            return Err(FusionError::invalid(
+                name,
+                format!("must be > 0 (inf: no prior), got {x}"),
+            ));
+        }
+    }
+    // Prior information relative to the data's (residual sd = huber_delta), per axis.
+    let s2 = opts.huber_delta * opts.huber_delta;
+    let prior_info = Vector6::new(
+        s2 / opts.prior_rotation_sigma.powi(2),
+        s2 / opts.prior_rotation_sigma.powi(2),
+        s2 / opts.prior_rotation_sigma.powi(2),
+        s2 / opts.prior_translation_sigma.powi(2),
+        s2 / opts.prior_translation_sigma.powi(2),
+        s2 / opts.prior_translation_sigma.powi(2),
+    );
+    let prior_object_from_camera = prior_camera_from_object.inverse();
+    let mut object_from_camera = prior_object_from_camera;
     let mut total_iters = 0;
     let mut converged = false;
     let levels = opts.iterations.len();
@@ -299,9 +343,20 @@ pub fn track(
                 ));
             }
             total_iters += 1;
+            // Motion prior: residual (rotvec, t) of D = X X_prior^-1, to first order xi + log D.
+            let d = object_from_camera * prior_object_from_camera.inverse();
+            let log_d = Vector6::new(
+                d.rotation.scaled_axis().x,
+                d.rotation.scaled_axis().y,
+                d.rotation.scaled_axis().z,
+                d.translation.vector.x,
+                d.translation.vector.y,
+                d.translation.vector.z,
+            );
+            let g = ne.g + prior_info.component_mul(&log_d);
             // Tiny Levenberg damping keeps unobservable directions (symmetries) at zero.
             let damp = 1e-9 * ne.h.trace().max(1e-30);
-            let h = ne.h + Matrix6::identity() * damp;
+            let h = ne.h + Matrix6::from_diagonal(&prior_info) + Matrix6::identity() * damp;
             let Some(chol) = h.cholesky() else {
                 return Ok(fail(
                     object_from_camera,
@@ -310,7 +365,7 @@ pub fn track(
                     total_iters,
                 ));
             };
-            let xi = -chol.solve(&ne.g);
+            let xi = -chol.solve(&g);
             let (w, t) = (
                 xi.fixed_rows::<3>(0).into_owned(),
                 xi.fixed_rows::<3>(3).into_owned(),
@@ -496,6 +551,63 @@ mod tests {
         let err = res.camera_from_object.inverse() * truth;
         assert!(err.translation.vector.norm() < 2e-3, "{err:?}");
         assert!(err.rotation.angle().to_degrees() < 1.0, "{err:?}");
+    }
+
+    #[test]
+    fn the_prior_decides_what_the_depth_leaves_open() {
+        // One face of a box seen head on: the depth fixes the distance along the face's
+        // normal and the two tilts, not the slide in the face's plane or the turn about its
+        // normal. The prior, off the truth in every direction, must be kept where the depth
+        // is silent and overruled where it speaks.
+        let cam = Pinhole::new(260.0, 260.0, 80.0, 60.0, 160, 120).unwrap();
+        let a = Vector3::new(0.2, 0.2, 0.025);
+        let mut vol = TsdfVolume::new([-0.1; 3], [0.1; 3], VolumeOptions::default()).unwrap();
+        let truth = Isometry3::translation(0.0, 0.0, 0.3);
+        vol.integrate(&box_depth(&cam, &truth, a), &cam, &truth)
+            .unwrap();
+        let depth = box_depth(&cam, &truth, a);
+        let delta = Isometry3::new(
+            Vector3::new(0.002, -0.001, 0.004),
+            Vector3::new(0.0, 0.0, 0.01),
+        );
+        let prior = truth * delta;
+        let opts = IcpOptions {
+            prior_rotation_sigma: 0.01,
+            prior_translation_sigma: 0.003,
+            ..IcpOptions::default()
+        };
+        let res = track(&vol, &depth, &cam, &prior, &opts).unwrap();
+        assert!(res.status.ok(), "{res:?}");
+        // camera_from_object = truth * e: e's z translation is the depth direction.
+        let e = truth.inverse() * res.camera_from_object;
+        let t = e.translation.vector;
+        assert!(
+            t.z.abs() < 3e-4,
+            "distance along the normal not corrected: {e:?}"
+        );
+        assert!(
+            (t.x - 0.002).abs() < 2e-4 && (t.y + 0.001).abs() < 2e-4,
+            "slide: {e:?}"
+        );
+        let turn = e.rotation.scaled_axis();
+        assert!((turn.z - 0.01).abs() < 1e-3, "turn about the normal: {e:?}");
+        // A prior far tighter than the data holds the pose at the prior.
+        let tight = IcpOptions {
+            prior_rotation_sigma: 1e-7,
+            prior_translation_sigma: 1e-7,
+            ..IcpOptions::default()
+        };
+        let held = track(&vol, &depth, &cam, &prior, &tight).unwrap();
+        let off = held.camera_from_object.inverse() * prior;
+        assert!(
+            off.translation.vector.norm() < 1e-5 && off.rotation.angle() < 1e-5,
+            "{off:?}"
+        );
+        let bad = IcpOptions {
+            prior_rotation_sigma: 0.0,
+            ..IcpOptions::default()
+        };
+        assert!(track(&vol, &depth, &cam, &prior, &bad).is_err());
     }
 
     #[test]
