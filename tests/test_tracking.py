@@ -144,6 +144,47 @@ def test_tracking_beats_biased_kinematics(cracker, camera):
     assert max(a for a, _ in kinematic) > 0.015, kinematic
 
 
+def test_motion_prior_stops_drift_about_an_axis_of_symmetry(camera):
+    """A cylinder turned about its own axis, 10 degrees a frame, with 1.5 mm depth noise and
+    exact gripper motion: the depth does not see the turn, so ICP alone lets noise turn the
+    estimate about the axis; the motion prior keeps the kinematic turn there, and the depth
+    still decides everything else."""
+    cylinder = trimesh.creation.cylinder(radius=0.035, height=0.16, sections=64)
+    n, rng = 16, np.random.default_rng(0)
+    true_w_o = []
+    for t in range(n):
+        w_o = _pose(Rotation.from_euler("xz", [np.pi / 2 - 0.3, np.radians(10 * t)]).as_rotvec())
+        true_w_o.append(w_o)
+    rendered = Mesh.from_trimesh(cylinder)
+    depths = [rendered.render_depth(camera, p) + rng.normal(0.0, 0.0015, (240, 320))
+              for p in true_w_o]
+    w_c = np.repeat(np.eye(4)[None], n, 0)
+    errors = {}
+    for name, settings in [("icp", ICPSettings()), ("prior", ICPSettings(
+            prior_rotation_sigma=0.002, prior_translation_sigma=0.002))]:
+        vol = TSDFVolume.from_bounds(cylinder.bounds, margin=0.03)
+        res = track_and_fuse(vol, depths, K, w_c, np.array(true_w_o), true_w_o[0],
+                             settings=settings)
+        assert res.failure is None and res.frames_skipped == 0
+        errors[name] = np.array([add_error(true_w_o[t], res.world_from_object[t],
+                                           cylinder.vertices) for t in range(n)])
+    assert errors["icp"][:, 1].max() > 2.0, errors["icp"]  # degrees: the drift is real
+    assert errors["prior"][:, 1].max() < 0.5, errors["prior"]
+    assert errors["prior"][:, 0].max() < 0.0015, errors["prior"]  # metres
+
+
+def test_tight_motion_prior_holds_the_starting_pose(cracker, cracker_model, camera):
+    truth = _pose([0.4, 1.1, 0.2])
+    depth = Mesh.from_trimesh(cracker).render_depth(camera, truth)
+    prior = truth @ _pose(np.radians([0.0, 2.0, 0.0]), (0.004, 0.0, 0.0))
+    free = cracker_model.track(depth, K, prior)
+    held = cracker_model.track(depth, K, prior, settings=ICPSettings(
+        prior_rotation_sigma=1e-7, prior_translation_sigma=1e-7))
+    assert free.ok and held.ok
+    assert add_error(truth, free.camera_from_object, cracker.vertices)[0] < 0.001
+    assert add_error(prior, held.camera_from_object, cracker.vertices)[0] < 1e-5
+
+
 def test_tracking_lost_is_a_typed_failure(cracker, camera):
     depths, w_c, w_g, true_w_o = _rotating_sequence(cracker, camera, n=8)
     masks = [np.ones(d.shape, bool) for d in depths]
@@ -192,6 +233,11 @@ def test_bad_input_raises_value_error(cracker_model):
         TSDFVolume([0.05] * 3, [-0.05] * 3)
     with pytest.raises(ValueError, match="`model_points`"):
         add_error(eye, eye, np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="`prior_rotation_sigma`"):
+        cracker_model.track(good, K, eye, settings=ICPSettings(prior_rotation_sigma=0.0))
+    with pytest.raises(ValueError, match="`prior_translation_sigma`"):
+        cracker_model.track(good, K, eye, settings=ICPSettings(
+            prior_translation_sigma=float("nan")))
     # NaN depth pixels are invalid pixels, not errors; an all-NaN frame is a status for ICP.
     res = cracker_model.track(np.full((240, 320), np.nan), K, _pose([0, 0, 0]))
     assert res.status == "too_few_correspondences" and res.n_inliers == 0

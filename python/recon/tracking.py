@@ -4,8 +4,11 @@ KinectFusion (Newcombe et al., ISMAR 2011) in the object frame, as in-hand scann
 truncated signed distance volume (:class:`TSDFVolume`) is the object model; each new depth frame
 is registered against the model by point-to-plane ICP (projective association, a coarse-to-fine
 pyramid, Huber weights, Gauss-Newton on SE(3)), starting from the believed gripper motion since
-the last tracked frame, and then fused at the tracked pose (:func:`track_and_fuse`). A frame
-whose ICP fails is skipped and counted; several failures in a row are the typed failure
+the last tracked frame and held to it by a motion prior where the depth does not constrain
+the pose (a bottle's turn about its axis of symmetry, where ICP alone drifts by degrees), and
+then fused at the tracked pose (:func:`track_and_fuse`). A frame that sees only surface the
+model does not hold yet is fused at the kinematic prediction (``no_overlap``); a frame whose
+ICP fails otherwise is skipped and counted; several failures in a row are the typed failure
 ``"tracking_lost"``. Meshes come from marching cubes on the TSDF (scikit-image).
 
 All heavy work runs in the Rust crate ``fusion`` (``recon._core.TsdfVolume``) with the GIL
@@ -24,6 +27,7 @@ Examples
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -34,7 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from recon import _core
 from recon.raycast import _array, _pose
-from recon.settings import check_non_negative, check_positive
+from recon.settings import check_choice, check_non_negative, check_positive
 from recon.spatial import intrinsics_tuple
 
 __all__ = [
@@ -79,9 +83,12 @@ class TrackingSettings:
     max_volume_bytes : int, memory bound of the dense volume
     margin : float, metres, grown around the object's estimated box (its unseen side)
     max_lost_frames : int, consecutive failed frames that are ``tracking_lost``
+    no_overlap : {"kinematics", "skip"}, a frame ICP finds too few correspondences for (see
+        :func:`track_and_fuse`)
     min_weight : float, marching cubes keeps voxels observed at least this much
     icp_iterations, icp_max_distance, icp_huber_delta, icp_min_inliers, icp_max_rms,
-    icp_min_normal_cos, icp_tolerance : see :class:`ICPSettings`
+    icp_min_normal_cos, icp_tolerance, icp_prior_rotation_sigma, icp_prior_translation_sigma :
+        see :class:`ICPSettings`
     """
 
     voxel_size: float = 0.002
@@ -90,6 +97,7 @@ class TrackingSettings:
     max_volume_bytes: int = DEFAULT_MAX_VOLUME_BYTES
     margin: float = 0.04
     max_lost_frames: int = 3
+    no_overlap: str = "kinematics"
     min_weight: float = 1.0
     icp_iterations: tuple[int, ...] = (10, 6, 4)
     icp_max_distance: float = 0.02
@@ -98,18 +106,23 @@ class TrackingSettings:
     icp_max_rms: float = 0.004
     icp_min_normal_cos: float = 0.8
     icp_tolerance: float = 1e-6
+    icp_prior_rotation_sigma: float = 0.001
+    icp_prior_translation_sigma: float = 0.002
 
     def __post_init__(self) -> None:
         check_positive(self, "voxel_size", "truncation", "max_weight", "max_volume_bytes",
                        "max_lost_frames", "icp_max_distance", "icp_huber_delta",
-                       "icp_min_inliers", "icp_max_rms")
+                       "icp_min_inliers", "icp_max_rms", "icp_prior_rotation_sigma",
+                       "icp_prior_translation_sigma")
         check_non_negative(self, "margin", "min_weight")
+        check_choice(self, "no_overlap", ("kinematics", "skip"))
 
     def icp(self) -> ICPSettings:
         """The ICP part as :class:`ICPSettings`."""
         return ICPSettings(self.icp_iterations, self.icp_max_distance, self.icp_huber_delta,
                            self.icp_min_inliers, self.icp_max_rms, self.icp_min_normal_cos,
-                           self.icp_tolerance)
+                           self.icp_tolerance, self.icp_prior_rotation_sigma,
+                           self.icp_prior_translation_sigma)
 
     def volume(self, bounds: ArrayLike) -> TSDFVolume:
         """An empty volume over ``bounds`` ((2, 3), object frame) grown by ``margin``."""
@@ -138,6 +151,11 @@ class ICPSettings:
         Correspondences whose normals differ by more than ``acos(min_normal_cos)`` are rejected.
     tolerance : float
         Converged when the increment is below this (radians and metres).
+    prior_rotation_sigma, prior_translation_sigma : float, radians and metres
+        Motion prior: standard deviation of the estimate's rotation and translation about the
+        starting pose (the believed gripper motion), weighed against point-to-plane residuals
+        of standard deviation ``huber_delta``. It decides what the depth leaves open (a
+        bottle's turn about its axis of symmetry); ``inf`` turns it off.
     """
 
     iterations: tuple[int, ...] = (10, 6, 4)
@@ -147,6 +165,8 @@ class ICPSettings:
     max_rms: float = 0.004
     min_normal_cos: float = 0.8
     tolerance: float = 1e-6
+    prior_rotation_sigma: float = float("inf")
+    prior_translation_sigma: float = float("inf")
 
 
 @dataclass(frozen=True)
@@ -321,7 +341,8 @@ class TSDFVolume:
             d, intrinsics_tuple(intrinsics),
             _pose(prior_camera_from_object, "prior_camera_from_object"),
             [int(i) for i in s.iterations], s.max_distance, s.huber_delta, int(s.min_inliers),
-            s.max_rms, s.min_normal_cos, s.tolerance)
+            s.max_rms, s.min_normal_cos, s.tolerance, s.prior_rotation_sigma,
+            s.prior_translation_sigma)
         return ICPResult(pose, status, int(n), float(rms), int(iters))
 
     def extract_mesh(self, min_weight: float = 1.0) -> trimesh.Trimesh:
@@ -359,7 +380,9 @@ class FrameStatus:
         Frame index.
     status : str
         ``"initialised"`` (fused at the believed pose into an empty model), ``"tracked"``,
-        ``"skipped"`` or ``"not_processed"`` (after tracking was lost).
+        ``"predicted"`` (ICP found too few correspondences, the frame sees surface the model
+        does not have yet: fused at the kinematic prediction, with ``no_overlap =
+        "kinematics"``), ``"skipped"`` or ``"not_processed"`` (after tracking was lost).
     reason : str
         Why it was skipped: ``"no_object_pixels"`` or an ICP status (``"too_few_correspondences"``,
         ``"residual_too_large"``, ``"degenerate"``); ``""`` otherwise.
@@ -407,6 +430,11 @@ class TrackingResult:
         return sum(f.status == "skipped" for f in self.frames)
 
     @property
+    def frames_predicted(self) -> int:
+        """Frames fused at the kinematic prediction (no overlap with the model)."""
+        return sum(f.status == "predicted" for f in self.frames)
+
+    @property
     def frames_tracked(self) -> int:
         """Number of frames registered by ICP (the initialised frame not included)."""
         return sum(f.status == "tracked" for f in self.frames)
@@ -426,7 +454,7 @@ def track_and_fuse(volume: TSDFVolume, depths: Sequence[ArrayLike], intrinsics: 
                    world_from_object_initial: ArrayLike,
                    masks: Sequence[ArrayLike | None] | None = None,
                    settings: ICPSettings | None = None,
-                   max_lost_frames: int = 3) -> TrackingResult:
+                   max_lost_frames: int = 3, no_overlap: str = "skip") -> TrackingResult:
     """Track the in-hand object frame by frame against its own model and fuse each frame.
 
     If ``volume`` is empty, frame 0 is fused at ``world_from_object_initial`` (the believed
@@ -453,6 +481,11 @@ def track_and_fuse(volume: TSDFVolume, depths: Sequence[ArrayLike], intrinsics: 
     settings : ICPSettings, optional
     max_lost_frames : int
         Consecutive failed frames that count as losing track (>= 1).
+    no_overlap : {"skip", "kinematics"}
+        A frame whose ICP finds too few correspondences sees surface the model does not hold
+        yet (a small first model, a turn to an unseen side): skip it, or fuse it at the
+        kinematic prediction (status ``"predicted"``; it neither fails nor counts towards
+        ``max_lost_frames``), which is what the motion prior would return without data.
 
     Returns
     -------
@@ -465,6 +498,9 @@ def track_and_fuse(volume: TSDFVolume, depths: Sequence[ArrayLike], intrinsics: 
         raise ValueError(f"invalid argument `masks`: {len(masks)} masks for {n} frames")
     if int(max_lost_frames) < 1:
         raise ValueError("invalid argument `max_lost_frames`: must be >= 1")
+    if no_overlap not in ("skip", "kinematics"):
+        raise ValueError(f"invalid argument `no_overlap`: {no_overlap!r}; valid: skip, "
+                         "kinematics")
     w_c = _poses_n(world_from_camera, "world_from_camera", n)
     w_g = _poses_n(world_from_gripper, "world_from_gripper", n)
     w_o = np.repeat(_pose(world_from_object_initial, "world_from_object_initial")[None], n, 0)
@@ -477,6 +513,10 @@ def track_and_fuse(volume: TSDFVolume, depths: Sequence[ArrayLike], intrinsics: 
         if t > 0:
             w_o[t] = w_g[t] @ np.linalg.inv(w_g[last]) @ w_o[last]
         status = _track_one(volume, depth, intrinsics, w_c[t], w_o, t, settings)
+        if (no_overlap == "kinematics" and status.status == "skipped"
+                and status.reason == "too_few_correspondences"):
+            volume.integrate(depth, intrinsics, np.linalg.inv(w_c[t]) @ w_o[t])
+            status = dataclasses.replace(status, status="predicted")
         frames.append(status)
         if status.status == "skipped":
             lost_in_row += 1
