@@ -152,7 +152,9 @@ def test_pipeline_on_a_fake_world_fuses_in_the_gripper_frame(fake_setup, tmp_pat
     from scipy.spatial import cKDTree
 
     _, closed = fake_setup
-    metrics = _run_fake(tmp_path, closed)
+    # the fake world's poses are exact: the kinematic control places every frame exactly, so
+    # any point off the object is a fusion or frame error (tracking adds its own ~1 mm)
+    metrics = _run_fake(tmp_path, closed, overrides=["fusion.pose_source=kinematics"])
     assert metrics["success"], metrics["failure_reason"]
     assert closed == [True]
     saved = json.loads((tmp_path / "metrics.json").read_text())

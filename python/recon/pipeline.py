@@ -34,7 +34,7 @@ import json
 import time
 import traceback
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -271,9 +271,15 @@ def stage_execution(run: RunState) -> None:
         raise StageFailure(f"execution failed: {motion.reason}")
 
 
-def _in_hand_clouds(run: RunState) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Object points of every frame (and the first view, last) in the believed gripper frame,
-    and the camera centres there."""
+def _in_hand_clouds(run: RunState, world_from_object: Sequence[np.ndarray | None] | None = None,
+                    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Object points of every frame (and the first view, last) in the object frame, and the
+    camera centres there.
+
+    The object frame is the believed gripper frame of the lifted frame. By default every frame
+    is placed there by its believed gripper pose (the object is rigid in the hand); with
+    ``world_from_object`` (one pose per frame, in the same order, ``None`` for a frame left
+    out) by the given poses, e.g. tracked ones."""
     from recon.perception import object_points_in_hand
 
     p = run.config.perception
@@ -286,6 +292,12 @@ def _in_hand_clouds(run: RunState) -> tuple[list[np.ndarray], list[np.ndarray]]:
         # object); its points are segmented already (no table test)
         views.append((run.data["frame0"], run.data["object_points_in_world"], None,
                       np.linalg.inv(run.data["world_from_gripper_at_grasp"])))
+    if world_from_object is not None:
+        if len(world_from_object) != len(views):
+            raise ValueError(f"{len(world_from_object)} object poses for {len(views)} frames")
+        views = [(f, pts if w_o is not None else np.empty((0, 3)), tab,
+                  np.linalg.inv(w_o) if w_o is not None else g_w)
+                 for (f, pts, tab, g_w), w_o in zip(views, world_from_object, strict=True)]
     for frame, points_in_world, table_or_none, gripper_from_world in views:
         clouds.append(object_points_in_hand(points_in_world, table_or_none,
                                             gripper_from_world, p))
@@ -294,13 +306,15 @@ def _in_hand_clouds(run: RunState) -> tuple[list[np.ndarray], list[np.ndarray]]:
     return clouds, centres
 
 
-def _point_fusion(run: RunState) -> None:
-    """Kinematic poses: the object points of every frame fused in the believed gripper frame
-    (the ICP-gated first view last), for screened Poisson."""
+def _point_fusion(run: RunState, world_from_object: Sequence[np.ndarray | None] | None = None,
+                  ) -> None:
+    """The object points of every frame fused in the object frame (the ICP-gated first view
+    last), for screened Poisson: at the kinematic poses, or at ``world_from_object`` (the
+    tracked poses; see :func:`_in_hand_clouds`)."""
     from recon.reconstruct import fuse_clouds
 
     s = run.config.fusion
-    clouds, centres = _in_hand_clouds(run)
+    clouds, centres = _in_hand_clouds(run, world_from_object)
     run.data["in_hand_clouds"] = clouds  # per frame, believed gripper frame (the recording)
     n_points = sum(len(c) for c in clouds)
     run.metrics["n_frames"] = int(sum(len(c) > 0 for c in clouds))
@@ -353,12 +367,14 @@ def _tsdf_fusion(run: RunState) -> None:
     if track:
         res = track_and_fuse(volume, [f.depth for f in frames], frames[0].intrinsics,
                              [f.world_from_camera for f in frames], grippers, grippers[0],
-                             masks, t.icp(), t.max_lost_frames)
+                             masks, t.icp(), t.max_lost_frames, t.no_overlap)
         if res.failure:
             why = ", ".join(f"{f.index}: {f.reason}" for f in res.frames if f.status == "skipped")
             raise StageFailure(f"tracking_lost at frame {res.lost_at_frame} (skipped {why})")
         world_from_object = np.asarray(res.world_from_object)
         run.metrics["frames_skipped"] = int(res.frames_skipped)
+        run.metrics["frames_predicted"] = int(res.frames_predicted)
+        run.data["tracking"] = res
     else:
         world_from_object = np.array(grippers)  # the object is rigid in the gripper
         for f, w_o, mask in zip(frames, world_from_object, masks, strict=True):
@@ -371,13 +387,21 @@ def _tsdf_fusion(run: RunState) -> None:
 
 
 def stage_fusion(run: RunState) -> None:
-    """Fuse the frames: points at kinematic poses (for Poisson), or a TSDF model (tracked or
-    at kinematic poses)."""
+    """Fuse the frames. For Poisson: the frames' points at the kinematic poses, or at the
+    poses tracked against a TSDF model. For the TSDF mesher: the TSDF model (tracked, or at
+    kinematic poses)."""
     run.metrics["pose_source"] = run.config.fusion.pose_source
-    if run.config.fusion.pose_source == "kinematics" and run.config.meshing.method == "poisson":
-        _point_fusion(run)
-    else:
+    tracking = run.config.fusion.pose_source == "tracking"
+    if run.config.meshing.method == "tsdf" or tracking:
         _tsdf_fusion(run)
+    if run.config.meshing.method == "poisson":
+        poses = None
+        if tracking:
+            kept = {f.index for f in run.data["tracking"].frames
+                    if f.status in ("initialised", "tracked", "predicted")}
+            poses = [w if i in kept else None
+                     for i, w in enumerate(run.data["world_from_object_per_frame"])]
+        _point_fusion(run, poses)
 
 
 def stage_meshing(run: RunState) -> None:
@@ -386,15 +410,14 @@ def stage_meshing(run: RunState) -> None:
     from recon.reconstruct import mesh_surface
 
     m = run.config.meshing
-    if "volume" in run.data:
+    if m.method == "tsdf":
         surface = run.data["volume"].extract_mesh(run.config.tracking.min_weight)
         if len(surface.faces) == 0:
             raise StageFailure("the TSDF model has no surface")
         run.data["fused"] = _points_of(surface)
-        if m.method == "tsdf":
-            run.metrics["closed_mesh_watertight"] = bool(surface.is_watertight)
-            run.data.update(closed_in_gripper=surface, mesh_in_gripper=surface)
-            return
+        run.metrics["closed_mesh_watertight"] = bool(surface.is_watertight)
+        run.data.update(closed_in_gripper=surface, mesh_in_gripper=surface)
+        return
     fused = run.data["fused"]
     closed, trimmed = mesh_surface(fused.points_in_object, fused.normals_in_object, m)
     run.metrics["closed_mesh_watertight"] = bool(closed.is_watertight)
@@ -440,8 +463,8 @@ def _aligned_metrics(run: RunState, mesh: Any, closed: Any, ground_truth: Any) -
 
 
 def _tracking_metrics(run: RunState, ground_truth: Any) -> None:
-    """ADD of the ground-truth model between the estimated and the true object pose per frame
-    (relative to the first in-hand frame, so a calibration offset is not counted), in the
+    """ADD of the ground-truth model between the estimated and the true object pose per
+    in-hand frame (relative to the first, so a calibration offset is not counted), in the
     camera frame; the estimate is the tracked pose or the kinematic one (rigid in the hand)."""
     import trimesh
 
@@ -450,9 +473,12 @@ def _tracking_metrics(run: RunState, ground_truth: Any) -> None:
     true_world_from_camera = getattr(run.truth, "world_from_camera", None)
     if true_world_from_camera is None:
         return
-    frames = run.data.get("tsdf_frames", run.data["frames"])
+    # the in-hand frames only (the TSDF's list has the first view last): the first view's
+    # displacement by the grasp is not in-hand tracking, and the kinematic path has no pose
+    # estimate of it
+    frames = list(run.data["frames"])
     est = run.data.get("world_from_object_per_frame",
-                       [np.asarray(f.world_from_gripper) for f in frames])
+                       [np.asarray(f.world_from_gripper) for f in frames])[:len(frames)]
     points = trimesh.sample.sample_surface(ground_truth, 500, seed=0)[0]
     est_c = [np.linalg.inv(f.world_from_camera) @ w for f, w in zip(frames, est, strict=True)]
     true_c = [np.linalg.inv(true_world_from_camera) @ run.truth.world_from_ycb[f.index]

@@ -55,10 +55,11 @@ class FusionSettings:
 
     Attributes
     ----------
-    pose_source : {"kinematics", "tracking"}
-        Where each frame's object pose comes from: the believed gripper pose (the object is
-        rigid in the hand), or frame-to-model ICP against the object's own TSDF model
-        (:mod:`recon.tracking`, settings in ``[tracking]``).
+    pose_source : {"tracking", "kinematics"}
+        Where each frame's object pose comes from: frame-to-model ICP against the object's own
+        TSDF model, started from and held to the believed gripper motion by a motion prior
+        (:mod:`recon.tracking`, settings in ``[tracking]``; the default), or the believed
+        gripper pose alone (the object taken as rigid in the hand: the paper's control).
     use_first_view : bool
         Fuse the single view taken before grasping too.
     icp : bool
@@ -93,7 +94,7 @@ class FusionSettings:
         Fewer fused points than this is a failed reconstruction.
     """
 
-    pose_source: str = "kinematics"
+    pose_source: str = "tracking"
     use_first_view: bool = True
     icp: bool = False
     icp_first_view: bool = True
