@@ -53,8 +53,10 @@ def _recorded_run(out: Path) -> dict:
     from recon.planning import register_planner
 
     register_planner("viz-fake", _SeedPlanner, replace=True)
+    # the kinematic pose source: the fake world's poses are exact, so the recorded error is 0
     config = apply_overrides(load_config(), ["evaluation.n_samples=3000",
-                                             "meshing.poisson_depth=6", "viz.record=true"])
+                                             "meshing.poisson_depth=6", "viz.record=true",
+                                             "fusion.pose_source=kinematics"])
     return run_pipeline(config, "003_cracker_box", "viz-fake", 0, out,
                         world_factory=lambda *_: FakeWorld(0.0, []),
                         stages=replace_stage(STAGES, "grasp_plan", _grasp_plan_stub))
@@ -139,7 +141,8 @@ def test_recording_holds_the_runs_entities_and_timelines(recorded):
     expected = {"/world/table", "/world/first_view", "/world/object_points",
                 "/world/gpis/surface", "/world/plan/chosen", "/world/plan/planned_visible",
                 "/world/camera", "/world/camera/depth", "/world/camera/rgb", "/world/gripper",
-                "/world/gripper/model", "/world/object_true", "/world/executed_path",
+                "/world/object_estimated", "/world/object_estimated/model",
+                "/world/object_true", "/world/executed_path",
                 "/plan/entropy", "/tracking/error_mm", "/ycb/ground_truth",
                 "/ycb/reconstruction", "/ycb/reconstruction_closed", "/ycb/gpis_surface",
                 "/ycb/fused_points"}
@@ -154,7 +157,8 @@ def test_recording_holds_the_runs_entities_and_timelines(recorded):
     n_camera = 2 + CaptureSettings().n_frames
     for entity in ("/world/camera", "/world/camera/depth", "/world/camera/rgb"):
         assert steps[f"{entity} frame"] == n_camera
-    for entity in ("/world/gripper", "/world/gripper/model", "/tracking/error_mm"):
+    for entity in ("/world/gripper", "/world/object_estimated", "/world/object_estimated/model",
+                   "/tracking/error_mm"):
         assert steps[f"{entity} frame"] == n_camera - 1  # in the hand: all but the first
     assert steps["/plan/entropy cem_iteration"] == N_ITERATIONS
     assert steps["/world/plan/elites/0 cem_iteration"] == N_ITERATIONS

@@ -18,11 +18,13 @@ Entity paths (metres; ``world`` is the robot base frame, ``ycb`` the ground-trut
     world/plan/planned_visible        the GPIS points it was planned to see (static)
     world/camera                      camera pose + pinhole, with depth and rgb images
     world/gripper                     believed gripper pose and mesh
-    world/gripper/model               the fused model so far, in the gripper frame
+    world/object_estimated            the object pose the pipeline estimated (tracked, or the
+                                      believed gripper pose with fusion.pose_source=kinematics)
+    world/object_estimated/model      the fused model so far, in the object frame
     world/object_true                 true object pose (evaluation data) with its mesh
     world/executed_path               the gripper path executed so far
     plan/entropy, plan/mean_cost      per CEM iteration (timeline ``cem_iteration``)
-    tracking/error_mm                 ADD between believed and true object pose, per frame
+    tracking/error_mm                 ADD between estimated and true object pose, per frame
     ycb/ground_truth, ycb/reconstruction (coloured by distance to the ground truth, mm),
     ycb/reconstruction_closed, ycb/gpis_surface, ycb/fused_points    final results (static)
 
@@ -212,15 +214,21 @@ class RunRecorder:
         self._camera(d["frame0"])
         path: list[np.ndarray] = []
         model: list[np.ndarray] = []
-        for frame, cloud in zip(frames, clouds, strict=False):
+        # the estimated object pose per in-hand frame (tracked), else the gripper's
+        estimated = d.get("world_from_object_per_frame",
+                          [np.asarray(f.world_from_gripper) for f in frames])
+        for frame, cloud, world_from_object in zip(frames, clouds, estimated, strict=False):
             self.rec.set_time("frame", sequence=int(frame.index))
             self._camera(frame)
             world_from_gripper = np.asarray(frame.world_from_gripper)
             self.rec.log("world/gripper", rr.Transform3D(
                 translation=world_from_gripper[:3, 3], mat3x3=world_from_gripper[:3, :3]))
+            world_from_object = np.asarray(world_from_object)
+            self.rec.log("world/object_estimated", rr.Transform3D(
+                translation=world_from_object[:3, 3], mat3x3=world_from_object[:3, :3]))
             model.append(np.asarray(cloud))
-            self.rec.log("world/gripper/model", rr.Points3D(np.concatenate(model),
-                                                            radii=0.0015))
+            self.rec.log("world/object_estimated/model", rr.Points3D(np.concatenate(model),
+                                                                     radii=0.0015))
             path.append(world_from_gripper[:3, 3])
             if len(path) > 1:
                 self.rec.log("world/executed_path", rr.LineStrips3D([np.array(path)],
@@ -228,7 +236,7 @@ class RunRecorder:
             true_pose = np.asarray(run.truth.world_from_ycb[frame.index])
             self.rec.log("world/object_true", rr.Transform3D(
                 translation=true_pose[:3, 3], mat3x3=true_pose[:3, :3]))
-            believed = world_from_gripper @ gripper_from_ycb
+            believed = world_from_object @ gripper_from_ycb
             error = np.linalg.norm((vertices @ believed[:3, :3].T + believed[:3, 3])
                                    - (vertices @ true_pose[:3, :3].T + true_pose[:3, 3]),
                                    axis=1).mean()
