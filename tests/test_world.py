@@ -103,3 +103,28 @@ def test_a_fast_turn_of_a_heavy_object_slips_and_a_slow_light_one_does_not():
     light_slow = _turn_slip(mass=0.2, friction=0.8, speed=0.6)
     assert heavy_fast > 2.0, heavy_fast
     assert light_slow < 0.01, light_slow
+
+
+def test_robot_visual_shapes_sit_where_the_simulator_draws_the_robot():
+    """The viewer's robot (the recording's world/robot): at exact encoder readings the shapes'
+    poses from the private kinematics client equal the simulated robot's own link states, and
+    turning the last wrist joint moves the hand's shapes only."""
+    from recon.sim.adapters import SimWorld
+    from recon.sim.scene import WorkcellScene
+
+    with SimWorld("003_cracker_box", 0, WorldSettings(preset="ideal")) as world:
+        shapes = world.robot.visual_shapes()
+        q = world.robot.joint_state()  # exact in the ideal world
+        poses = world.robot.visual_poses(q)
+        assert len(shapes) == len(poses) > 10
+        assert all(len(mesh.faces) > 0 for _, mesh in shapes)
+        scene = world._workcell_scene()
+        assert isinstance(scene, WorkcellScene)
+        true_robot = scene.true_poses()[scene.robot]
+        assert np.abs(poses - true_robot).max() < 1e-6
+        turned = q.copy()
+        turned[6] += 0.5
+        moved = np.abs(world.robot.visual_poses(turned) - poses).max(axis=(1, 2)) > 1e-6
+        assert 0 < moved.sum() < len(poses) // 2
+        with pytest.raises(ValueError, match="q"):
+            world.robot.visual_poses(np.full(7, np.nan))

@@ -18,6 +18,8 @@ Entity paths (metres; ``world`` is the robot base frame, ``ycb`` the ground-trut
     world/plan/planned_visible        the GPIS points it was planned to see (static)
     world/camera                      camera pose + pinhole, with depth and rgb images
     world/gripper                     believed gripper pose and mesh
+    world/robot/<i>, .../mesh         the robot's visual shapes at the believed joint angles,
+                                      when the robot backend offers them (``visual_shapes``)
     world/object_estimated            the object pose the pipeline estimated (tracked, or the
                                       believed gripper pose with fusion.pose_source=kinematics)
     world/object_estimated/model      the fused model so far, in the object frame
@@ -204,6 +206,9 @@ class RunRecorder:
         frames = [d["frame_lifted"], *d["frames"][1:]]
         clouds = d["in_hand_clouds"][:len(frames)]  # (the first view, if used, comes last)
         self._mesh("world/gripper/mesh", run.robot.kinematics.gripper_mesh())
+        shapes: list[tuple[str, Any]] = getattr(run.robot, "visual_shapes", list)()
+        for i, (_, shape) in enumerate(shapes):
+            self._mesh(f"world/robot/{i}/mesh", shape)
         truth_mesh = run.truth.ground_truth_mesh()
         self._mesh("world/object_true/mesh", truth_mesh)
         vertices = np.asarray(truth_mesh.vertices)
@@ -220,6 +225,10 @@ class RunRecorder:
         for frame, cloud, world_from_object in zip(frames, clouds, estimated, strict=False):
             self.rec.set_time("frame", sequence=int(frame.index))
             self._camera(frame)
+            if shapes:
+                for i, pose in enumerate(run.robot.visual_poses(np.asarray(frame.q))):
+                    self.rec.log(f"world/robot/{i}", rr.Transform3D(
+                        translation=pose[:3, 3], mat3x3=pose[:3, :3]))
             world_from_gripper = np.asarray(frame.world_from_gripper)
             self.rec.log("world/gripper", rr.Transform3D(
                 translation=world_from_gripper[:3, 3], mat3x3=world_from_gripper[:3, :3]))

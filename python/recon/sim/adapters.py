@@ -23,6 +23,7 @@ them, so a commanded configuration q lands at ``q - offset``. The drawn errors a
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -146,10 +147,38 @@ class SimCamera:
 class SimRobot:
     """The workcell's right arm and gripper as a :class:`recon.interfaces.Robot`."""
 
-    def __init__(self, workcell: Workcell, truth: SimTruth, encoders: Encoders) -> None:
+    def __init__(self, workcell: Workcell, truth: SimTruth, encoders: Encoders,
+                 scene: Callable[[], Any] | None = None) -> None:
         self._wc = workcell
         self._truth = truth
         self._encoders = encoders
+        self._scene = scene
+
+    def visual_shapes(self) -> list[tuple[str, Any]]:
+        """The robot's visual shapes for a viewer: (name, trimesh in the shape's frame), the
+        meshes decimated to <= 5000 faces each as the sensor scene draws them."""
+        if self._scene is None:
+            return []
+        import trimesh
+
+        ws = self._scene()
+        return [(ws.scene.names[i], trimesh.Trimesh(ws.scene.meshes[i].vertices,
+                                                    ws.scene.meshes[i].faces, process=False))
+                for i in ws.robot]
+
+    def visual_poses(self, q: np.ndarray) -> np.ndarray:
+        """(r, 4, 4) world_from_shape of :meth:`visual_shapes` at joint angles ``q`` (7,) of
+        the right arm (e.g. believed readings), the jaws where they are now."""
+        from .kinematics import ARM_JOINTS, FINGER_JOINTS
+
+        if self._scene is None:
+            return np.empty((0, 4, 4))
+        q = self._wc.kin.check_q(q)
+        finger = self._wc.finger_position()
+        poses = self._scene().robot_poses({**dict(zip(ARM_JOINTS, q, strict=True)),
+                                           FINGER_JOINTS[0]: finger,
+                                           FINGER_JOINTS[1]: -finger})
+        return np.asarray(poses, dtype=np.float64)
 
     @property
     def kinematics(self) -> Any:
@@ -261,10 +290,19 @@ class SimWorld:
         offsets = rng.normal(0.0, 1.0, 7) * s.value("encoder_offset_sigma")
         encoders = Encoders(offsets, s.value("encoder_noise_sigma"), rng, kin.lower, kin.upper)
         self.truth.drawn_errors = _drawn_errors(s, believed_from_true, offsets, mass)
-        self.robot = SimRobot(self.workcell, self.truth, encoders)
+        self._scene: Any = None
+        self.robot = SimRobot(self.workcell, self.truth, encoders, self._workcell_scene)
         filt = self._sensor_and_filter(s, sensor, int(seed))
         self.camera = SimCamera(self.workcell, self.truth, encoders, believed_from_true, filt)
         self.workspace = _Workspace(self.workcell.table, self.workcell.view_cone)
+
+    def _workcell_scene(self) -> Any:
+        """The ray caster's scene of the workcell (built on first use)."""
+        if self._scene is None:
+            from .scene import WorkcellScene
+
+            self._scene = WorkcellScene(self.workcell, max_faces=5000)
+        return self._scene
 
     def _sensor_and_filter(self, s: WorldSettings, sensor: Any, seed: int) -> Any:
         """Install the structured-light depth source (``depth_source = "sensor"``) and return
@@ -279,10 +317,9 @@ class SimWorld:
         from recon.sensor import SensorModel
 
         from .kinematics import ARM_JOINTS, FINGER_JOINTS
-        from .scene import WorkcellScene
 
         wc = self.workcell
-        self._scene = ws = WorkcellScene(wc, max_faces=5000)
+        ws = self._workcell_scene()
         cam = Camera.from_intrinsics(wc.camera_intrinsics)
         if s.value("depth_source") == "sensor":
             model = sensor if sensor is not None else SensorModel()
@@ -305,9 +342,8 @@ class SimWorld:
 
     def close(self) -> None:
         """Disconnect the simulator."""
-        scene = getattr(self, "_scene", None)
-        if scene is not None:
-            scene.close()
+        if self._scene is not None:
+            self._scene.close()
         self.workcell.close()
 
     def __enter__(self) -> SimWorld:
