@@ -43,10 +43,11 @@ def kill_once_run(config, object_name, planner, seed, out_dir):
 
 
 def slow_run(config, object_name, planner, seed, out_dir):
-    """fake_run after 1.5 s (a sweep slow enough to interrupt)."""
+    """fake_run after 3 s: a sweep slow enough to interrupt. (At 1.5 s a run, on a loaded
+    machine the other six runs were written before the SIGINT sent after the second landed.)"""
     from test_experiment import fake_run
 
-    time.sleep(1.5)
+    time.sleep(3.0)
     return fake_run(config, object_name, planner, seed, out_dir)
 
 
