@@ -43,11 +43,21 @@ def kill_once_run(config, object_name, planner, seed, out_dir):
 
 
 def slow_run(config, object_name, planner, seed, out_dir):
-    """fake_run after 3 s: a sweep slow enough to interrupt. (At 1.5 s a run, on a loaded
-    machine the other six runs were written before the SIGINT sent after the second landed.)"""
+    """fake_run after 1.5 s. With RECON_TEST_GATE set, every run after the first two also waits
+    (up to 60 s) for that file, which the driver creates once it has sent its SIGINT, so the
+    last runs cannot all finish before the interruption (in two full CI runs they did)."""
     from test_experiment import fake_run
 
-    time.sleep(3.0)
+    time.sleep(1.5)
+    gate = os.environ.get("RECON_TEST_GATE")
+    if gate:
+        started = Path(gate + ".started")
+        started.mkdir(exist_ok=True)
+        (started / f"{object_name}__{planner}__seed{seed}").touch()
+        if len(list(started.iterdir())) > 2:
+            t0 = time.time()
+            while not Path(gate).exists() and time.time() - t0 < 60:
+                time.sleep(0.05)
     return fake_run(config, object_name, planner, seed, out_dir)
 
 
@@ -103,6 +113,8 @@ from pathlib import Path
 from ray.cluster_utils import Cluster
 from recon.cli import main
 from test_backends import OBJECTS, PLANNERS, kill_once_run, slow_run
+# Ctrl-C semantics even when started from a shell that ignores SIGINT (background jobs)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 out = sys.argv[1]
 marker = Path(os.environ["RECON_TEST_MARKER"])
 killed = {}
@@ -142,6 +154,7 @@ try:
         while len(list(runs.glob("*/metrics.json"))) < 2:
             time.sleep(0.05)
         os.kill(os.getpid(), signal.SIGINT)
+        Path(os.environ["RECON_TEST_GATE"]).touch()  # now the held runs may finish
     threading.Thread(target=interrupt, daemon=True).start()
     try:
         main([*argv, "--out", out + "/stopped"], run_fn=slow_run)
@@ -168,7 +181,8 @@ def test_two_node_cluster_retries_a_killed_worker_and_loses_nothing(tmp_path):
     require_netns()
     pytest.importorskip("ray")
     log, marker = tmp_path / "log.txt", tmp_path / "marker"
-    env = isolated_env(RECON_TEST_NODES=str(log), RECON_TEST_MARKER=str(marker))
+    env = isolated_env(RECON_TEST_NODES=str(log), RECON_TEST_MARKER=str(marker),
+                       RECON_TEST_GATE=str(tmp_path / "sigint_sent"))
     proc = run_isolated(CLUSTER, str(tmp_path), timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-4000:]
     res = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -189,7 +203,7 @@ def test_two_node_cluster_retries_a_killed_worker_and_loses_nothing(tmp_path):
         assert killed["success"] and killed["hausdorff_mean_mm"] is not None
         assert (tmp_path / folder / "results_runs.csv").read_text().count("\n") == 1 + 8
     # interrupted: only complete run folders, fewer than all; a restart completes the rest
-    assert res["interrupted"] and res["resumed"] == 0
+    assert res["interrupted"] and res["resumed"] == 0, res
     assert res["stopped"] == res["complete"] and 2 <= len(res["complete"]) < 8
     assert {p.name for p in (tmp_path / "stopped" / "runs").iterdir()} == specs
 
