@@ -13,6 +13,7 @@ from sklearn.cluster import DBSCAN
 from recon.perception import (
     PerceptionSettings,
     Plane,
+    away_from_gripper,
     euclidean_clusters,
     fit_plane_ransac,
     segment_object,
@@ -195,3 +196,33 @@ def test_depth_edges_remove_the_structured_light_sensors_flying_pixels():
     # what survives lies on the wall or the box, not between them
     z = frame.depth[frame.valid & ~edges]
     assert np.all((np.abs(z - 1.5) < 0.05) | (np.abs(z - 0.9) < 0.05))
+
+
+def test_away_from_gripper_matches_trimesh_distance_and_drops_only_near_points():
+    """The mask is exactly the points farther than the margin from the gripper model, with
+    the distances of trimesh's closest-point query as the independent reference."""
+    import trimesh
+
+    from recon.sim.kinematics import BaxterKinematics
+
+    mesh = BaxterKinematics().gripper_mesh(0.02)
+    rng = np.random.default_rng(3)
+    on, _ = trimesh.sample.sample_surface(mesh, 300, seed=1)
+    points = np.vstack([on + rng.normal(0, 0.002, on.shape),
+                        rng.uniform(-0.12, 0.12, (700, 3))])
+    _, reference, _ = trimesh.proximity.closest_point(mesh, points)
+    keep = away_from_gripper(points, mesh, 0.01)
+    far_enough = reference > 0.01
+    decided = np.abs(reference - 0.01) > 1e-6  # not on the boundary within float error
+    np.testing.assert_array_equal(keep[decided], far_enough[decided])
+    assert 0 < (~keep).sum() < len(points) and not keep[:300].any()
+    assert away_from_gripper(points, mesh, 0.0).all()  # 0 = off
+    assert away_from_gripper(np.empty((0, 3)), mesh, 0.01).shape == (0,)
+
+
+@pytest.mark.parametrize("margin", [-0.001, float("nan"), float("inf")])
+def test_away_from_gripper_rejects_a_bad_margin(margin):
+    from recon.sim.kinematics import BaxterKinematics
+
+    with pytest.raises(ValueError, match="margin"):
+        away_from_gripper(np.zeros((3, 3)), BaxterKinematics().gripper_mesh(), margin)

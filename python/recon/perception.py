@@ -36,6 +36,7 @@ __all__ = [
     "object_pixels_in_hand",
     "object_points_in_hand",
     "segment_object",
+    "away_from_gripper",
 ]
 
 
@@ -386,6 +387,32 @@ def object_points_in_hand(
     in_gripper = transform_points(gripper_from_world, pts)
     offset = np.abs(in_gripper - np.asarray(s.gripper_box_centre))
     return in_gripper[np.all(offset <= np.asarray(s.gripper_box_half_extents), axis=1)]
+
+
+def away_from_gripper(points_in_gripper: np.ndarray, gripper_mesh: Any,
+                      margin: float) -> np.ndarray:
+    """(n,) bool: the points farther than ``margin`` from the gripper's own model.
+
+    The robot self-filter renders the robot at the believed camera pose; with a calibration
+    error of ~1 cm a sliver of each finger survives it in every frame. The object is rigid
+    in the hand, so in the object (gripper) frame those slivers pile up next to the believed
+    fingers, and this test removes them from the fused model. ``margin`` must cover the
+    calibration error; object surface within it of the fingers is lost with them.
+
+    Parameters
+    ----------
+    points_in_gripper : (n, 3) float64, metres, gripper frame
+    gripper_mesh : trimesh.Trimesh in the gripper frame (``Kinematics.gripper_mesh``)
+    margin : float >= 0, metres; 0 keeps every point
+    """
+    from recon.raycast import Mesh
+
+    pts = as_points(points_in_gripper, "points_in_gripper")
+    if not (np.isfinite(margin) and margin >= 0):
+        raise invalid("margin", f"must be a finite number >= 0, got {margin!r}")
+    if margin == 0 or len(pts) == 0:
+        return np.ones(len(pts), dtype=bool)
+    return np.asarray(Mesh.from_trimesh(gripper_mesh).distance(pts) > margin)
 
 
 def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:

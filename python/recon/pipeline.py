@@ -30,6 +30,7 @@ Any stage failure ends the run with ``success=false``, ``failed_stage`` and a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 import traceback
@@ -402,6 +403,24 @@ def stage_fusion(run: RunState) -> None:
             poses = [w if i in kept else None
                      for i, w in enumerate(run.data["world_from_object_per_frame"])]
         _point_fusion(run, poses)
+        fused = run.data["fused"]
+        keep = _away_from_gripper(run, fused.points_in_object)
+        run.data["fused"] = dataclasses.replace(
+            fused, points_in_object=fused.points_in_object[keep],
+            normals_in_object=fused.normals_in_object[keep])
+        if len(run.data["fused"].points_in_object) < run.config.fusion.min_points:
+            raise StageFailure(f"only {int(keep.sum())} fused points left away from the gripper")
+
+
+def _away_from_gripper(run: RunState, points_in_object: np.ndarray) -> np.ndarray:
+    """Mask of the model points farther than ``fusion.gripper_margin`` from the gripper's
+    model; the object frame is the believed gripper frame of the lifted frame, so the gripper
+    model sits there unmoved. Records how many went (``gripper_points_dropped``)."""
+    from recon.perception import away_from_gripper
+
+    keep = away_from_gripper(points_in_object, _occluder(run), run.config.fusion.gripper_margin)
+    run.metrics["gripper_points_dropped"] = int(len(keep) - keep.sum())
+    return keep
 
 
 def stage_meshing(run: RunState) -> None:
@@ -412,6 +431,10 @@ def stage_meshing(run: RunState) -> None:
     m = run.config.meshing
     if m.method == "tsdf":
         surface = run.data["volume"].extract_mesh(run.config.tracking.min_weight)
+        keep = _away_from_gripper(run, np.asarray(surface.vertices))
+        if not keep.all():
+            surface.update_faces(keep[np.asarray(surface.faces)].all(axis=1))
+            surface.remove_unreferenced_vertices()
         if len(surface.faces) == 0:
             raise StageFailure("the TSDF model has no surface")
         run.data["fused"] = _points_of(surface)

@@ -92,6 +92,13 @@ class FusionSettings:
     normal_k : int, neighbours for PCA normals
     min_points : int
         Fewer fused points than this is a failed reconstruction.
+    gripper_margin : float, metres
+        Fused points (TSDF surface vertices with the TSDF mesher) within this distance of the
+        gripper's own model, at the measured jaw position, are dropped before meshing; 0
+        keeps them. The image-space self-filter renders the robot from the believed camera
+        pose, so a calibration error of ~1 cm leaves a sliver of every finger in each frame;
+        since the object is held in the gripper, those slivers pile up at one place in the
+        object frame, next to the believed fingers.
     """
 
     pose_source: str = "tracking"
@@ -111,6 +118,7 @@ class FusionSettings:
     outlier_std_ratio: float = 2.0
     normal_k: int = 20
     min_points: int = 200
+    gripper_margin: float = 0.01
 
     def __post_init__(self) -> None:
         check_choice(self, "pose_source", ("kinematics", "tracking"))
@@ -118,7 +126,7 @@ class FusionSettings:
                        "normal_k")
         check_non_negative(self, "icp_gate_share", "icp_iterations", "icp_max_translation",
                            "icp_max_rotation", "icp_min_improvement", "outlier_std_ratio",
-                           "min_points")
+                           "min_points", "gripper_margin")
 
 
 @dataclass(frozen=True)
