@@ -243,6 +243,21 @@ def test_bad_input_raises_value_error(cracker_model):
     assert res.status == "too_few_correspondences" and res.n_inliers == 0
 
 
+def test_unknown_no_overlap_is_an_error_naming_it():
+    """An unknown ``no_overlap`` is refused by the settings and by ``track_and_fuse`` before
+    any frame is integrated (the volume stays empty)."""
+    from recon.tracking import TrackingSettings
+
+    with pytest.raises(ValueError, match="no_overlap"):
+        TrackingSettings(no_overlap="predict")
+    vol = TSDFVolume([-0.05] * 3, [0.05] * 3)
+    eye = _pose([0, 0, 0])
+    with pytest.raises(ValueError, match="`no_overlap`: 'predict'"):
+        track_and_fuse(vol, [np.full((240, 320), 0.6)], K, [eye], [eye], eye,
+                       no_overlap="predict")
+    assert not (vol.weights > 0).any()
+
+
 def test_memory_bound_names_size_and_setting():
     with pytest.raises(ValueError, match=r"max_volume_bytes.*= 1000000 bytes") as err:
         TSDFVolume([-0.5] * 3, [0.5] * 3, max_volume_bytes=10**6)
