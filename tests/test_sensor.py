@@ -14,7 +14,7 @@ import pytest
 import trimesh
 
 from recon.raycast import Camera, Mesh
-from recon.selffilter import self_filter
+from recon.selffilter import register_robot, self_filter
 from recon.sensor import STATUS, Scene, SensorModel
 
 F = 580.0
@@ -218,3 +218,61 @@ def test_self_filter_removes_robot_pixels(workcell_scene):
     print(f"self-filter: exact removes {removed:.4f} (keeps {kept_other:.4f} of the rest); "
           f"5 mm / 0.5 deg off removes {removed_off:.4f} (keeps {kept_off:.4f})")
     assert removed_off < removed
+
+
+def _calibration_error(mm, deg, axis):
+    from scipy.spatial.transform import Rotation
+
+    off = np.eye(4)
+    axis = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    off[:3, :3] = Rotation.from_rotvec(np.radians(deg) * axis).as_matrix()
+    off[:3, 3] = np.array([0.6, -0.8, 0.0]) * mm / 1000
+    return off
+
+
+@pytest.mark.parametrize(("mm", "deg"), [(15.0, 1.0), (8.0, 0.5)])
+def test_register_robot_recovers_the_camera_calibration_error(workcell_scene, mm, deg):
+    """The robot rendered at its joint angles is registered to a structured-light frame of the
+    workcell (the held object, the table and the sensor's noise included): from a camera pose
+    off by up to 15 mm and 1 degree, the registered pose is within 2 mm and 0.1 degree of the
+    true one, and the self-filter at it removes the robot as the exact pose does."""
+    from recon.sim.kinematics import ARM_JOINTS
+
+    wc, ws = workcell_scene
+    frame = SensorModel("kinect-v1", seed=2).capture(
+        ws.scene, Camera.from_intrinsics(wc.camera_intrinsics), wc.world_from_camera,
+        ws.true_poses())
+    robot = ws.scene.subset(ws.robot)
+    poses = ws.robot_poses(dict(zip(ARM_JOINTS, wc.measured_q(), strict=True)))
+    cam2 = Camera.from_intrinsics(wc.camera_intrinsics, stride=2)
+    believed = wc.world_from_camera @ _calibration_error(mm, deg, [0.3, 0.9, 0.2])
+    reg = register_robot(frame.depth, lambda w_c: robot.render(cam2, w_c, poses),
+                         wc.camera_intrinsics, believed)
+    assert reg.accepted and reg.reason == "ok", reg
+    error = np.linalg.inv(wc.world_from_camera) @ reg.world_from_camera
+    angle = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))
+    print(f"register_robot from {mm} mm / {deg} deg: left {np.linalg.norm(error[:3, 3]) * 1000:.2f}"
+          f" mm / {angle:.3f} deg, rms {reg.rms_before * 1000:.1f} -> {reg.rms_after * 1000:.1f}"
+          f" mm, {reg.n_inliers} pixels")
+    assert np.linalg.norm(error[:3, 3]) < 0.002 and angle < 0.1
+    assert reg.rms_after < reg.rms_before
+    removed, _ = _removed_fraction(wc, ws, frame, reg.world_from_camera)
+    removed_believed, _ = _removed_fraction(wc, ws, frame, believed)
+    assert removed > removed_believed and removed >= 0.98
+
+
+def test_register_robot_without_the_robot_in_view_keeps_the_believed_pose(workcell_scene):
+    wc, ws = workcell_scene
+    believed = wc.world_from_camera @ _calibration_error(10.0, 0.5, [1, 0, 0])
+    empty = np.full((480, 640), np.inf)  # nothing measured: no correspondences
+    robot = ws.scene.subset(ws.robot)
+    cam2 = Camera.from_intrinsics(wc.camera_intrinsics, stride=2)
+    poses = ws.robot_poses({})
+    reg = register_robot(empty, lambda w_c: robot.render(cam2, w_c, poses),
+                         wc.camera_intrinsics, believed)
+    assert not reg.accepted and reg.reason == "too_few_correspondences"
+    np.testing.assert_array_equal(reg.world_from_camera, believed)
+    with pytest.raises(ValueError, match="`huber`"):
+        register_robot(empty, lambda w_c: None, wc.camera_intrinsics, believed, huber=0.0)
+    with pytest.raises(ValueError, match="`world_from_camera`"):
+        register_robot(empty, lambda w_c: None, wc.camera_intrinsics, np.eye(3))

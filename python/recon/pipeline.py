@@ -166,10 +166,26 @@ def stage_segmentation(run: RunState) -> None:
     run.data["table_plane"] = seg.table_plane
 
 
-def _table(run: RunState) -> Any:
+def _table(run: RunState, frame: Any = None) -> Any:
     """What separates the table from the held object: the plane measured in the first view,
-    else (a stage replaced by a test) the believed table box."""
-    return run.data.get("table_plane", run.workspace.table)
+    else (a stage replaced by a test) the believed table box.
+
+    The camera is static, so the plane is fixed in the camera frame; given a ``frame``, it is
+    placed in the world by that frame's camera pose (which ``world.robot_registration``
+    refines frame by frame; without it every frame has the same pose)."""
+    plane = run.data.get("table_plane")
+    if plane is None:
+        return run.workspace.table
+    if frame is None or "frame0" not in run.data:
+        return plane
+    from recon.perception import Plane
+
+    w_c0 = np.asarray(run.data["frame0"].world_from_camera)
+    w_c = np.asarray(frame.world_from_camera)
+    normal_c = w_c0[:3, :3].T @ plane.normal
+    offset_c = plane.offset + plane.normal @ w_c0[:3, 3]
+    normal = w_c[:3, :3] @ normal_c
+    return Plane(normal, float(offset_c - normal @ w_c[:3, 3]))
 
 
 def stage_gpis(run: RunState) -> None:
@@ -268,8 +284,25 @@ def stage_execution(run: RunState) -> None:
     run.metrics["execution_success"] = bool(motion.success)
     run.metrics["execution_reason"] = str(motion.reason)
     run.data["frames"] = [run.data["frame_lifted"], *motion.frames]
+    _registration_metrics(run)
     if not motion.success:  # e.g. the object slipped: the frames are unusable
         raise StageFailure(f"execution failed: {motion.reason}")
+
+
+def _registration_metrics(run: RunState) -> None:
+    """With ``world.robot_registration``: how many frames' camera poses the robot model
+    corrected, and by how much (median over the accepted frames)."""
+    log = getattr(run.camera, "registration_log", None)
+    if not log:
+        return
+    accepted = [e for e in log if e["accepted"]]
+    run.metrics["camera_registration_frames"] = len(log)
+    run.metrics["camera_registration_accepted"] = len(accepted)
+    if accepted:
+        run.metrics["camera_registration_mm_median"] = float(
+            np.median([e["translation_mm"] for e in accepted]))
+        run.metrics["camera_registration_deg_median"] = float(
+            np.median([e["rotation_deg"] for e in accepted]))
 
 
 def _in_hand_clouds(run: RunState, world_from_object: Sequence[np.ndarray | None] | None = None,
@@ -285,8 +318,7 @@ def _in_hand_clouds(run: RunState, world_from_object: Sequence[np.ndarray | None
 
     p = run.config.perception
     clouds, centres = [], []
-    table = _table(run)
-    views = [(f, _frame_points_in_world(f, p), table,
+    views = [(f, _frame_points_in_world(f, p), _table(run, f),
               np.linalg.inv(np.asarray(f.world_from_gripper))) for f in run.data["frames"]]
     if run.config.fusion.use_first_view:
         # last, so that ICP aligns it to the in-hand model (the grasp may have moved the
@@ -339,7 +371,7 @@ def _tsdf_inputs(run: RunState) -> tuple[list[Any], list[np.ndarray], list[np.nd
     gripper)."""
     from recon.perception import object_pixels_in_hand
 
-    p, table = run.config.perception, _table(run)
+    p = run.config.perception
     frames = list(run.data["frames"])
     grippers = [np.asarray(f.world_from_gripper) for f in frames]
     if run.config.fusion.use_first_view:
@@ -350,7 +382,7 @@ def _tsdf_inputs(run: RunState) -> tuple[list[Any], list[np.ndarray], list[np.nd
         masks.append(object_pixels_in_hand(
             frame.depth, frame.intrinsics, _usable_pixels(frame, p),
             np.asarray(frame.world_from_camera),
-            table, np.linalg.inv(world_from_gripper), p))
+            _table(run, frame), np.linalg.inv(world_from_gripper), p))
     return frames, grippers, masks
 
 

@@ -7,14 +7,24 @@ measured pixel that lies on the rendered robot or behind it, within ``margin``. 
 front of the robot by more than the margin (the held object in front of the gripper) is kept.
 The rendered robot silhouette is grown by ``dilation`` pixels first, which absorbs the sensor's
 lateral noise, edge pixels and small calibration errors.
+
+A calibration error of ~1-2 cm is more than that dilation absorbs: slivers of the fingers then
+survive in every frame, and the object is placed off the gripper by the same error.
+:func:`register_robot` removes it the way the paper's DART arm tracker did: it registers the
+robot's model (at the believed joint angles) to the measured depth by point-to-plane ICP and
+returns the camera pose under which the two agree.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["self_filter"]
+__all__ = ["RobotRegistration", "register_robot", "self_filter"]
 
 
 def _grow_nearest(depth: NDArray[np.float64], radius: int) -> NDArray[np.float64]:
@@ -75,3 +85,171 @@ def self_filter(depth: ArrayLike, robot_depth: ArrayLike, margin: float = 0.03,
     with np.errstate(invalid="ignore"):
         robot = d >= grown - float(margin)
     return valid & ~robot
+
+
+@dataclass(frozen=True)
+class RobotRegistration:
+    """Result of :func:`register_robot`.
+
+    Attributes
+    ----------
+    world_from_camera : (4, 4) float64
+        The registered camera pose (the believed one when not ``accepted``).
+    accepted : bool
+        Enough robot pixels agreed with the model and the correction stayed within bounds.
+    reason : str
+        ``"ok"``, ``"too_few_correspondences"`` or ``"correction_too_large"``.
+    n_inliers : int
+        Robot pixels used in the last iteration.
+    rms_before, rms_after : float, metres
+        Point-to-plane RMS of the inliers at the believed and at the registered pose.
+    translation, rotation : float, metres and radians
+        Size of the correction (camera centre moved; angle turned).
+    """
+
+    world_from_camera: NDArray[np.float64]
+    accepted: bool
+    reason: str
+    n_inliers: int
+    rms_before: float
+    rms_after: float
+    translation: float
+    rotation: float
+
+
+def _rotation(w: NDArray[np.float64]) -> NDArray[np.float64]:
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = w / angle
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+
+
+def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any],
+                   intrinsics: Any, world_from_camera: ArrayLike, stride: int = 2,
+                   iterations: int = 12, max_distance: float = 0.04,
+                   min_distance: float = 0.01, huber: float = 0.004,
+                   prior_translation_sigma: float = 0.02,
+                   prior_rotation_sigma: float = 0.02, min_inliers: int = 400,
+                   max_translation: float = 0.06,
+                   max_rotation: float = 0.08) -> RobotRegistration:
+    """Register the robot's model to a measured depth frame: the camera pose under which the
+    robot rendered at its believed joint angles matches what the camera measured.
+
+    Point-to-plane ICP with projective association, re-rendering the robot at every
+    iteration: a robot pixel at rendered depth ``d_r`` is matched to the measured point of the
+    same pixel when the depths differ by less than the association distance (from
+    ``max_distance`` down to ``min_distance``, so the first iterations can bridge a 2-3 cm
+    calibration error and the last ones ignore the held object and the background); Huber
+    weights; a Gaussian prior on the correction (``prior_*_sigma``, against the point
+    residuals' ``huber``) holds the directions the visible links leave open.
+
+    Parameters
+    ----------
+    depth : (H, W) float64, metres; ``inf``/``0``/NaN invalid
+    render : callable ``world_from_camera -> SceneRender`` of the robot alone (believed joints)
+        at a camera of stride ``stride`` on the same intrinsics.
+    intrinsics : object with fx, fy, cx, cy
+    world_from_camera : (4, 4) float64, the believed camera pose (the start)
+    stride : int, the render's pixel stride
+
+    Returns
+    -------
+    RobotRegistration
+    """
+    d, w_c0 = _check_registration(depth, world_from_camera, max_distance=max_distance,
+                                  min_distance=min_distance, huber=huber,
+                                  prior_translation_sigma=prior_translation_sigma,
+                                  prior_rotation_sigma=prior_rotation_sigma)
+    k = tuple(float(getattr(intrinsics, a)) for a in ("fx", "fy", "cx", "cy"))
+    prior = np.diag([(huber / prior_rotation_sigma) ** 2] * 3
+                    + [(huber / prior_translation_sigma) ** 2] * 3)
+    w_c = w_c0.copy()
+    total = np.eye(4)  # measured camera frame from the believed one
+    n = 0
+
+    def residuals(pose: NDArray[np.float64], gate: float) -> tuple[Any, ...]:
+        return _robot_residuals(d, render(pose), k, stride, gate)
+
+    start = residuals(w_c, min_distance)[3]
+    rms_before = float(np.sqrt(np.mean(start ** 2))) if len(start) else float("nan")
+    for it in range(iterations):
+        gate = max(min_distance, max_distance * (1.0 - it / max(iterations - 3, 1)))
+        x, p, nrm, res = residuals(w_c, gate)
+        n = len(res)
+        if n < min_inliers:
+            break
+        step = _gauss_newton_step(x, nrm, res, huber, prior, total)
+        delta = np.eye(4)
+        delta[:3, :3], delta[:3, 3] = _rotation(step[:3]), step[3:]
+        total = delta @ total
+        w_c = w_c0 @ np.linalg.inv(total)
+        if np.linalg.norm(step) < 1e-6:
+            break
+    if n < min_inliers:
+        return RobotRegistration(w_c0, False, "too_few_correspondences", n, rms_before,
+                                 rms_before, 0.0, 0.0)
+    x, p, nrm, res = residuals(w_c, min_distance)
+    rms_after = float(np.sqrt(np.mean(res ** 2))) if len(res) else float("nan")
+    moved = float(np.linalg.norm(w_c[:3, 3] - w_c0[:3, 3]))
+    turned = float(np.linalg.norm(_log_rotation(total[:3, :3])))
+    if moved > max_translation or turned > max_rotation:
+        return RobotRegistration(w_c0, False, "correction_too_large", len(res), rms_before,
+                                 rms_before, moved, turned)
+    return RobotRegistration(w_c, True, "ok", len(res), rms_before, rms_after, moved, turned)
+
+
+def _gauss_newton_step(x: NDArray[np.float64], nrm: NDArray[np.float64],
+                       res: NDArray[np.float64], huber: float, prior: NDArray[np.float64],
+                       total: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The twist (omega, v) that lowers the Huber-weighted point-to-plane residuals, with the
+    prior pulling the accumulated correction ``total`` towards zero."""
+    weight = np.minimum(1.0, huber / np.maximum(np.abs(res), 1e-12))
+    jac = np.hstack([np.cross(x, nrm), nrm])  # d residual / d (omega, v), negated
+    acc = np.concatenate([_log_rotation(total[:3, :3]), total[:3, 3]])
+    b = (jac * (weight * res)[:, None]).sum(axis=0) - prior @ acc
+    return np.asarray(np.linalg.solve((jac * weight[:, None]).T @ jac + prior, b))
+
+
+def _log_rotation(rot: NDArray[np.float64]) -> NDArray[np.float64]:
+    angle = float(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1.0, 1.0)))
+    if angle < 1e-12:
+        return np.zeros(3)
+    w = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    return w * angle / (2 * np.sin(angle))
+
+
+def _check_registration(depth: ArrayLike, world_from_camera: ArrayLike, **positive: float
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    d = np.asarray(depth, dtype=np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"invalid argument `depth`: expected shape (H, W), got {d.shape}")
+    w_c0 = np.asarray(world_from_camera, dtype=np.float64)
+    if w_c0.shape != (4, 4) or not np.isfinite(w_c0).all():
+        raise ValueError("invalid argument `world_from_camera`: expected a finite (4, 4) pose")
+    for name, value in positive.items():
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"invalid argument `{name}`: must be finite and > 0, got {value}")
+    return d, w_c0
+
+
+def _robot_residuals(depth: NDArray[np.float64], r: Any, k: tuple[float, ...], stride: int,
+                     gate: float) -> tuple[NDArray[np.float64], ...]:
+    """Projective association of a robot render ``r`` with the measured ``depth``: model
+    points, measured points, model normals (camera frame) and point-to-plane residuals of the
+    robot pixels whose depths differ by less than ``gate``."""
+    fx, fy, cx, cy = k
+    rows, cols = np.nonzero(np.isfinite(r.depth))
+    u, v = cols * stride, rows * stride
+    inside = (u < depth.shape[1]) & (v < depth.shape[0])
+    rows, cols, u, v = rows[inside], cols[inside], u[inside], v[inside]
+    z_r, z_m = r.depth[rows, cols], depth[v, u]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(z_m) & (z_m > 0) & (np.abs(z_m - z_r) < gate)
+    rows, cols, u, v, z_r, z_m = (a[ok] for a in (rows, cols, u, v, z_r, z_m))
+    ray = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones(len(u))], axis=1)
+    x, p, nrm = ray * z_r[:, None], ray * z_m[:, None], r.normal[rows, cols]
+    good = np.isfinite(nrm).all(axis=1)
+    x, p, nrm = x[good], p[good], nrm[good]
+    return x, p, nrm, np.einsum("ij,ij->i", nrm, p - x)

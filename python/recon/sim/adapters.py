@@ -106,6 +106,8 @@ class SimCamera:
         self._world_from_camera: np.ndarray = np.asarray(
             np.asarray(workcell.world_from_camera) @ believed_from_true, dtype=np.float64)
         self._count = 0
+        #: per frame with ``robot_registration``: what registering the robot model did
+        self.registration_log: list[dict[str, Any]] = []
 
     @property
     def intrinsics(self) -> Any:
@@ -134,12 +136,15 @@ class SimCamera:
         if frame.object_mask_true is not None:  # frames rendered in colour
             self._truth.object_masks[index] = np.asarray(frame.object_mask_true)
         q = self._encoders.read(frame.q)
-        robot_mask = frame.robot_mask
+        robot_mask, world_from_camera = frame.robot_mask, self.world_from_camera
         if self._self_filter is not None:  # what a real system does: no simulator mask
-            robot_mask = self._self_filter(frame.depth, q, self.world_from_camera)
+            robot_mask, world_from_camera, log = self._self_filter(frame.depth, q,
+                                                                   world_from_camera)
+            if log is not None:
+                self.registration_log.append(log)
         assert robot_mask is not None  # rendered whenever there is no self-filter (renders)
         return DepthFrame(rgb=frame.rgb, depth=frame.depth, robot_mask=robot_mask,
-                          world_from_camera=self.world_from_camera, intrinsics=frame.intrinsics,
+                          world_from_camera=world_from_camera, intrinsics=frame.intrinsics,
                           world_from_gripper=np.asarray(self._wc.kin.gripper_pose(q)),
                           q=q, time=float(frame.time), index=index)
 
@@ -306,14 +311,17 @@ class SimWorld:
 
     def _sensor_and_filter(self, s: WorldSettings, sensor: Any, seed: int) -> Any:
         """Install the structured-light depth source (``depth_source = "sensor"``) and return
-        the robot self-filter ``(depth, q_believed, world_from_camera_believed) -> mask``
-        (``self_filter``), both on one scene of the workcell's meshes."""
+        the robot self-filter ``(depth, q_believed, world_from_camera_believed) -> (mask,
+        world_from_camera, registration log or None)`` (``self_filter``), both on one scene of
+        the workcell's meshes. With ``robot_registration`` the camera pose of each frame is
+        the one under which the robot's model matches the frame
+        (:func:`recon.selffilter.register_robot`), and the filter renders the robot there."""
         import dataclasses
 
         if s.value("depth_source") != "sensor" and not s.value("self_filter"):
             return None
         from recon.raycast import Camera
-        from recon.selffilter import self_filter
+        from recon.selffilter import register_robot, self_filter
         from recon.sensor import SensorModel
 
         from .kinematics import ARM_JOINTS, FINGER_JOINTS
@@ -331,12 +339,28 @@ class SimWorld:
             return None
         robot = ws.scene.subset([int(i) for i in ws.robot])
 
-        def mask(depth: np.ndarray, q: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
+        register = bool(s.value("robot_registration"))
+        coarse = Camera.from_intrinsics(wc.camera_intrinsics, stride=2)
+
+        def mask(depth: np.ndarray, q: np.ndarray, world_from_camera: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any] | None]:
             finger = wc.finger_position()
             joints = {**dict(zip(ARM_JOINTS, q, strict=True)),
                       FINGER_JOINTS[0]: finger, FINGER_JOINTS[1]: -finger}
-            rendered = robot.render(cam, world_from_camera, ws.robot_poses(joints)).depth
-            return ~self_filter(depth, rendered, margin=s.self_filter_margin)
+            poses = ws.robot_poses(joints)
+            log = None
+            if register:
+                reg = register_robot(depth, lambda w_c: robot.render(coarse, w_c, poses),
+                                     wc.camera_intrinsics, world_from_camera)
+                world_from_camera = reg.world_from_camera
+                log = {"accepted": reg.accepted, "reason": reg.reason,
+                       "n_inliers": reg.n_inliers, "translation_mm": reg.translation * 1000,
+                       "rotation_deg": float(np.degrees(reg.rotation)),
+                       "rms_before_mm": reg.rms_before * 1000,
+                       "rms_after_mm": reg.rms_after * 1000}
+            rendered = robot.render(cam, world_from_camera, poses).depth
+            keep = self_filter(depth, rendered, margin=s.self_filter_margin)
+            return ~keep, world_from_camera, log
 
         return mask
 

@@ -22,11 +22,13 @@ GRASP_MODELS = ("rigid", "friction")
 WORLD_PRESETS: dict[str, dict[str, Any]] = {
     "ideal": {"camera_translation_sigma": 0.0, "camera_rotation_sigma_deg": 0.0,
               "encoder_offset_sigma": 0.0, "encoder_noise_sigma": 0.0, "grasp_model": "rigid",
-              "object_mass": 0.25, "depth_source": "pybullet", "self_filter": False},
+              "object_mass": 0.25, "depth_source": "pybullet", "self_filter": False,
+              "robot_registration": False},
     "realistic": {"camera_translation_sigma": 0.005, "camera_rotation_sigma_deg": 0.5,
                   "encoder_offset_sigma": 0.003, "encoder_noise_sigma": 0.0005,
                   "grasp_model": "friction", "object_mass": "ycb",
-                  "depth_source": "sensor", "self_filter": True},
+                  "depth_source": "sensor", "self_filter": True,
+                  "robot_registration": True},
 }
 
 _SCALED = ("camera_translation_sigma", "camera_rotation_sigma_deg", "encoder_offset_sigma",
@@ -66,6 +68,13 @@ class WorldSettings:
         the believed camera pose, :mod:`recon.selffilter`; realistic) instead of the
         simulator's segmentation mask (ideal, a stand-in for the paper's DART tracker).
     self_filter_margin : float, metres
+    robot_registration : bool or None
+        With the self-filter: register the robot's model (at the believed joint angles) to
+        every frame and use the camera pose at which they agree as that frame's believed
+        camera pose (:func:`recon.selffilter.register_robot`; what the paper's DART arm
+        tracker did). On in the realistic preset: it removes the ~1 cm calibration error that
+        otherwise leaves finger slivers in the model and places it off the gripper (mustard
+        seed 4: F@5 at the true pose 0.24 -> 0.99).
     """
 
     preset: str = "realistic"
@@ -84,6 +93,7 @@ class WorldSettings:
     depth_source: str | None = None
     self_filter: bool | None = None
     self_filter_margin: float = 0.03
+    robot_registration: bool | None = None
 
     def __post_init__(self) -> None:
         check_choice(self, "preset", tuple(WORLD_PRESETS))
