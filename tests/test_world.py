@@ -41,8 +41,19 @@ def test_believed_values_differ_from_the_truth_by_the_drawn_errors():
         assert np.allclose(readings.mean(axis=0) - q_true, offsets, atol=2e-4)
         assert np.allclose(readings.std(axis=0), 0.0005, rtol=0.25)
         frame = world.camera.capture()
-        assert np.allclose(frame.world_from_camera, believed)
+        # robot registration (realistic default) refines the frame's camera pose: by what its
+        # log says, and only where the robot's model then agrees better with the depth
+        log = world.camera.registration_log[-1]
+        moved = np.linalg.norm(frame.world_from_camera[:3, 3] - believed[:3, 3]) * 1e3
+        assert moved == pytest.approx(log["translation_mm"] if log["accepted"] else 0.0)
+        if log["accepted"]:
+            assert log["rms_after_mm"] < log["rms_before_mm"]
         assert np.allclose(frame.world_from_gripper, world.robot.kinematics.gripper_pose(frame.q))
+    with SimWorld("003_cracker_box", 3, WorldSettings(preset="realistic",
+                                                      robot_registration=False)) as world:
+        frame = world.camera.capture()
+        assert np.allclose(frame.world_from_camera, world.camera.world_from_camera)
+        assert world.camera.registration_log == []
     with SimWorld("003_cracker_box", 3, WorldSettings(preset="ideal")) as ideal:
         assert np.array_equal(ideal.camera.world_from_camera, ideal.workcell.world_from_camera)
         assert np.array_equal(ideal.robot.joint_state(), ideal.workcell.measured_q())
