@@ -139,3 +139,52 @@ def test_robot_visual_shapes_sit_where_the_simulator_draws_the_robot():
         assert 0 < moved.sum() < len(poses) // 2
         with pytest.raises(ValueError, match="q"):
             world.robot.visual_poses(np.full(7, np.nan))
+
+
+def test_the_hand_model_is_the_links_after_the_last_arm_joint_and_catches_finger_points():
+    """The gripper margin's hand model: the robot's visual shapes rigid to the hand are
+    exactly those on links downstream of the arm's last joint in the URDF's tree; points on
+    the hand's meshes (wrist, gripper base) that the box model leaves outside its margin
+    are dropped once they are in it."""
+    from types import SimpleNamespace
+
+    import pybullet as p
+
+    from recon.config import load_config
+    from recon.perception import away_from_gripper
+    from recon.pipeline import _hand_model
+    from recon.sim.adapters import SimWorld
+    from recon.sim.kinematics import ARM_JOINTS
+
+    with SimWorld("003_cracker_box", 0, WorldSettings(preset="ideal")) as world:
+        wc, q = world.workcell, world.robot.joint_state()
+        names = {p.getJointInfo(wc.robot_id, j, physicsClientId=wc.client_id)[1].decode(): j
+                 for j in range(p.getNumJoints(wc.robot_id, physicsClientId=wc.client_id))}
+        parent = {j: p.getJointInfo(wc.robot_id, j, physicsClientId=wc.client_id)[16]
+                  for j in names.values()}
+        wrist = names[ARM_JOINTS[-1]]  # link index = index of the joint it hangs from
+
+        def downstream(link: int) -> bool:
+            while link >= 0:
+                if link == wrist:
+                    return True
+                link = parent[link]
+            return False
+
+        shapes = world.robot.visual_shapes()
+        expected = sum(downstream(int(name.split(":")[1])) for name, _ in shapes)
+        kin = world.robot.kinematics
+        jaws = min(wc.finger_position(), kin.finger_travel)  # open: at the limit
+        run = SimpleNamespace(robot=world.robot, metrics={}, config=load_config(),
+                              data={"frame_lifted": SimpleNamespace(q=q),
+                                    "grasp": SimpleNamespace(finger_position=jaws)})
+        hand = _hand_model(run)
+        assert 0 < run.metrics["hand_model_shapes"] == expected < len(shapes) // 2
+        gripper_from_world = np.linalg.inv(kin.gripper_pose(q))
+        at_q = gripper_from_world @ world.robot.visual_poses(q)
+        parts = [mesh.copy().apply_transform(pose) for (name, mesh), pose
+                 in zip(shapes, at_q, strict=True) if downstream(int(name.split(":")[1]))]
+        points = np.concatenate([m.sample(500, seed=1) for m in parts])
+        box_only = away_from_gripper(points, kin.gripper_mesh(finger_position=jaws), 0.005)
+        assert box_only.mean() > 0.2  # the box model leaves much of the hand outside
+        assert not away_from_gripper(points, hand, 0.005).any()

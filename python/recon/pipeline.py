@@ -450,9 +450,40 @@ def _away_from_gripper(run: RunState, points_in_object: np.ndarray) -> np.ndarra
     model sits there unmoved. Records how many went (``gripper_points_dropped``)."""
     from recon.perception import away_from_gripper
 
-    keep = away_from_gripper(points_in_object, _occluder(run), run.config.fusion.gripper_margin)
+    if "hand_model" not in run.data:
+        run.data["hand_model"] = _hand_model(run)
+    keep = away_from_gripper(points_in_object, run.data["hand_model"],
+                             run.config.fusion.gripper_margin)
     run.metrics["gripper_points_dropped"] = int(len(keep) - keep.sum())
     return keep
+
+
+def _hand_model(run: RunState) -> Any:
+    """The hand in the object frame (the believed gripper frame of the lifted frame): the
+    planner's box model of the gripper, and, where the robot offers its visual meshes
+    (``visual_shapes`` / ``visual_poses``), those rigid to the hand at the lifted frame's
+    joint readings: the fingers' and the palm's real shapes, which the box model misses in
+    places (the stray surface of the worst runs was fingers outside its margin)."""
+    import trimesh
+
+    parts = [_occluder(run)]
+    shapes = getattr(run.robot, "visual_shapes", list)()
+    if shapes:
+        q = np.asarray(run.data["frame_lifted"].q, dtype=np.float64)
+        kin = run.robot.kinematics
+        # a shape is rigid to the hand when moving every arm joint leaves it in place
+        # relative to the gripper (the links after the last joint)
+        q_moved = np.clip(q + 0.3, kin.lower, kin.upper)
+        q_moved = np.where(np.abs(q_moved - q) < 0.1, np.clip(q - 0.3, kin.lower, kin.upper),
+                           q_moved)
+        at_q = np.linalg.inv(kin.gripper_pose(q)) @ run.robot.visual_poses(q)
+        moved = np.linalg.inv(kin.gripper_pose(q_moved)) @ run.robot.visual_poses(q_moved)
+        rigid = np.abs(at_q - moved).reshape(len(at_q), -1).max(axis=1) < 1e-6
+        for (_, mesh), gripper_from_shape, keep in zip(shapes, at_q, rigid, strict=True):
+            if keep:
+                parts.append(mesh.copy().apply_transform(gripper_from_shape))
+        run.metrics["hand_model_shapes"] = int(rigid.sum())
+    return trimesh.util.concatenate(parts)
 
 
 def stage_meshing(run: RunState) -> None:

@@ -94,11 +94,11 @@ class FusionSettings:
         Fewer fused points than this is a failed reconstruction.
     gripper_margin : float, metres
         Fused points (TSDF surface vertices with the TSDF mesher) within this distance of the
-        gripper's own model, at the measured jaw position, are dropped before meshing; 0
-        keeps them. The image-space self-filter renders the robot from the believed camera
-        pose, so a calibration error of ~1 cm leaves a sliver of every finger in each frame;
-        since the object is held in the gripper, those slivers pile up at one place in the
-        object frame, next to the believed fingers.
+        hand's model (the box model of the gripper at the measured jaw position and the
+        robot's visual meshes rigid to the hand, where it has them) are dropped before
+        meshing; 0 keeps them. What the image-space self-filter leaves of the hand (slivers
+        from a residual camera pose error) is rigid in the object frame, so it piles up
+        there next to the believed hand.
     """
 
     pose_source: str = "tracking"
