@@ -138,6 +138,28 @@ def test_in_hand_points_are_cut_at_the_measured_table_not_the_believed_box(fake_
     assert metrics["hausdorff_mean_mm"] < 1.5
 
 
+def test_the_transition_planner_sees_the_camera_where_the_lifted_frame_put_it(fake_setup,
+                                                                           tmp_path):
+    """The camera's calibrated pose is 2 cm off what its frames carry (their registered
+    pose, which the believed kinematics live in): the planner must ray-cast from the
+    lifted frame's pose, not from the calibration."""
+    from fakes import FakeCamera
+
+    def miscalibrated(world):
+        off = world.camera.world_from_camera.copy()
+        off[:3, 3] += [0.0, 0.02, 0.0]
+        world.camera.__class__ = type("Miscalibrated", (FakeCamera,),
+                                      {"world_from_camera": property(lambda self: off)})
+
+    problems, closed = fake_setup
+    metrics = _run_fake(tmp_path, closed, truth=miscalibrated,
+                        overrides=["fusion.pose_source=kinematics"])
+    assert metrics["success"], metrics["failure_reason"]
+    frame_pose = problems[-1].world_from_camera
+    assert np.allclose(frame_pose[:3, 3], [1.25, -0.2, 0.32])  # the fake scene's camera
+    assert not np.allclose(frame_pose[:3, 3], [1.25, -0.18, 0.32])  # not the calibration
+
+
 def test_fake_world_implements_the_protocols():
     from fakes import FakeWorld
 

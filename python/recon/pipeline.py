@@ -251,7 +251,9 @@ def stage_transition_plan(run: RunState) -> None:
     problem = TransitionProblem(
         kin=run.robot.kinematics, q_start=np.asarray(run.data["frame_lifted"].q, dtype=float),
         goal_position_in_world=np.asarray(c.task.goal_position_in_world),
-        world_from_camera=run.camera.world_from_camera, camera=camera,
+        # the camera as the lifted frame registered it to the robot (the calibrated pose
+        # where there is no registration): the frame the believed kinematics live in
+        world_from_camera=np.asarray(run.data["frame_lifted"].world_from_camera), camera=camera,
         cone=run.workspace.view_cone, table=run.workspace.table, gpis=run.data["gpis"],
         surface_mesh=run.data["surface_in_object"], occluder=_occluder(run),
         world_from_gripper_at_grasp=run.data["world_from_gripper_at_grasp"])
