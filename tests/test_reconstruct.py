@@ -25,7 +25,13 @@ from recon.reconstruct import (
     statistical_outlier_mask,
     trim_surface,
 )
-from recon.spatial import backproject, transform_points, voxel_downsample
+from recon.spatial import (
+    backproject,
+    rotation_from_vector,
+    rotation_vector,
+    transform_points,
+    voxel_downsample,
+)
 
 #: ICP on every frame, no gate (the pipeline gates the first view only)
 ICP = FusionSettings(voxel_size=0.002, icp=True, icp_gate_distance=np.inf)
@@ -96,6 +102,26 @@ def test_backproject_reprojects_to_pixels():
     v, u = np.nonzero(mask & np.isfinite(depth) & (depth > 0))
     np.testing.assert_allclose(uv, np.column_stack([u, v]), atol=1e-9)
     np.testing.assert_allclose(pts[:, 2], depth[v, u])
+
+
+def test_rotation_vector_maps_agree_with_scipy_near_zero_and_near_pi():
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(40, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([[0.0, 1e-13, 1e-7, 1e-4], rng.uniform(0, np.pi, 28),
+                             np.pi - np.array([1e-2, 1e-3, 1e-4, 1e-6, 1e-9, 0.0, 0.0, 0.0])])
+    for axis, angle in zip(axes, angles, strict=True):
+        omega = axis * angle
+        rot = rotation_from_vector(omega)
+        assert np.abs(rot - Rotation.from_rotvec(omega).as_matrix()).max() < 1e-12
+        back = rotation_vector(rot)
+        # at exactly pi, +axis and -axis are the same rotation
+        assert np.abs(rotation_from_vector(back) - rot).max() < 1e-9
+        assert abs(np.linalg.norm(back) - angle) < 1e-9
+        if angle < np.pi - 1e-3:
+            assert np.abs(back - omega).max() < 1e-9
+        assert np.abs(back - Rotation.from_matrix(rot).as_rotvec()).max() < 1e-6 or (
+            angle > np.pi - 1e-6)
 
 
 def test_backproject_rejects_bad_input():

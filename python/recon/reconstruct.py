@@ -25,7 +25,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from recon.settings import check_choice, check_fraction, check_non_negative, check_positive
-from recon.spatial import backproject, transform_points, voxel_downsample
+from recon.spatial import backproject, rotation_from_vector, transform_points, voxel_downsample
 from recon.validation import as_points, as_transform, invalid
 
 __all__ = [
@@ -244,15 +244,6 @@ def orient_normals(normals: np.ndarray, view_directions: np.ndarray) -> np.ndarr
     return n * sign[:, None]
 
 
-def _rotation_from_vector(omega: np.ndarray) -> np.ndarray:
-    theta = float(np.linalg.norm(omega))
-    if theta < 1e-12:
-        return np.eye(3)
-    k = omega / theta
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(theta) * kx + (1 - np.cos(theta)) * kx @ kx
-
-
 def point_to_plane_residual(
     source: np.ndarray,
     target_tree: cKDTree,
@@ -310,7 +301,7 @@ def _point_to_plane_step(p: np.ndarray, q: np.ndarray, n: np.ndarray, damping: f
     x = evecs @ (inv * (evecs.T @ (a.T @ b)))
     omega, t = x[:3] / radius, x[3:]
     step = np.eye(4)
-    step[:3, :3] = _rotation_from_vector(omega)
+    step[:3, :3] = rotation_from_vector(omega)
     step[:3, 3] = centre - step[:3, :3] @ centre + t
     return step, rmse, float(np.linalg.norm(omega) + np.linalg.norm(t))
 

@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from recon.spatial import rotation_from_vector, rotation_vector
+
 __all__ = ["RobotRegistration", "register_robot", "self_filter"]
 
 
@@ -117,15 +119,6 @@ class RobotRegistration:
     rotation: float
 
 
-def _rotation(w: NDArray[np.float64]) -> NDArray[np.float64]:
-    angle = float(np.linalg.norm(w))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = w / angle
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
-
-
 def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any],
                    intrinsics: Any, world_from_camera: ArrayLike, stride: int = 2,
                    iterations: int = 12, max_distance: float = 0.04,
@@ -182,7 +175,7 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
             break
         step = _gauss_newton_step(x, nrm, res, huber, prior, total)
         delta = np.eye(4)
-        delta[:3, :3], delta[:3, 3] = _rotation(step[:3]), step[3:]
+        delta[:3, :3], delta[:3, 3] = rotation_from_vector(step[:3]), step[3:]
         total = delta @ total
         w_c = w_c0 @ np.linalg.inv(total)
         if np.linalg.norm(step) < 1e-6:
@@ -193,7 +186,7 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
     x, p, nrm, res = residuals(w_c, min_distance)
     rms_after = float(np.sqrt(np.mean(res ** 2))) if len(res) else float("nan")
     moved = float(np.linalg.norm(w_c[:3, 3] - w_c0[:3, 3]))
-    turned = float(np.linalg.norm(_log_rotation(total[:3, :3])))
+    turned = float(np.linalg.norm(rotation_vector(total[:3, :3])))
     if moved > max_translation or turned > max_rotation:
         return RobotRegistration(w_c0, False, "correction_too_large", len(res), rms_before,
                                  rms_before, moved, turned)
@@ -207,17 +200,9 @@ def _gauss_newton_step(x: NDArray[np.float64], nrm: NDArray[np.float64],
     prior pulling the accumulated correction ``total`` towards zero."""
     weight = np.minimum(1.0, huber / np.maximum(np.abs(res), 1e-12))
     jac = np.hstack([np.cross(x, nrm), nrm])  # d residual / d (omega, v), negated
-    acc = np.concatenate([_log_rotation(total[:3, :3]), total[:3, 3]])
+    acc = np.concatenate([rotation_vector(total[:3, :3]), total[:3, 3]])
     b = (jac * (weight * res)[:, None]).sum(axis=0) - prior @ acc
     return np.asarray(np.linalg.solve((jac * weight[:, None]).T @ jac + prior, b))
-
-
-def _log_rotation(rot: NDArray[np.float64]) -> NDArray[np.float64]:
-    angle = float(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1.0, 1.0)))
-    if angle < 1e-12:
-        return np.zeros(3)
-    w = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
-    return w * angle / (2 * np.sin(angle))
 
 
 def _check_registration(depth: ArrayLike, world_from_camera: ArrayLike, **positive: float

@@ -17,6 +17,8 @@ __all__ = [
     "cross3",
     "damped_least_squares",
     "intrinsics_tuple",
+    "rotation_from_vector",
+    "rotation_vector",
     "skew",
     "transform_points",
     "voxel_downsample",
@@ -40,6 +42,38 @@ def skew(v: np.ndarray) -> np.ndarray:
     out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
     out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
     return out
+
+
+def rotation_from_vector(omega: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of the rotation vector ``omega`` (3,) (axis times angle, radians): the
+    exponential map of SO(3), by Rodrigues' formula."""
+    w = np.asarray(omega, dtype=np.float64).reshape(3)
+    theta = float(np.linalg.norm(w))
+    if theta < 1e-12:
+        return np.eye(3) + skew(w)  # first order; exact to rounding at this size
+    k = skew(w / theta)
+    return np.eye(3) + np.sin(theta) * k + (1.0 - np.cos(theta)) * (k @ k)
+
+
+def rotation_vector(rot: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector (axis times angle in [0, pi]) of a (3, 3) rotation: the logarithm
+    of SO(3), the inverse of :func:`rotation_from_vector`, stable near 0 and near pi."""
+    r = np.asarray(rot, dtype=np.float64)
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / 2.0  # sin * k
+    angle = float(np.arctan2(np.linalg.norm(w), cos))  # precise near 0 and pi, unlike arccos
+    if angle < 1e-6:
+        return w  # sin(angle) ~ angle
+    if np.pi - angle > 1e-3:
+        return w * (angle / np.sin(angle))
+    # near pi the antisymmetric part vanishes: the axis from the symmetric part,
+    # (R + R^T) / 2 = cos(angle) I + (1 - cos(angle)) k k^T, its largest column, signed by w
+    kkt = ((r + r.T) / 2.0 - cos * np.eye(3)) / (1.0 - cos)
+    col = int(np.argmax(np.diag(kkt)))
+    axis = kkt[:, col] / np.linalg.norm(kkt[:, col])
+    if axis @ w < 0:
+        axis = -axis
+    return axis * angle
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
