@@ -230,12 +230,13 @@ def _calibration_error(mm, deg, axis):
     return off
 
 
-@pytest.mark.parametrize(("mm", "deg"), [(15.0, 1.0), (8.0, 0.5)])
-def test_register_robot_recovers_the_camera_calibration_error(workcell_scene, mm, deg):
+@pytest.mark.parametrize(("mm", "deg", "every"), [(15.0, 1.0, 4), (8.0, 0.5, 4), (15.0, 1.0, 1)])
+def test_register_robot_recovers_the_camera_calibration_error(workcell_scene, mm, deg, every):
     """The robot rendered at its joint angles is registered to a structured-light frame of the
     workcell (the held object, the table and the sensor's noise included): from a camera pose
     off by up to 15 mm and 1 degree, the registered pose is within 2 mm and 0.1 degree of the
-    true one, and the self-filter at it removes the robot as the exact pose does."""
+    true one, and the self-filter at it removes the robot as the exact pose does; with a render
+    every 4 iterations (default) as with one every iteration."""
     from recon.sim.kinematics import ARM_JOINTS
 
     wc, ws = workcell_scene
@@ -247,7 +248,7 @@ def test_register_robot_recovers_the_camera_calibration_error(workcell_scene, mm
     cam2 = Camera.from_intrinsics(wc.camera_intrinsics, stride=2)
     believed = wc.world_from_camera @ _calibration_error(mm, deg, [0.3, 0.9, 0.2])
     reg = register_robot(frame.depth, lambda w_c: robot.render(cam2, w_c, poses),
-                         wc.camera_intrinsics, believed)
+                         wc.camera_intrinsics, believed, rerender_every=every)
     assert reg.accepted and reg.reason == "ok", reg
     error = np.linalg.inv(wc.world_from_camera) @ reg.world_from_camera
     angle = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))
@@ -276,3 +277,13 @@ def test_register_robot_without_the_robot_in_view_keeps_the_believed_pose(workce
         register_robot(empty, lambda w_c: None, wc.camera_intrinsics, believed, huber=0.0)
     with pytest.raises(ValueError, match="`world_from_camera`"):
         register_robot(empty, lambda w_c: None, wc.camera_intrinsics, np.eye(3))
+    with pytest.raises(ValueError, match="`depth`: expected shape"):
+        register_robot(empty[0], lambda w_c: None, wc.camera_intrinsics, believed)
+    for bad in (0, 2.5, None):
+        with pytest.raises(ValueError, match="`rerender_every`"):
+            register_robot(empty, lambda w_c: None, wc.camera_intrinsics, believed,
+                           rerender_every=bad)
+    for name in ("max_distance", "min_distance", "prior_translation_sigma"):
+        with pytest.raises(ValueError, match=f"`{name}`"):
+            register_robot(empty, lambda w_c: None, wc.camera_intrinsics, believed,
+                           **{name: float("nan")})

@@ -126,13 +126,16 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
                    prior_translation_sigma: float = 0.02,
                    prior_rotation_sigma: float = 0.02, min_inliers: int = 400,
                    max_translation: float = 0.06,
-                   max_rotation: float = 0.08) -> RobotRegistration:
+                   max_rotation: float = 0.08, rerender_every: int = 4) -> RobotRegistration:
     """Register the robot's model to a measured depth frame: the camera pose under which the
     robot rendered at its believed joint angles matches what the camera measured.
 
-    Point-to-plane ICP with projective association, re-rendering the robot at every
-    iteration: a robot pixel at rendered depth ``d_r`` is matched to the measured point of the
-    same pixel when the depths differ by less than the association distance (from
+    Point-to-plane ICP with projective association: the robot is rendered at the current
+    pose every ``rerender_every`` iterations, and in between its rendered points move with
+    the correction and are projected into the measured frame (a render costs ~20 ms, an
+    association ~2 ms; the visible surface hardly changes over a few millimetres). A model
+    point at depth ``z`` is matched to the measured point of the pixel it projects to when
+    the depths differ by less than the association distance (from
     ``max_distance`` down to ``min_distance``, so the first iterations can bridge a 2-3 cm
     calibration error and the last ones ignore the held object and the background); Huber
     weights; a Gaussian prior on the correction (``prior_*_sigma``, against the point
@@ -146,6 +149,7 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
     intrinsics : object with fx, fy, cx, cy
     world_from_camera : (4, 4) float64, the believed camera pose (the start)
     stride : int, the render's pixel stride
+    rerender_every : int >= 1, iterations between renders (1: a render per iteration)
 
     Returns
     -------
@@ -158,18 +162,27 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
     k = tuple(float(getattr(intrinsics, a)) for a in ("fx", "fy", "cx", "cy"))
     prior = np.diag([(huber / prior_rotation_sigma) ** 2] * 3
                     + [(huber / prior_translation_sigma) ** 2] * 3)
+    if not (isinstance(rerender_every, int | np.integer) and rerender_every >= 1):
+        raise ValueError(f"invalid argument `rerender_every`: must be an integer >= 1, got "
+                         f"{rerender_every!r}")
     w_c = w_c0.copy()
     total = np.eye(4)  # measured camera frame from the believed one
+    model = _model_points(render(w_c), k, stride)  # in the camera frame at `total`
+    at = total.copy()  # the correction the model was rendered at
     n = 0
 
-    def residuals(pose: NDArray[np.float64], gate: float) -> tuple[Any, ...]:
-        return _robot_residuals(d, render(pose), k, stride, gate)
+    def residuals(gate: float) -> tuple[Any, ...]:
+        rel = total @ np.linalg.inv(at)  # current camera frame from the render's
+        x = model[0] @ rel[:3, :3].T + rel[:3, 3]
+        return _associate(d, x, model[1] @ rel[:3, :3].T, k, gate)
 
-    start = residuals(w_c, min_distance)[3]
+    start = residuals(min_distance)[3]
     rms_before = float(np.sqrt(np.mean(start ** 2))) if len(start) else float("nan")
     for it in range(iterations):
+        if it > 0 and it % rerender_every == 0:
+            model, at = _model_points(render(w_c), k, stride), total.copy()
         gate = max(min_distance, max_distance * (1.0 - it / max(iterations - 3, 1)))
-        x, p, nrm, res = residuals(w_c, gate)
+        x, p, nrm, res = residuals(gate)
         n = len(res)
         if n < min_inliers:
             break
@@ -183,7 +196,7 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
     if n < min_inliers:
         return RobotRegistration(w_c0, False, "too_few_correspondences", n, rms_before,
                                  rms_before, 0.0, 0.0)
-    x, p, nrm, res = residuals(w_c, min_distance)
+    x, p, nrm, res = residuals(min_distance)
     rms_after = float(np.sqrt(np.mean(res ** 2))) if len(res) else float("nan")
     moved = float(np.linalg.norm(w_c[:3, 3] - w_c0[:3, 3]))
     turned = float(np.linalg.norm(rotation_vector(total[:3, :3])))
@@ -219,22 +232,33 @@ def _check_registration(depth: ArrayLike, world_from_camera: ArrayLike, **positi
     return d, w_c0
 
 
-def _robot_residuals(depth: NDArray[np.float64], r: Any, k: tuple[float, ...], stride: int,
-                     gate: float) -> tuple[NDArray[np.float64], ...]:
-    """Projective association of a robot render ``r`` with the measured ``depth``: model
-    points, measured points, model normals (camera frame) and point-to-plane residuals of the
-    robot pixels whose depths differ by less than ``gate``."""
+def _model_points(r: Any, k: tuple[float, ...], stride: int
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Points and normals (camera frame) of the robot pixels of a render ``r`` at ``stride``."""
     fx, fy, cx, cy = k
     rows, cols = np.nonzero(np.isfinite(r.depth))
-    u, v = cols * stride, rows * stride
-    inside = (u < depth.shape[1]) & (v < depth.shape[0])
-    rows, cols, u, v = rows[inside], cols[inside], u[inside], v[inside]
-    z_r, z_m = r.depth[rows, cols], depth[v, u]
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(z_m) & (z_m > 0) & (np.abs(z_m - z_r) < gate)
-    rows, cols, u, v, z_r, z_m = (a[ok] for a in (rows, cols, u, v, z_r, z_m))
-    ray = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones(len(u))], axis=1)
-    x, p, nrm = ray * z_r[:, None], ray * z_m[:, None], r.normal[rows, cols]
+    u, v, z = cols * stride, rows * stride, r.depth[rows, cols]
+    x = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=1)
+    nrm = r.normal[rows, cols]
     good = np.isfinite(nrm).all(axis=1)
-    x, p, nrm = x[good], p[good], nrm[good]
+    return x[good], nrm[good]
+
+
+def _associate(depth: NDArray[np.float64], x: NDArray[np.float64], nrm: NDArray[np.float64],
+               k: tuple[float, ...], gate: float) -> tuple[NDArray[np.float64], ...]:
+    """Projective association of model points ``x`` (normals ``nrm``, camera frame) with the
+    measured ``depth``: the model points, measured points, model normals and point-to-plane
+    residuals of those whose pixel's measured depth is within ``gate`` of theirs."""
+    fx, fy, cx, cy = k
+    h, w = depth.shape
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.rint(x[:, 0] / x[:, 2] * fx + cx)
+        v = np.rint(x[:, 1] / x[:, 2] * fy + cy)
+        inside = (x[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    x, nrm, u, v = x[inside], nrm[inside], u[inside].astype(np.intp), v[inside].astype(np.intp)
+    z_m = depth[v, u]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(z_m) & (z_m > 0) & (np.abs(z_m - x[:, 2]) < gate)
+    x, nrm, u, v, z_m = x[ok], nrm[ok], u[ok], v[ok], z_m[ok]
+    p = np.stack([(u - cx) / fx * z_m, (v - cy) / fy * z_m, z_m], axis=1)
     return x, p, nrm, np.einsum("ij,ij->i", nrm, p - x)
