@@ -124,7 +124,7 @@ def test_sweep_in_process_writes_runs_tables_and_figures(tmp_path):
     assert "Best on: recon-aware 2, rotate-180 0, direct 0" in hausdorff_section
     with open(res.outputs["runs_csv"]) as fh:
         assert len(list(csv.DictReader(fh))) == 18
-    for key in ("bars_png", "gallery_png"):
+    for key in ("bars_png", "fscore_png", "gallery_png"):
         img = matplotlib.image.imread(res.outputs[key])
         assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
 

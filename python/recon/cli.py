@@ -193,9 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     rep = sub.add_parser("report", help="rewrite the tables and figures of a sweep folder",
                          description="Collect runs/*/metrics.json of a sweep folder and write "
-                         "results.csv, results.md, statistics.csv, fig_hausdorff.png and "
-                         "fig_gallery.png (of a folder of --error-scales sweeps: "
-                         "error_scale.md and fig_error_scale.png).")
+                         "results.csv, results.md, statistics.csv, fig_hausdorff.png, "
+                         "fig_fscore.png and fig_gallery.png (of a folder of --error-scales "
+                         "sweeps: error_scale.md and fig_error_scale.png).")
     rep.add_argument("--out", required=True, help="sweep folder")
 
     objs = sub.add_parser("objects", help="list the objects",

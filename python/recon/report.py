@@ -183,8 +183,11 @@ def plot_bars(
     planners: list[str],
     metric: str = "hausdorff_mean_mm",
     error_metric: str | None = "hausdorff_std_mm",
+    ylabel: str = "Hausdorff distance recon → GT (mm)",
+    title: str = "Reconstruction error (bars: mean over seeds; error bars: spread over surface)",
 ) -> Path:
-    """Grouped bar chart (objects x planners) with error bars, like the paper's Fig. 5 (PNG)."""
+    """Grouped bar chart (objects x planners) with error bars, like the paper's Fig. 5 (PNG);
+    dots are the seeds' values."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -216,9 +219,8 @@ def plot_bars(
     ax.set_xticks(x)
     ax.set_xticklabels([o.split("_", 1)[-1].replace("_", " ") for o in objects], rotation=35,
                        ha="right", fontsize=8)
-    ax.set_ylabel("Hausdorff distance recon → GT (mm)")
-    ax.set_title("Reconstruction error (bars: mean over seeds; error bars: spread over surface)",
-                 fontsize=9)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
@@ -438,7 +440,8 @@ def write_report(
     objects: Sequence[str] | None = None,
     planners: Sequence[str] | None = None,
 ) -> dict[str, Path]:
-    """Write results_runs.csv, results.csv, results.md, fig_hausdorff.png, fig_gallery.png.
+    """Write results_runs.csv, results.csv, results.md, fig_hausdorff.png, fig_fscore.png,
+    fig_gallery.png.
 
     Returns
     -------
@@ -497,6 +500,10 @@ def write_report(
 
     if any(r.get("success") for r in rows):
         outputs["bars_png"] = plot_bars(summary, out / "fig_hausdorff.png", objs, plans)
+        outputs["fscore_png"] = plot_bars(
+            summary, out / "fig_fscore.png", objs, plans, metric="aligned_fscore_5mm",
+            error_metric=None, ylabel="F-score at 5 mm after alignment",
+            title="Shape (bars: mean over the successful seeds; dots: the seeds)")
         outputs["gallery_png"] = plot_gallery(rows, out / "fig_gallery.png", objs, plans)
     return outputs
 
