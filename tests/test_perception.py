@@ -16,7 +16,9 @@ from recon.perception import (
     away_from_gripper,
     euclidean_clusters,
     fit_plane_ransac,
+    object_points_in_hand,
     segment_object,
+    table_cut,
 )
 from recon.sim import PAPER_OBJECTS, Workcell, depth_to_points, transform_points
 from recon.sim.camera import valid_depth_mask
@@ -226,3 +228,43 @@ def test_away_from_gripper_rejects_a_bad_margin(margin):
 
     with pytest.raises(ValueError, match="margin"):
         away_from_gripper(np.zeros((3, 3)), BaxterKinematics().gripper_mesh(), margin)
+
+
+class _FlatTable:
+    """The table top z = 0 (signed distance = height)."""
+
+    def signed_distance(self, points):
+        return np.asarray(points)[:, 2]
+
+
+def test_the_in_hand_table_cut_follows_the_frames_table_noise():
+    """A frame with the table inside the gripper box, measured as a structured-light sensor
+    does at ~1.3 m (noise 2.5 mm) and the held object 10 cm above it: the noise-aware cut
+    drops every table point and keeps the object; the fixed 6 mm cut keeps the table's tail.
+    The spread is checked against scipy's interquantile range."""
+    from scipy.stats import iqr
+
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-0.15, 0.15, (20000, 2))
+    z = rng.normal(0.0, 0.0025, 20000)
+    table_pts = np.column_stack([xy, z])
+    obj = rng.normal(0, 0.02, (2000, 3)) + [0.0, 0.0, 0.10]
+    pts = np.vstack([table_pts, obj])
+    s = PerceptionSettings()
+    band = z[np.abs(z) < s.table_band]
+    expected = np.median(band) + s.table_noise_k * iqr(band, rng=(15.865, 84.135)) / 2
+    assert table_cut(z, s) == pytest.approx(max(s.table_margin, expected), rel=1e-9)
+    assert 0.013 < table_cut(z, s) < 0.017  # 6 sigma
+    gripper_from_world = np.eye(4)
+    gripper_from_world[2, 3] = -0.1  # the box (centre z 0.08, +-0.2) spans the table
+    kept = object_points_in_hand(pts, _FlatTable(), gripper_from_world, s)
+    assert len(kept) == len(obj) - int((obj[:, 2] <= table_cut(z, s)).sum())
+    assert (kept[:, 2] + 0.1 > 0.01).all()  # no table point (world height <= 1 cm)
+    fixed = PerceptionSettings(table_noise_k=0.0)
+    tail = object_points_in_hand(pts, _FlatTable(), gripper_from_world, fixed)
+    assert int((tail[:, 2] + 0.1 < 0.02).sum()) > 20  # the 6 mm cut leaves table points
+    quiet = np.column_stack([xy, rng.normal(0.0, 0.0005, 20000)])
+    assert table_cut(quiet[:, 2], s) == s.table_margin  # a clean table: the fixed margin
+    assert table_cut(np.array([0.001, 0.002]), s) == s.table_margin  # too few to measure
+    with pytest.raises(ValueError, match="table_noise_k"):
+        PerceptionSettings(table_noise_k=-1.0)

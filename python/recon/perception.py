@@ -35,6 +35,7 @@ __all__ = [
     "depth_edges",
     "object_pixels_in_hand",
     "object_points_in_hand",
+    "table_cut",
     "segment_object",
     "away_from_gripper",
 ]
@@ -62,7 +63,15 @@ class PerceptionSettings:
         Smaller supported clusters within this distance of the chosen one are merged into it
         (surfaces seen at grazing angles break into sparse fragments).
     table_margin : float, metres
-        In hand: points closer than this to the table top (or below it) are dropped.
+        In hand: points closer than this to the table top (or below it) are dropped; more
+        where the frame's table is noisier (``table_noise_k``).
+    table_noise_k, table_band : float, -, metres
+        In hand: the table cut is at least ``table_noise_k`` times the measured spread (half
+        the 16-84 % range) above the median of the frame's points within ``table_band`` of the table
+        plane and inside the gripper box. A small object is carried with the table inside
+        the box; the structured-light sensor's table there is ~+-4 mm thick (disparity steps
+        at 1.3 m), and its tail above a fixed 6 mm cut was 10-30 % of a peach's model
+        (0 disables).
     gripper_box_half_extents, gripper_box_centre : (3,) float, metres, gripper frame
         In hand: the box around the gripper that keeps object points (the object hangs beyond
         the jaw tips, +z).
@@ -84,6 +93,8 @@ class PerceptionSettings:
     support_tolerance: float = 0.03
     merge_distance: float = 0.03
     table_margin: float = 0.006
+    table_noise_k: float = 6.0
+    table_band: float = 0.03
     gripper_box_half_extents: tuple[float, float, float] = (0.16, 0.16, 0.20)
     gripper_box_centre: tuple[float, float, float] = (0.0, 0.0, 0.08)
     robot_mask_dilation: int = 2
@@ -93,7 +104,7 @@ class PerceptionSettings:
         check_positive(self, "plane_threshold", "max_height", "cluster_tolerance",
                        "min_cluster_size")
         check_non_negative(self, "support_tolerance", "merge_distance", "robot_mask_dilation",
-                           "edge_jump")
+                           "edge_jump", "table_noise_k", "table_band")
 
 
 @dataclass
@@ -382,11 +393,41 @@ def object_points_in_hand(
     """
     s = settings or PerceptionSettings()
     pts = as_points(points_in_world, "points_in_world")
-    if len(pts) and table is not None:
-        pts = pts[np.asarray(table.signed_distance(pts)) > s.table_margin]
     in_gripper = transform_points(gripper_from_world, pts)
-    offset = np.abs(in_gripper - np.asarray(s.gripper_box_centre))
-    return in_gripper[np.all(offset <= np.asarray(s.gripper_box_half_extents), axis=1)]
+    return in_gripper[_in_hand(pts, in_gripper, table, s)]
+
+
+def _in_hand(points_in_world: np.ndarray, points_in_gripper: np.ndarray, table: Any | None,
+             s: PerceptionSettings) -> np.ndarray:
+    """(n,) bool: inside the gripper box and above the frame's table cut
+    (:func:`table_cut`)."""
+    offset = np.abs(points_in_gripper - np.asarray(s.gripper_box_centre))
+    ok = np.all(offset <= np.asarray(s.gripper_box_half_extents), axis=1)
+    if table is not None and ok.any():
+        height = np.asarray(table.signed_distance(points_in_world[ok]))
+        ok[np.flatnonzero(ok)] = height > table_cut(height, s)
+    return ok
+
+
+def table_cut(height: np.ndarray, settings: PerceptionSettings | None = None) -> float:
+    """Height (m) above the table plane below which a frame's in-hand points are table:
+    ``table_margin``, or ``table_noise_k`` robust standard deviations (half the 16-84 %
+    interquantile range) above the median of the points within ``table_band`` of the plane
+    when that is higher (at least 50 of them).
+
+    Parameters
+    ----------
+    height : (n,) float64, metres: signed distances of the frame's points in the gripper box
+        to the believed table plane (positive above)
+    """
+    s = settings or PerceptionSettings()
+    h = np.asarray(height, dtype=np.float64)
+    band = h[np.abs(h) < s.table_band]
+    if s.table_noise_k == 0 or len(band) < 50:
+        return float(s.table_margin)
+    low, centre, high = np.percentile(band, [15.865, 50.0, 84.135])
+    spread = float(high - low) / 2.0  # one sigma for Gaussian noise, robust to the object
+    return max(float(s.table_margin), float(centre) + s.table_noise_k * spread)
 
 
 def away_from_gripper(points_in_gripper: np.ndarray, gripper_mesh: Any,
@@ -471,11 +512,7 @@ def object_pixels_in_hand(
     rows, cols = np.nonzero(valid)
     points = transform_points(world_from_camera, backproject(depth, intrinsics, valid))
     s = settings or PerceptionSettings()
-    ok = np.ones(len(points), dtype=bool)
-    if table is not None and len(points):
-        ok &= np.asarray(table.signed_distance(points)) > s.table_margin
-    offset = np.abs(transform_points(gripper_from_world, points) - np.asarray(s.gripper_box_centre))
-    ok &= np.all(offset <= np.asarray(s.gripper_box_half_extents), axis=1)
+    ok = _in_hand(points, transform_points(gripper_from_world, points), table, s)
     mask = np.zeros(np.shape(depth), dtype=bool)
     mask[rows[ok], cols[ok]] = True
     return mask
