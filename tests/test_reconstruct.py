@@ -282,6 +282,28 @@ def test_fuse_frames_with_masks_and_pose_noise_icp_undoes_it():
     assert mean_dist[True] < 0.5 * mean_dist[False]
 
 
+def test_poisson_octree_cell_is_the_set_size_in_metres_whatever_the_extent():
+    from recon.reconstruct import poisson_octree
+
+    rng = np.random.default_rng(2)
+    s = MeshingSettings(poisson_cell_size=0.002, poisson_depth=9, poisson_scale=2.0)
+    for extent in (0.064, 0.073, 0.25, 0.5):
+        pts = rng.uniform(0, 1, (500, 3)) * [extent, extent / 2, extent / 3]
+        pts[0, 0], pts[1, 0] = 0.0, extent  # the x extent exactly
+        depth, scale = poisson_octree(pts, s)
+        cell = scale * extent / 2 ** depth
+        assert scale >= 2.0 and 1 <= depth <= 9
+        if 2.0 * extent / 2 ** 9 <= 0.002:  # reachable within the largest depth
+            assert cell == pytest.approx(0.002, rel=1e-12)
+            assert 2.0 * extent / 2 ** (depth - 1) > 0.002  # and the smallest such depth
+        else:
+            assert (depth, scale) == (9, 2.0)
+    assert poisson_octree(rng.uniform(0, 0.1, (50, 3)), MeshingSettings(
+        poisson_cell_size=0.0, poisson_depth=7, poisson_scale=1.1)) == (7, 1.1)
+    with pytest.raises(ValueError, match="poisson_cell_size"):
+        MeshingSettings(poisson_cell_size=-0.001)
+
+
 def test_poisson_distance_trim_removes_unsupported_surface():
     """A hemisphere of points: the Poisson surface bulges over the open side (to the octree's
     bounding box); trimming by distance keeps only surface near the points."""

@@ -139,10 +139,18 @@ class MeshingSettings:
         Screened Poisson of the fused points (the paper's mesher), or marching cubes on the
         TSDF model (only the observed surface; used with ``fusion.pose_source = "tracking"``,
         where Poisson meshes the TSDF surface's vertices instead).
-    poisson_depth : int, octree depth (cell ~ scale * extent / 2**depth), 1-14
+    poisson_cell_size : float, metres
+        The octree's finest cell. Poisson's cell is otherwise ``scale * extent / 2**depth``,
+        i.e. relative to the points' box: a 7 cm peach was meshed at 0.6 mm and a 25 cm box
+        at 2 mm, and a few stray points far off coarsened a whole model. With a cell size the
+        depth is the smallest that reaches it at ``poisson_scale`` (at most
+        ``poisson_depth``) and the scale is widened until the cell is exactly this size
+        (:func:`poisson_octree`). 0: ``poisson_depth`` and ``poisson_scale`` as given.
+    poisson_depth : int, octree depth, 1-14 (with ``poisson_cell_size``: the largest)
     poisson_scale : float
-        Poisson's bounding cube relative to the points' box: MeshLab's 1.1 clips the surface
-        grown over unseen regions (the jaws, the table contact), leaving it open; 2.0 closes it.
+        Poisson's bounding cube relative to the points' box (with ``poisson_cell_size``: the
+        smallest): MeshLab's 1.1 clips the surface grown over unseen regions (the jaws, the
+        table contact), leaving it open; 2.0 closes it.
     poisson_samples_per_node, poisson_point_weight : float
         MeshLab's ``samplespernode`` and ``pointweight`` (screening weight).
     trim : {"distance", "density", "none"}
@@ -158,7 +166,8 @@ class MeshingSettings:
     """
 
     method: str = "poisson"
-    poisson_depth: int = 8
+    poisson_cell_size: float = 0.002
+    poisson_depth: int = 9
     poisson_scale: float = 2.0
     poisson_samples_per_node: float = 1.5
     poisson_point_weight: float = 4.0
@@ -169,7 +178,7 @@ class MeshingSettings:
 
     def __post_init__(self) -> None:
         check_positive(self, "poisson_scale", "poisson_samples_per_node", "trim_distance")
-        check_non_negative(self, "poisson_point_weight")
+        check_non_negative(self, "poisson_point_weight", "poisson_cell_size")
         check_choice(self, "trim", TRIM_MODES)
         check_choice(self, "method", ("poisson", "tsdf"))
         check_fraction(self, "trim_density_quantile", open_low=False)
@@ -723,15 +732,33 @@ def trim_surface(
     return out
 
 
+def poisson_octree(points: np.ndarray, settings: MeshingSettings | None = None
+                   ) -> tuple[int, float]:
+    """(depth, scale) of the screened Poisson octree for these points: with
+    ``poisson_cell_size`` the smallest depth <= ``poisson_depth`` whose cell at
+    ``poisson_scale`` is no larger than it, and the scale that makes the cell exactly it (or
+    ``poisson_scale`` where the largest depth cannot reach it); else the settings' own."""
+    s = settings or MeshingSettings()
+    if s.poisson_cell_size == 0:
+        return int(s.poisson_depth), float(s.poisson_scale)
+    extent = float(np.ptp(np.asarray(points, dtype=np.float64), axis=0).max())
+    if not extent > 0:
+        return int(s.poisson_depth), float(s.poisson_scale)
+    needed = int(np.ceil(np.log2(s.poisson_scale * extent / s.poisson_cell_size) - 1e-9))
+    depth = int(np.clip(needed, 1, s.poisson_depth))
+    return depth, max(float(s.poisson_scale), s.poisson_cell_size * 2 ** depth / extent)
+
+
 def _screened_poisson(p: np.ndarray, unit_normals: np.ndarray, s: MeshingSettings,
                       threads: int) -> trimesh.Trimesh:
     """pymeshlab's screened Poisson on oriented points; density in the vertex attributes."""
     import pymeshlab
 
+    depth, scale = poisson_octree(p, s)
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=p, v_normals_matrix=unit_normals))
     ms.generate_surface_reconstruction_screened_poisson(
-        depth=int(s.poisson_depth), scale=float(s.poisson_scale),
+        depth=depth, scale=scale,
         samplespernode=float(s.poisson_samples_per_node),
         pointweight=float(s.poisson_point_weight), preclean=False, threads=int(threads))
     out = ms.current_mesh()
@@ -780,8 +807,10 @@ def poisson_reconstruct(
     if np.any(norm < 1e-9):
         raise invalid("normals", "contains zero vectors")
     mesh = trim_surface(_screened_poisson(p, n / norm[:, None], s, threads), p, s)
+    depth, scale = poisson_octree(p, s)
     mesh.metadata["poisson"] = {
-        "depth": int(s.poisson_depth), "scale": float(s.poisson_scale),
+        "depth": depth, "scale": scale, "cell_size": scale * float(np.ptp(p, axis=0).max())
+        / 2 ** depth,
         "samples_per_node": float(s.poisson_samples_per_node),
         "point_weight": float(s.poisson_point_weight), "trim": s.trim,
     }
