@@ -121,12 +121,11 @@ class RobotRegistration:
 
 def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any],
                    intrinsics: Any, world_from_camera: ArrayLike, stride: int = 2,
-                   iterations: int = 12, max_distance: float = 0.04,
-                   min_distance: float = 0.01, huber: float = 0.004,
-                   prior_translation_sigma: float = 0.02,
+                   iterations: int = 12, max_distance: float = 0.04, min_distance: float = 0.01,
+                   huber: float = 0.004, prior_translation_sigma: float = 0.02,
                    prior_rotation_sigma: float = 0.02, min_inliers: int = 400,
-                   max_translation: float = 0.06,
-                   max_rotation: float = 0.08, rerender_every: int = 4) -> RobotRegistration:
+                   max_translation: float = 0.06, max_rotation: float = 0.08,
+                   rerender_every: int = 4) -> RobotRegistration:
     """Register the robot's model to a measured depth frame: the camera pose under which the
     robot rendered at its believed joint angles matches what the camera measured.
 
@@ -135,8 +134,8 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
     the correction and are projected into the measured frame (a render costs ~20 ms, an
     association ~2 ms; the visible surface hardly changes over a few millimetres). A model
     point at depth ``z`` is matched to the measured point of the pixel it projects to when
-    the depths differ by less than the association distance (from
-    ``max_distance`` down to ``min_distance``, so the first iterations can bridge a 2-3 cm
+    the depths differ by less than the association distance (``max_distance`` down to
+    ``min_distance``, so the first iterations can bridge a 2-3 cm
     calibration error and the last ones ignore the held object and the background); Huber
     weights; a Gaussian prior on the correction (``prior_*_sigma``, against the point
     residuals' ``huber``) holds the directions the visible links leave open.
@@ -151,9 +150,7 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
     stride : int, the render's pixel stride
     rerender_every : int >= 1, iterations between renders (1: a render per iteration)
 
-    Returns
-    -------
-    RobotRegistration
+    Returns a :class:`RobotRegistration`.
     """
     d, w_c0 = _check_registration(depth, world_from_camera, max_distance=max_distance,
                                   min_distance=min_distance, huber=huber,
@@ -162,9 +159,7 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
     k = tuple(float(getattr(intrinsics, a)) for a in ("fx", "fy", "cx", "cy"))
     prior = np.diag([(huber / prior_rotation_sigma) ** 2] * 3
                     + [(huber / prior_translation_sigma) ** 2] * 3)
-    if not (isinstance(rerender_every, int | np.integer) and rerender_every >= 1):
-        raise ValueError(f"invalid argument `rerender_every`: must be an integer >= 1, got "
-                         f"{rerender_every!r}")
+    _check_count("rerender_every", rerender_every)
     w_c = w_c0.copy()
     total = np.eye(4)  # measured camera frame from the believed one
     model = _model_points(render(w_c), k, stride)  # in the camera frame at `total`
@@ -230,6 +225,11 @@ def _check_registration(depth: ArrayLike, world_from_camera: ArrayLike, **positi
         if not (np.isfinite(value) and value > 0):
             raise ValueError(f"invalid argument `{name}`: must be finite and > 0, got {value}")
     return d, w_c0
+
+
+def _check_count(name: str, value: Any) -> None:
+    if not (isinstance(value, int | np.integer) and value >= 1):
+        raise ValueError(f"invalid argument `{name}`: must be an integer >= 1, got {value!r}")
 
 
 def _model_points(r: Any, k: tuple[float, ...], stride: int
