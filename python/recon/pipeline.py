@@ -469,7 +469,7 @@ def _hand_model(run: RunState) -> Any:
     import trimesh
 
     parts = [_occluder(run)]
-    shapes = getattr(run.robot, "visual_shapes", list)()
+    shapes: list[tuple[str, Any]] = getattr(run.robot, "visual_shapes", list)()
     if shapes:
         q = np.asarray(run.data["frame_lifted"].q, dtype=np.float64)
         kin = run.robot.kinematics

@@ -50,9 +50,9 @@ def rotation_from_vector(omega: np.ndarray) -> np.ndarray:
     w = np.asarray(omega, dtype=np.float64).reshape(3)
     theta = float(np.linalg.norm(w))
     if theta < 1e-12:
-        return np.eye(3) + skew(w)  # first order; exact to rounding at this size
+        return np.asarray(np.eye(3) + skew(w))  # first order; exact to rounding at this size
     k = skew(w / theta)
-    return np.eye(3) + np.sin(theta) * k + (1.0 - np.cos(theta)) * (k @ k)
+    return np.asarray(np.eye(3) + np.sin(theta) * k + (1.0 - np.cos(theta)) * (k @ k))
 
 
 def rotation_vector(rot: np.ndarray) -> np.ndarray:
@@ -63,9 +63,9 @@ def rotation_vector(rot: np.ndarray) -> np.ndarray:
     w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / 2.0  # sin * k
     angle = float(np.arctan2(np.linalg.norm(w), cos))  # precise near 0 and pi, unlike arccos
     if angle < 1e-6:
-        return w  # sin(angle) ~ angle
+        return np.asarray(w)  # sin(angle) ~ angle
     if np.pi - angle > 1e-3:
-        return w * (angle / np.sin(angle))
+        return np.asarray(w * (angle / np.sin(angle)))
     # near pi the antisymmetric part vanishes: the axis from the symmetric part,
     # (R + R^T) / 2 = cos(angle) I + (1 - cos(angle)) k k^T, its largest column, signed by w
     kkt = ((r + r.T) / 2.0 - cos * np.eye(3)) / (1.0 - cos)
@@ -73,7 +73,7 @@ def rotation_vector(rot: np.ndarray) -> np.ndarray:
     axis = kkt[:, col] / np.linalg.norm(kkt[:, col])
     if axis @ w < 0:
         axis = -axis
-    return axis * angle
+    return np.asarray(axis * angle)
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
