@@ -11,15 +11,15 @@ random directions (one per frame). Printed per schedule: time per registration (
 
 from __future__ import annotations
 
-import argparse
-import os
 import subprocess
 import time
 
-import numpy as np
+from bench_sensor import bench_args  # benches/ is on the path of a script run from it
 
 
-def _offset(rng: np.random.Generator) -> np.ndarray:
+def _offset(rng):
+    import numpy as np
+
     from recon.spatial import rotation_from_vector
 
     axis, direction = rng.normal(size=3), rng.normal(size=3)
@@ -31,14 +31,8 @@ def _offset(rng: np.random.Generator) -> np.ndarray:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--frames", type=int, default=4)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=2)
-    args = ap.parse_args()
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = "1"
-    os.environ["RAYON_NUM_THREADS"] = str(args.threads)
+    args = bench_args(__doc__, repeat=3, frames=4)  # before numpy loads its BLAS
+    import numpy as np
 
     from recon.raycast import Camera
     from recon.selffilter import register_robot

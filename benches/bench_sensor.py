@@ -22,14 +22,23 @@ def _best(fn, repeat):
     return min(times)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--repeat", type=int, default=5)
+def bench_args(description: str, repeat: int, **counts: int) -> argparse.Namespace:
+    """``--repeat``, ``--threads`` (rayon; numpy's BLAS kept at 1) and the integer options
+    ``counts`` (name -> default), parsed; the thread variables set before numpy loads."""
+    ap = argparse.ArgumentParser(description=description)
+    for name, default in counts.items():
+        ap.add_argument(f"--{name}", type=int, default=default)
+    ap.add_argument("--repeat", type=int, default=repeat)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
     os.environ["RAYON_NUM_THREADS"] = str(args.threads)
+    return args
+
+
+def main() -> None:
+    args = bench_args(__doc__, repeat=5)
 
     import pybullet as p
 

@@ -268,3 +268,6 @@ def test_the_in_hand_table_cut_follows_the_frames_table_noise():
     assert table_cut(np.array([0.001, 0.002]), s) == s.table_margin  # too few to measure
     with pytest.raises(ValueError, match="table_noise_k"):
         PerceptionSettings(table_noise_k=-1.0)
+    for bad in (np.array([0.001, np.nan] * 40), np.zeros((40, 2))):
+        with pytest.raises(ValueError, match="`height`"):
+            table_cut(bad, s)

@@ -122,6 +122,12 @@ def test_rotation_vector_maps_agree_with_scipy_near_zero_and_near_pi():
             assert np.abs(back - omega).max() < 1e-9
         assert np.abs(back - Rotation.from_matrix(rot).as_rotvec()).max() < 1e-6 or (
             angle > np.pi - 1e-6)
+    for bad in (np.zeros(2), [0.0, np.nan, 0.0], np.zeros((3, 1))):
+        with pytest.raises(ValueError, match="`omega`"):
+            rotation_from_vector(bad)
+    for bad in (np.eye(2), np.full((3, 3), np.inf), np.zeros(9)):
+        with pytest.raises(ValueError, match="`rot`"):
+            rotation_vector(bad)
 
 
 def test_backproject_rejects_bad_input():
@@ -302,6 +308,9 @@ def test_poisson_octree_cell_is_the_set_size_in_metres_whatever_the_extent():
         poisson_cell_size=0.0, poisson_depth=7, poisson_scale=1.1)) == (7, 1.1)
     with pytest.raises(ValueError, match="poisson_cell_size"):
         MeshingSettings(poisson_cell_size=-0.001)
+    for bad in (np.empty((0, 3)), np.full((5, 3), np.nan), np.zeros((5, 2))):
+        with pytest.raises(ValueError, match="`points`"):
+            poisson_octree(bad, s)
 
 
 def test_poisson_distance_trim_removes_unsupported_surface():

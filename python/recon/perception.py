@@ -421,7 +421,7 @@ def table_cut(height: np.ndarray, settings: PerceptionSettings | None = None) ->
         to the believed table plane (positive above)
     """
     s = settings or PerceptionSettings()
-    h = np.asarray(height, dtype=np.float64)
+    h = as_array(height, "height", (None,))
     band = h[np.abs(h) < s.table_band]
     if s.table_noise_k == 0 or len(band) < 50:
         return float(s.table_margin)

@@ -739,9 +739,10 @@ def poisson_octree(points: np.ndarray, settings: MeshingSettings | None = None
     ``poisson_scale`` is no larger than it, and the scale that makes the cell exactly it (or
     ``poisson_scale`` where the largest depth cannot reach it); else the settings' own."""
     s = settings or MeshingSettings()
+    p = as_points(points, "points", min_count=1)
     if s.poisson_cell_size == 0:
         return int(s.poisson_depth), float(s.poisson_scale)
-    extent = float(np.ptp(np.asarray(points, dtype=np.float64), axis=0).max())
+    extent = float(np.ptp(p, axis=0).max())
     if not extent > 0:
         return int(s.poisson_depth), float(s.poisson_scale)
     needed = int(np.ceil(np.log2(s.poisson_scale * extent / s.poisson_cell_size) - 1e-9))

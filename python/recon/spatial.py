@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from recon.validation import as_points, invalid
+from recon.validation import as_array, as_points, invalid
 
 __all__ = [
     "backproject",
@@ -47,7 +47,7 @@ def skew(v: np.ndarray) -> np.ndarray:
 def rotation_from_vector(omega: np.ndarray) -> np.ndarray:
     """(3, 3) rotation of the rotation vector ``omega`` (3,) (axis times angle, radians): the
     exponential map of SO(3), by Rodrigues' formula."""
-    w = np.asarray(omega, dtype=np.float64).reshape(3)
+    w = as_array(omega, "omega", (3,))
     theta = float(np.linalg.norm(w))
     if theta < 1e-12:
         return np.asarray(np.eye(3) + skew(w))  # first order; exact to rounding at this size
@@ -58,7 +58,7 @@ def rotation_from_vector(omega: np.ndarray) -> np.ndarray:
 def rotation_vector(rot: np.ndarray) -> np.ndarray:
     """(3,) rotation vector (axis times angle in [0, pi]) of a (3, 3) rotation: the logarithm
     of SO(3), the inverse of :func:`rotation_from_vector`, stable near 0 and near pi."""
-    r = np.asarray(rot, dtype=np.float64)
+    r = as_array(rot, "rot", (3, 3))
     cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
     w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / 2.0  # sin * k
     angle = float(np.arctan2(np.linalg.norm(w), cos))  # precise near 0 and pi, unlike arccos
