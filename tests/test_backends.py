@@ -44,8 +44,9 @@ def kill_once_run(config, object_name, planner, seed, out_dir):
 
 def slow_run(config, object_name, planner, seed, out_dir):
     """fake_run after 1.5 s. With RECON_TEST_GATE set, every run after the first two also waits
-    (up to 60 s) for that file, which the driver creates once it has sent its SIGINT, so the
-    last runs cannot all finish before the interruption (in two full CI runs they did)."""
+    (up to 60 s) for that file, which the driver creates once the interrupted sweep has
+    returned, so the last runs cannot all finish before the interruption (in two full CI runs
+    they did) and none is finishing while it is cancelled."""
     from test_experiment import fake_run
 
     time.sleep(1.5)
@@ -154,13 +155,15 @@ try:
         while len(list(runs.glob("*/metrics.json"))) < 2:
             time.sleep(0.05)
         os.kill(os.getpid(), signal.SIGINT)
-        Path(os.environ["RECON_TEST_GATE"]).touch()  # now the held runs may finish
     threading.Thread(target=interrupt, daemon=True).start()
     try:
         main([*argv, "--out", out + "/stopped"], run_fn=slow_run)
         interrupted = False
     except KeyboardInterrupt:
         interrupted = True
+    # the held runs were cancelled at the gate, not while finishing: Ray 2.60 can abort the
+    # driver when a cancel races a task's reply (task_manager.cc "not pending", seen in CI)
+    Path(os.environ["RECON_TEST_GATE"]).touch()  # the resumed runs pass the gate
     stopped = sorted(p.name for p in runs.iterdir())
     complete = sorted(p.parent.name for p in runs.glob("*/metrics.json"))
     resumed = main([*argv, "--out", out + "/stopped"], run_fn=slow_run)

@@ -253,8 +253,10 @@ def run_on_ray(todo: list[RunSpec], config: Config, runs_dir: Path,
             executed.append(spec)
             bar.update()
     except BaseException:  # Ctrl-C: cancel what has not finished, keep what has
-        for ref in refs:
-            ray.cancel(ref, force=True)
+        written = {spec.run_id for spec in executed}
+        for ref, spec in refs.items():
+            if spec.run_id not in written:
+                ray.cancel(ref, force=True)
         raise
     finally:
         if started:
