@@ -499,3 +499,54 @@ def test_best_seed_is_the_cem_without_iterations(results):
     assert len(best.history) == 1  # the seeds only, no CEM iteration
     assert cem.entropy >= best.entropy - 1e-9
     assert best.extras["n_seeds"] == cem.extras["n_seeds"]
+
+
+def _ray_spacing_on_plane(stride: int, distance: float) -> float:
+    """Distance between the two beam rays nearest the optical axis where they cross the plane
+    z = distance (from the camera's own ray directions, not from the stride formula)."""
+    from recon.raycast import Camera
+
+    cam = Camera(525.0, 525.0, 320.0, 240.0, 640, 480, stride=stride)
+    d = cam.directions()
+    i, j = np.unravel_index(np.argmin(np.abs(d[..., 0]) + np.abs(d[..., 1])), d.shape[:2])
+    a, b = d[i, j] * distance / d[i, j, 2], d[i, j + 1] * distance / d[i, j + 1, 2]
+    return float(np.linalg.norm(a - b))
+
+
+@pytest.mark.parametrize("radius, distance", [(0.035, 1.0), (0.035, 0.6), (0.12, 1.0)])
+def test_beam_stride_puts_rays_denser_than_the_candidates(radius, distance):
+    """A sphere's candidates (256 of its vertices) are about sqrt(area / 256) apart; the beam
+    of the chosen stride is at least as dense there (rays_per_candidate = 1), one pixel more
+    would not be (unless camera_stride caps it), and a large object keeps camera_stride."""
+    from recon.planning.cost import CostSettings, beam_stride
+
+    settings = CostSettings(camera_stride=8, rays_per_candidate=1.0, max_points=256)
+    area = 4.0 * np.pi * radius**2
+    spacing = np.sqrt(area / 256)
+    stride = beam_stride(settings, 525.0, area, 5000, distance)
+    assert 1 <= stride <= 8
+    assert _ray_spacing_on_plane(stride, distance) <= spacing + 1e-12
+    if stride < 8:
+        assert _ray_spacing_on_plane(stride + 1, distance) > spacing
+    if radius == 0.12:
+        assert stride == 8  # 27 mm candidates: the default beam is already dense enough
+    else:
+        assert stride < 8  # a peach-sized object gets a finer beam
+    # off: the fixed stride, whatever the object
+    off = CostSettings(camera_stride=8, rays_per_candidate=0.0)
+    assert beam_stride(off, 525.0, area, 5000, distance) == 8
+    # fewer vertices than max_points: the candidates are the vertices, farther apart
+    assert beam_stride(settings, 525.0, area, 64, distance) >= stride
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    (dict(surface_area=float("nan")), "surface_area"), (dict(distance=0.0), "distance"),
+    (dict(focal_px=-1.0), "focal_px"), (dict(n_vertices=0), "n_vertices")])
+def test_beam_stride_rejects_bad_input_by_name(kwargs, name):
+    from recon.planning.cost import CostSettings, beam_stride
+
+    args = {**dict(focal_px=525.0, surface_area=0.01, n_vertices=100, distance=1.0), **kwargs}
+    with pytest.raises(ValueError, match=name):
+        beam_stride(CostSettings(), **args)
+    with pytest.raises(ValueError, match="rays_per_candidate"):
+        CostSettings(rays_per_candidate=-1.0)

@@ -240,14 +240,34 @@ def _occluder(run: RunState) -> Any:
         return kin.gripper_mesh()
 
 
+def _beam_stride(run: RunState) -> int:
+    """The cost's beam stride for this object (:func:`recon.planning.cost.beam_stride`), from
+    the GPIS surface and its distance to the camera in the lifted frame (believed values)."""
+    from recon.planning.cost import beam_stride
+
+    surface, lifted = run.data["surface_in_object"], run.data["frame_lifted"]
+    if surface is None or len(surface.faces) == 0:
+        return int(run.config.cost.camera_stride)  # the planner reports the empty surface
+    # object frame = world at the grasp; carried rigidly to the lifted frame's gripper pose
+    world_from_object = np.asarray(lifted.world_from_gripper) @ np.linalg.inv(
+        run.data["world_from_gripper_at_grasp"])
+    centre = transform_points(world_from_object, np.asarray(surface.vertices).mean(axis=0)[None])
+    distance = float(np.linalg.norm(
+        transform_points(np.linalg.inv(lifted.world_from_camera), centre)))
+    return beam_stride(run.config.cost, float(run.camera.intrinsics.fx), float(surface.area),
+                       len(surface.vertices), distance)
+
+
 def stage_transition_plan(run: RunState) -> None:
     """The named planner's trajectory from the lifted configuration to the goal."""
     from recon.planning import TransitionProblem, get_planner
     from recon.raycast import Camera
 
     intr, c = run.camera.intrinsics, run.config
+    stride = _beam_stride(run)
+    run.metrics["cost_camera_stride"] = stride
     camera = Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height,
-                    stride=c.cost.camera_stride, near=intr.near, far=intr.far)
+                    stride=stride, near=intr.near, far=intr.far)
     problem = TransitionProblem(
         kin=run.robot.kinematics, q_start=np.asarray(run.data["frame_lifted"].q, dtype=float),
         goal_position_in_world=np.asarray(c.task.goal_position_in_world),

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from recon.settings import check_positive
+from recon.settings import check_non_negative, check_positive
 
 from .base import KinCache, TransitionProblem
 
@@ -34,6 +34,7 @@ __all__ = [
     "EmptySurfaceError",
     "ReconstructionScorer",
     "TrajectoryScores",
+    "beam_stride",
     "farthest_points",
 ]
 
@@ -46,7 +47,14 @@ class CostSettings:
     ----------
     camera_stride : int
         Ray-casting beam subsampling, every k-th pixel: 640x480 / 8^2 = 4800 rays, about the
-        original code's 5.8k rays (+-26.5 degrees in 0.7 degree steps).
+        original code's 5.8k rays (+-26.5 degrees in 0.7 degree steps). The coarsest stride:
+        see ``rays_per_candidate``.
+    rays_per_candidate : float
+        With a positive value the stride is lowered (never raised above ``camera_stride``)
+        until the beam's rays are this many times denser on the object than the candidate
+        points (:func:`beam_stride`); 0 keeps ``camera_stride`` for every object. A beam
+        coarser than the candidates counts rays, not surface: a 7 cm peach at 1 m is 4 rays
+        across at stride 8, and the plan that brings it nearest the camera "sees" the most.
     max_points : int
         Size of the candidate subset of S_e used in the entropy (farthest-point sample).
     substeps : int
@@ -55,11 +63,49 @@ class CostSettings:
     """
 
     camera_stride: int = 8
+    rays_per_candidate: float = 1.0
     max_points: int = 256
     substeps: int = 1
 
     def __post_init__(self) -> None:
         check_positive(self, "camera_stride", "max_points", "substeps")
+        check_non_negative(self, "rays_per_candidate")
+
+
+def beam_stride(settings: CostSettings, focal_px: float, surface_area: float, n_vertices: int,
+                distance: float) -> int:
+    """The pixel stride of the cost's beam for one object (``CostSettings.rays_per_candidate``).
+
+    The candidates are ``min(max_points, n_vertices)`` farthest points of the GPIS surface,
+    about ``h = sqrt(surface_area / n)`` apart. At ``distance`` a stride of ``s`` pixels puts
+    the rays ``s * distance / focal_px`` apart on the object, so the stride is the largest
+    ``s <= camera_stride`` with ``s * distance / focal_px <= h / rays_per_candidate``, and at
+    least 1.
+
+    Parameters
+    ----------
+    settings : CostSettings
+    focal_px : float, the camera's focal length in pixels
+    surface_area : float, m^2, area of the GPIS surface S_e
+    n_vertices : int, vertices of S_e
+    distance : float, metres, camera to the object's centre at the start of the transition
+
+    Returns
+    -------
+    stride : int in [1, settings.camera_stride]
+    """
+    for name, value in (("focal_px", focal_px), ("surface_area", surface_area),
+                        ("distance", distance)):
+        if not np.isfinite(value) or value <= 0:
+            raise ValueError(f"invalid argument `{name}`: must be a positive finite number, "
+                             f"got {value!r}")
+    if int(n_vertices) < 1:
+        raise ValueError(f"invalid argument `n_vertices`: must be >= 1, got {n_vertices!r}")
+    if settings.rays_per_candidate == 0:
+        return int(settings.camera_stride)
+    spacing = float(np.sqrt(surface_area / min(settings.max_points, int(n_vertices))))
+    stride = int(np.floor(focal_px * spacing / (distance * settings.rays_per_candidate)))
+    return int(np.clip(stride, 1, settings.camera_stride))
 
 
 class EmptySurfaceError(ValueError):
