@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from recon.settings import check_non_negative, check_positive
+from recon.validation import invalid, positive
 
 from .base import KinCache, TransitionProblem
 
@@ -94,17 +95,14 @@ def beam_stride(settings: CostSettings, focal_px: float, surface_area: float, n_
     -------
     stride : int in [1, settings.camera_stride]
     """
-    for name, value in (("focal_px", focal_px), ("surface_area", surface_area),
-                        ("distance", distance)):
-        if not np.isfinite(value) or value <= 0:
-            raise ValueError(f"invalid argument `{name}`: must be a positive finite number, "
-                             f"got {value!r}")
+    focal, area, dist = (positive(focal_px, "focal_px"), positive(surface_area, "surface_area"),
+                         positive(distance, "distance"))
     if int(n_vertices) < 1:
-        raise ValueError(f"invalid argument `n_vertices`: must be >= 1, got {n_vertices!r}")
+        raise invalid("n_vertices", f"must be >= 1, got {n_vertices!r}")
     if settings.rays_per_candidate == 0:
         return int(settings.camera_stride)
-    spacing = float(np.sqrt(surface_area / min(settings.max_points, int(n_vertices))))
-    stride = int(np.floor(focal_px * spacing / (distance * settings.rays_per_candidate)))
+    spacing = float(np.sqrt(area / min(settings.max_points, int(n_vertices))))
+    stride = int(np.floor(focal * spacing / (dist * settings.rays_per_candidate)))
     return int(np.clip(stride, 1, settings.camera_stride))
 
 
