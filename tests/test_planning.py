@@ -230,6 +230,46 @@ def test_view_cone_sign_and_constraint(scene, problem):
     assert not ok and "cone" in reason
 
 
+def test_cone_is_checked_inside_segments_not_only_at_waypoints(scene, problem):
+    """A segment whose two ends see the object but whose joint interpolation swings it out of
+    the view cone (the bleach seed-4 failure) is rejected; with ``check_substeps = 0`` the
+    waypoint-only check of before accepted it."""
+    cone = scene["wc"].view_cone
+    model = TransitionModel(problem, TransitionSettings())
+    sol = model.solve()
+    assert sol.success, sol.reason
+    traj = sol.trajectory
+    # densify: every (k + 1)-th configuration is a waypoint, the others lie on the segments
+    dense = model.densify(traj[None])[0]
+    k = model.settings.check_substeps
+    assert dense.shape == (len(traj) * (k + 1), traj.shape[1])
+    np.testing.assert_allclose(dense[k::k + 1], traj)
+    np.testing.assert_allclose(dense[0], problem.q_start + (traj[0] - problem.q_start) / (k + 1))
+    # a swing of two joints between two waypoints that both stay in view
+    rng = np.random.default_rng(0)
+    kin, m = problem.kin, len(traj) // 2
+    found = None
+    for _ in range(4000):
+        j = rng.choice(7, size=2, replace=False)
+        bad = traj.copy()
+        bad[m, j], bad[m + 1, j] = rng.uniform(kin.lower[j], kin.upper[j], size=(2, 2))
+        ends = cone.signed_distance(np.stack([model.centroid(bad[m]), model.centroid(bad[m + 1])]))
+        mid = 0.5 * (bad[m] + bad[m + 1])
+        if ends.max() < -0.02 and cone.signed_distance(model.centroid(mid)[None])[0] > 0.02:
+            found = bad
+            break
+    assert found is not None
+    ok, reason = model.check(found, check_goal=False)
+    assert not ok and "cone" in reason
+    waypoints_only = TransitionModel(problem, TransitionSettings(check_substeps=0))
+    assert waypoints_only.violations(found)["cone"] <= 1e-3
+    assert not model.feasible_batch(found[None])[0]
+    with pytest.raises(ValueError, match="check_substeps"):
+        TransitionSettings(check_substeps=-1)
+    with pytest.raises(ValueError, match="check_substeps"):
+        TransitionSettings(check_substeps=1.5)  # type: ignore[arg-type]
+
+
 def test_transition_gradients_match_finite_differences(problem):
     model = TransitionModel(problem, TransitionSettings())
     rot = Rotation.from_rotvec([0.3, -0.5, 0.8]).as_matrix() @ model.start_pose[:3, :3]

@@ -12,9 +12,12 @@ and the goal constrain. Positions enter in centimetres (``POSITION_SCALE``)::
 
 The rotation terms only exist for surrogate goals with an orientation R_d (Algorithm 2 line 3);
 R_j is the slerp from the start orientation to R_d. Constraints: joint limits as bounds
-(Eq. 14); the centroid inside the view cone, ``cone.signed_distance <= -cone_margin`` (Eq. 15);
-the arm's collision spheres and the 8 corners of the carried object's bounding box clear of the
-table box by ``table_margin`` (Eq. 16, C = max(eps - psi, 0) = 0 written as psi - eps >= 0);
+(Eq. 14); the centroid inside the view cone, ``cone.signed_distance <= -cone_margin`` (Eq. 15),
+at every waypoint and at the midpoint of every segment (the arm moves by linear joint
+interpolation, and one segment can swing the object out of view between two waypoints that are
+in it); the arm's collision spheres and the 8 corners of the carried object's bounding box
+clear of the table box by ``table_margin`` (Eq. 16, C = max(eps - psi, 0) = 0 written as
+psi - eps >= 0);
 and **goal reaching as a hard equality constraint** ``p(theta_M) = x_d`` (checked afterwards
 against ``goal_tolerance``). Spheres or corners that already start closer than the margin keep
 their start clearance as threshold (the grasp itself happens close to the table).
@@ -86,6 +89,10 @@ class TransitionSettings:
         SLSQP iteration cap (the seeds only need feasibility and diversity, not precision).
     ftol : float
         SLSQP tolerance on the scaled cost (squared centimetres).
+    check_substeps : int
+        Configurations inside each segment (linear joint interpolation, the segment from
+        ``q_start`` included) where :meth:`TransitionModel.check` and the CEM's feasibility test
+        also require the view cone and the table clearance; 0 checks the waypoints only.
     """
 
     n_waypoints: int = 9
@@ -101,11 +108,16 @@ class TransitionSettings:
     max_rounds: int = 2
     maxiter: int = 12
     ftol: float = 1e-3
+    check_substeps: int = 3
 
     def __post_init__(self) -> None:
         check_positive(self, "n_waypoints", "goal_tolerance", "max_rounds", "maxiter", "ftol")
         check_non_negative(self, "p_t", "w_goal_rotation", "w_path_rotation", "w_smooth",
-                           "table_margin", "limit_tolerance", "activation_distance")
+                           "table_margin", "limit_tolerance", "activation_distance",
+                           "check_substeps")
+        if int(self.check_substeps) != self.check_substeps:
+            raise ValueError(f"invalid setting `transition.check_substeps`: must be an integer, "
+                             f"got {self.check_substeps!r}")
 
 
 @dataclass
@@ -203,16 +215,33 @@ class TransitionModel:
         v = self.violations_batch(np.asarray(trajectory, dtype=np.float64)[None])
         return {k: float(a[0]) for k, a in v.items()}
 
-    def violations_batch(self, trajectories: np.ndarray) -> dict[str, np.ndarray]:
-        """:meth:`violations` of B trajectories (B, M, n) at once; values (B,)."""
+    def densify(self, trajectories: np.ndarray) -> np.ndarray:
+        """(B, M (k + 1), n) configurations the arm passes through: for each segment (the one
+        from ``q_start`` included) ``k = check_substeps`` evenly spaced interior configurations
+        of its linear joint interpolation, then its end waypoint."""
         trajs = np.asarray(trajectories, dtype=np.float64)
+        k = int(self.settings.check_substeps)
+        if k == 0:
+            return trajs
         b, m, n = trajs.shape
-        flat = trajs.reshape(b * m, n)
+        prev = np.concatenate([np.broadcast_to(self.problem.q_start, (b, 1, n)), trajs[:, :-1]],
+                              axis=1)
+        frac = np.arange(1, k + 2, dtype=np.float64) / (k + 1)                  # (k + 1,)
+        dense = prev[:, :, None] + frac[None, None, :, None] * (trajs - prev)[:, :, None]
+        return dense.reshape(b, m * (k + 1), n)
+
+    def violations_batch(self, trajectories: np.ndarray) -> dict[str, np.ndarray]:
+        """:meth:`violations` of B trajectories (B, M, n) at once; values (B,). The cone and
+        the table are checked at the waypoints and inside the segments (:meth:`densify`)."""
+        trajs = np.asarray(trajectories, dtype=np.float64)
+        b, _, n = trajs.shape
         lim = np.maximum(np.max(self.kin.lower - trajs, axis=(1, 2)),
                          np.max(trajs - self.kin.upper, axis=(1, 2)))
+        dense = self.densify(trajs)
+        flat = dense.reshape(-1, n)
         poses = self.kin.poses_batch(flat)
         cents = np.einsum("mij,j->mi", poses[:, :3, :3], self.centroid_in_gripper) + poses[:, :3, 3]
-        cone = (np.asarray(self.problem.cone.signed_distance(cents)).reshape(b, m)
+        cone = (np.asarray(self.problem.cone.signed_distance(cents)).reshape(b, -1)
                 + self.settings.cone_margin).max(axis=1)
         table = np.zeros(b)
         if self.sphere_mask.any():
@@ -229,7 +258,7 @@ class TransitionModel:
             sd = np.asarray(self.problem.table.signed_distance(corners.reshape(-1, 3)))
             table = np.maximum(table, (self.corner_threshold[None] - sd.reshape(-1, k))
                                .reshape(b, -1).max(axis=1))
-        goal = np.linalg.norm(cents.reshape(b, m, 3)[:, -1] - self.problem.goal_position_in_world,
+        goal = np.linalg.norm(cents.reshape(b, -1, 3)[:, -1] - self.problem.goal_position_in_world,
                               axis=1)
         return {"limits": np.maximum(lim, 0.0), "cone": np.maximum(cone, 0.0),
                 "table": np.maximum(table, 0.0), "goal": goal}
@@ -289,9 +318,15 @@ class TransitionModel:
         poses, jacs = self.kin.frames_batch(traj)
         origins = poses[:, :3, 3]
         cents = np.einsum("mij,j->mi", poses[:, :3, :3], self.centroid_in_gripper) + origins
+        prev = np.vstack([self.problem.q_start[None], traj[:-1]])
+        mposes, mjacs = self.kin.frames_batch(0.5 * (prev + traj))
+        mcents = (np.einsum("mij,j->mi", mposes[:, :3, :3], self.centroid_in_gripper)
+                  + mposes[:, :3, 3])
         out: dict[str, np.ndarray] = {
             "poses": poses, "jacs": jacs, "cents": cents,
             "cjacs": _points_jacobian(jacs, origins, cents[:, None, :])[:, 0],
+            "mid_cents": mcents,
+            "mid_cjacs": _points_jacobian(mjacs, mposes[:, :3, 3], mcents[:, None, :])[:, 0],
         }
         if self.sphere_mask.any():
             c, r, j = self.kin.spheres_batch(traj)
@@ -307,13 +342,17 @@ class TransitionModel:
 
     def _constraint_values(self, kinem: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
         """(values (m, c), gradients (m, c, n)) of all inequality constraints per waypoint,
-        in centimetres: [cone, spheres..., corners...]."""
+        in centimetres: [cone, cone at the midpoint of the segment ending at the waypoint,
+        spheres..., corners...]. The midpoint column's gradient is with respect to either end
+        of its segment (each end moves the midpoint by half its step)."""
         s = self.settings
-        cents, cjacs = kinem["cents"], kinem["cjacs"]
-        sd = np.asarray(self.problem.cone.signed_distance(cents), dtype=np.float64)
-        gd = np.asarray(self.problem.cone.gradient(cents), dtype=np.float64)
-        vals = [(-(sd + s.cone_margin))[:, None]]
-        grads = [-np.einsum("mi,min->mn", gd, cjacs)[:, None, :]]
+        vals, grads = [], []
+        for cents, cjacs, scale in ((kinem["cents"], kinem["cjacs"], 1.0),
+                                    (kinem["mid_cents"], kinem["mid_cjacs"], 0.5)):
+            sd = np.asarray(self.problem.cone.signed_distance(cents), dtype=np.float64)
+            gd = np.asarray(self.problem.cone.gradient(cents), dtype=np.float64)
+            vals.append((-(sd + s.cone_margin))[:, None])
+            grads.append(-scale * np.einsum("mi,min->mn", gd, cjacs)[:, None, :])
         table = self.problem.table
         if "sph_c" in kinem:
             c = kinem["sph_c"]
@@ -376,6 +415,8 @@ class TransitionModel:
         wj, cj = np.nonzero(active)
         ineq_jac = np.zeros((len(wj), m, n))
         ineq_jac[np.arange(len(wj)), wj] = grads[wj, cj]
+        mid = np.nonzero((cj == 1) & (wj > 0))[0]      # a midpoint also moves with its start
+        ineq_jac[mid, wj[mid] - 1] = grads[wj[mid], 1]
         eq_jac = np.zeros((3, m, n))
         eq_jac[:, -1, :] = cjacs[-1] / POSITION_SCALE
         self._last_key = key
@@ -438,11 +479,12 @@ class TransitionModel:
         # Active-set pruning: a table constraint (one sphere or box corner, at all waypoints)
         # enters the QP once it comes within activation_distance anywhere along the current
         # trajectory; if a solve violates a left-out constraint, the close ones are added and
-        # SLSQP restarts from the result (at most ``max_rounds`` solves). The cone is always in.
+        # SLSQP restarts from the result (at most ``max_rounds`` solves). The cone constraints
+        # (waypoints and segment midpoints) are always in.
         thr = s.activation_distance / POSITION_SCALE
         vals0, _ = self._constraint_values(self._kinematics(x0.reshape(m, n)))
         active = np.broadcast_to((vals0 < thr).any(axis=0), vals0.shape).copy()
-        active[:, 0] = True
+        active[:, :2] = True
         x = x0
         res: Any = None
         nit = 0
