@@ -283,6 +283,12 @@ def test_pipeline_records_stage_failures(fake_setup, tmp_path):
         "transition_plan: transition planning failed: no feasible trajectory")
     assert metrics["entropy_planned"] == -12.5 and closed == [True]
     assert json.loads((tmp_path / "plan" / "metrics.json").read_text())["success"] is False
+    # the failed run keeps the plans it made, to replay and diagnose the failure
+    saved = json.loads((tmp_path / "plan" / "trajectory.json").read_text())
+    assert saved["failed"] is True and saved["failure_reason"] == metrics["failure_reason"]
+    assert np.array(saved["transition_trajectory"]).shape == (9, 7)
+    assert np.array(saved["grasp_trajectory"]).shape == (8, 7)
+    assert metrics["artifacts"]["trajectory"] == "trajectory.json"
 
     def boom(object_name, seed, config):
         raise ValueError("no such object: boom")
@@ -291,6 +297,7 @@ def test_pipeline_records_stage_failures(fake_setup, tmp_path):
     assert metrics["failure_reason"].startswith("scene: ValueError: no such object")
     assert (tmp_path / "boom" / "traceback.txt").exists()
     assert metrics["failed_stage"] == "scene"
+    assert not (tmp_path / "boom" / "trajectory.json").exists()  # nothing was planned
 
 
 def test_each_stage_runs_alone_on_a_prepared_state(tmp_path):

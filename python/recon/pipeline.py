@@ -215,9 +215,9 @@ def stage_grasp_plan(run: RunState) -> None:
                       np.asarray(run.data["frame0"].q, dtype=np.float64),
                       run.workspace.table, run.config.grasp,
                       surface=run.data["surface_in_object"])
+    run.data["grasp_plan"] = plan  # also when it failed: trajectory.json keeps it
     if not plan.success:
         raise StageFailure(f"grasp planning failed: {plan.reason}")
-    run.data["grasp_plan"] = plan
 
 
 def stage_grasp(run: RunState) -> None:
@@ -279,10 +279,10 @@ def stage_transition_plan(run: RunState) -> None:
         world_from_gripper_at_grasp=run.data["world_from_gripper_at_grasp"])
     plan = get_planner(run.planner, c.planning()).plan(problem, seed=run.seed)
     run.metrics["entropy_planned"] = None if plan.entropy is None else float(plan.entropy)
+    run.data["plan"] = plan  # also when it failed: trajectory.json keeps it
     if not plan.success:
         raise StageFailure(f"transition planning failed: {plan.reason}")
     run.metrics["n_visible_planned"] = int(len(plan.visible_indices))
-    run.data["plan"] = plan
 
 
 def _colour_wanted(run: RunState, capture: np.ndarray) -> np.ndarray:
@@ -745,6 +745,7 @@ def run_pipeline(
         (run.out / "traceback.txt").write_text(traceback.format_exc())
     finally:
         _record_world(run)
+        _save_plans_of_failed_run(run)
         _close(run.world)
         _record(recorder, None, run)
     timings["total"] = time.perf_counter() - start
@@ -753,6 +754,32 @@ def run_pipeline(
     write_json_atomic(run.out / "config.json", tree_to_dict(config))
     write_json_atomic(run.out / "metrics.json", run.metrics)
     return jsonable(run.metrics)  # type: ignore[no-any-return]
+
+
+def _save_plans_of_failed_run(run: RunState) -> None:
+    """``trajectory.json`` of a run that failed after planning: the plans it had made (joint
+    radians) and why it failed, so a failure can be replayed and diagnosed."""
+    d = run.data
+    if run.metrics["success"] or "trajectory" in run.artifacts or "grasp_plan" not in d:
+        return
+    record: dict[str, Any] = {"failed": True, "failure_reason": run.metrics["failure_reason"],
+                              "planner": run.planner,
+                              "grasp_trajectory": d["grasp_plan"].trajectory}
+    if run.robot is not None:
+        record["joint_names"] = list(run.robot.kinematics.joint_names)
+    if "grasp" in d:
+        record["q_grasp"] = d["grasp"].q_grasp
+    if "frame_lifted" in d:
+        record["q_lifted"] = d["frame_lifted"].q
+    if "plan" in d:
+        record.update(transition_trajectory=d["plan"].trajectory,
+                      planner_timings=d["plan"].timings)
+    try:
+        write_json_atomic(run.out / "trajectory.json", jsonable(record))
+    except (OSError, TypeError, ValueError) as exc:  # diagnostics must not hide the result
+        run.metrics["trajectory_save_error"] = f"{type(exc).__name__}: {exc}"
+        return
+    run.artifacts["trajectory"] = "trajectory.json"
 
 
 def _record_world(run: RunState) -> None:
