@@ -22,6 +22,7 @@ from recon.config import (
     load_config,
 )
 from recon.planning import BUILTIN_PLANNERS
+from recon.sim.assets import YCB_MASSES_KG
 
 DEFAULT_TOML = Path(__file__).parent.parent / "python" / "recon" / "default_config.toml"
 
@@ -165,6 +166,19 @@ def test_objects_lists_paper_objects_and_all(capsys):
     assert main(["objects", "--all"]) == 0
     names = capsys.readouterr().out.split()
     assert len(names) == len(available_objects()) > 11 and "002_master_chef_can" in names
+
+
+def test_object_sets_expand_and_the_generalisation_set_is_apart_from_the_paper(tmp_path, capsys):
+    assert main(["objects", "--generalisation"]) == 0
+    gen = capsys.readouterr().out.split()
+    assert len(gen) >= 8 and not set(gen) & set(PAPER_OBJECTS)
+    assert set(gen) <= set(available_objects())
+    assert all(name in YCB_MASSES_KG for name in gen)  # the realistic world's masses
+    calls = []
+    argv = ["experiment", "--objects", "generalisation", "paper", "015_peach", "--planners",
+            "direct", "--seeds", "1", "--jobs", "1", "--out", str(tmp_path), "--no-progress"]
+    assert main(argv, run_fn=recording_run(calls)) == 0
+    assert [c[0] for c in calls] == gen + list(PAPER_OBJECTS)  # in order, no duplicates
 
 
 def test_run_passes_arguments_and_config(tmp_path, capsys):
