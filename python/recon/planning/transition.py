@@ -230,14 +230,16 @@ class TransitionModel:
         dense = prev[:, :, None] + frac[None, None, :, None] * (trajs - prev)[:, :, None]
         return dense.reshape(b, m * (k + 1), n)
 
-    def violations_batch(self, trajectories: np.ndarray) -> dict[str, np.ndarray]:
+    def violations_batch(self, trajectories: np.ndarray,
+                         inside_segments: bool = True) -> dict[str, np.ndarray]:
         """:meth:`violations` of B trajectories (B, M, n) at once; values (B,). The cone and
-        the table are checked at the waypoints and inside the segments (:meth:`densify`)."""
+        the table are checked at the waypoints and, with ``inside_segments``, inside the
+        segments (:meth:`densify`)."""
         trajs = np.asarray(trajectories, dtype=np.float64)
         b, _, n = trajs.shape
         lim = np.maximum(np.max(self.kin.lower - trajs, axis=(1, 2)),
                          np.max(trajs - self.kin.upper, axis=(1, 2)))
-        dense = self.densify(trajs)
+        dense = self.densify(trajs) if inside_segments else trajs
         flat = dense.reshape(-1, n)
         poses = self.kin.poses_batch(flat)
         cents = np.einsum("mij,j->mi", poses[:, :3, :3], self.centroid_in_gripper) + poses[:, :3, 3]
@@ -264,10 +266,19 @@ class TransitionModel:
                 "table": np.maximum(table, 0.0), "goal": goal}
 
     def feasible_batch(self, trajectories: np.ndarray) -> np.ndarray:
-        """(B,) bool: :meth:`check` (with the goal) for B trajectories at once."""
-        v = self.violations_batch(trajectories)
-        return ((v["limits"] <= self.settings.limit_tolerance) & (v["cone"] <= 1e-3)
-                & (v["table"] <= 1e-3) & (v["goal"] <= self.settings.goal_tolerance))
+        """(B,) bool: :meth:`check` (with the goal) for B trajectories at once. The segments'
+        insides are checked only for the trajectories whose waypoints pass (most CEM samples
+        that fail, fail there)."""
+        trajs = np.asarray(trajectories, dtype=np.float64)
+
+        def ok(v: dict[str, np.ndarray]) -> np.ndarray:
+            return ((v["limits"] <= self.settings.limit_tolerance) & (v["cone"] <= 1e-3)
+                    & (v["table"] <= 1e-3) & (v["goal"] <= self.settings.goal_tolerance))
+
+        feasible = ok(self.violations_batch(trajs, inside_segments=False))
+        if feasible.any() and self.settings.check_substeps > 0:
+            feasible[feasible] = ok(self.violations_batch(trajs[feasible]))
+        return feasible
 
     def check(self, trajectory: np.ndarray, check_goal: bool = True) -> tuple[bool, str]:
         """Whether a trajectory satisfies Eq. 14-16 (+ goal tolerance); reason if not."""
@@ -312,22 +323,24 @@ class TransitionModel:
         return qs, np.linalg.norm(goal[None] - p, axis=1)
 
     # ---------------------------------------------------------------- SQP
-    def _kinematics(self, traj: np.ndarray) -> dict[str, np.ndarray]:
+    def _kinematics(self, traj: np.ndarray, midpoints: bool = True) -> dict[str, np.ndarray]:
         """Batched kinematics of all waypoints (M, n): poses, Jacobians, centroid Jacobians,
-        spheres and object-box corners with their Jacobians."""
+        spheres and object-box corners with their Jacobians; with ``midpoints`` also the
+        centroid and its Jacobian at the segment midpoints."""
         poses, jacs = self.kin.frames_batch(traj)
         origins = poses[:, :3, 3]
         cents = np.einsum("mij,j->mi", poses[:, :3, :3], self.centroid_in_gripper) + origins
-        prev = np.vstack([self.problem.q_start[None], traj[:-1]])
-        mposes, mjacs = self.kin.frames_batch(0.5 * (prev + traj))
-        mcents = (np.einsum("mij,j->mi", mposes[:, :3, :3], self.centroid_in_gripper)
-                  + mposes[:, :3, 3])
         out: dict[str, np.ndarray] = {
             "poses": poses, "jacs": jacs, "cents": cents,
             "cjacs": _points_jacobian(jacs, origins, cents[:, None, :])[:, 0],
-            "mid_cents": mcents,
-            "mid_cjacs": _points_jacobian(mjacs, mposes[:, :3, 3], mcents[:, None, :])[:, 0],
         }
+        if midpoints:
+            prev = np.vstack([self.problem.q_start[None], traj[:-1]])
+            mposes, mjacs = self.kin.frames_batch(0.5 * (prev + traj))
+            mcents = (np.einsum("mij,j->mi", mposes[:, :3, :3], self.centroid_in_gripper)
+                      + mposes[:, :3, 3])
+            out["mid_cents"] = mcents
+            out["mid_cjacs"] = _points_jacobian(mjacs, mposes[:, :3, 3], mcents[:, None, :])[:, 0]
         if self.sphere_mask.any():
             c, r, j = self.kin.spheres_batch(traj)
             out["sph_c"] = c[:, self.sphere_mask]
@@ -344,11 +357,16 @@ class TransitionModel:
         """(values (m, c), gradients (m, c, n)) of all inequality constraints per waypoint,
         in centimetres: [cone, cone at the midpoint of the segment ending at the waypoint,
         spheres..., corners...]. The midpoint column's gradient is with respect to either end
-        of its segment (each end moves the midpoint by half its step)."""
+        of its segment (each end moves the midpoint by half its step); without the midpoints'
+        kinematics it holds +inf (satisfied) and a zero gradient."""
         s = self.settings
         vals, grads = [], []
-        for cents, cjacs, scale in ((kinem["cents"], kinem["cjacs"], 1.0),
-                                    (kinem["mid_cents"], kinem["mid_cjacs"], 0.5)):
+        for key, scale in (("", 1.0), ("mid_", 0.5)):
+            if key + "cents" not in kinem:
+                vals.append(np.full((len(kinem["cents"]), 1), np.inf))
+                grads.append(np.zeros_like(kinem["cjacs"][:, :1, :]))
+                continue
+            cents, cjacs = kinem[key + "cents"], kinem[key + "cjacs"]
             sd = np.asarray(self.problem.cone.signed_distance(cents), dtype=np.float64)
             gd = np.asarray(self.problem.cone.gradient(cents), dtype=np.float64)
             vals.append((-(sd + s.cone_margin))[:, None])
@@ -384,7 +402,7 @@ class TransitionModel:
         inv2 = 1.0 / POSITION_SCALE**2
         goal = self.problem.goal_position_in_world
         p0 = self.start_centroid
-        kinem = self._kinematics(traj)
+        kinem = self._kinematics(traj, midpoints=bool(active[:, 1].any()))
         cents, cjacs = kinem["cents"], kinem["cjacs"]
         frac = np.arange(1, m + 1, dtype=np.float64)[:, None] / m
         targets = p0[None] + frac * (goal - p0)[None]
@@ -479,12 +497,13 @@ class TransitionModel:
         # Active-set pruning: a table constraint (one sphere or box corner, at all waypoints)
         # enters the QP once it comes within activation_distance anywhere along the current
         # trajectory; if a solve violates a left-out constraint, the close ones are added and
-        # SLSQP restarts from the result (at most ``max_rounds`` solves). The cone constraints
-        # (waypoints and segment midpoints) are always in.
+        # SLSQP restarts from the result (at most ``max_rounds`` solves). The cone at the
+        # waypoints is always in; at the segment midpoints it is handled like the table (in
+        # from the start where it comes close, else added once a solve violates it).
         thr = s.activation_distance / POSITION_SCALE
         vals0, _ = self._constraint_values(self._kinematics(x0.reshape(m, n)))
         active = np.broadcast_to((vals0 < thr).any(axis=0), vals0.shape).copy()
-        active[:, :2] = True
+        active[:, 0] = True
         x = x0
         res: Any = None
         nit = 0
