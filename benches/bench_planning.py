@@ -35,9 +35,11 @@ OBJECT_POSE = (0.66, -0.25, 0.3)
 GOAL = np.array([0.62, -0.45, 0.05])
 
 
-def build_scene(object_name: str = "003_cracker_box", stride: int = 8,
+def build_scene(object_name: str = "003_cracker_box", stride: int | None = None,
                 resolution: float = 0.01, verbose: bool = True) -> dict:
-    """Return dict(wc, cloud, gp, grasp, problem, timings)."""
+    """Return dict(wc, cloud, gp, grasp, problem, timings). ``stride``: the cost's pixel
+    stride; ``None`` picks it as the pipeline does (:func:`recon.planning.cost.beam_stride`,
+    default settings, the object's distance after the lift)."""
     from recon.gpis import GPIS
     from recon.perception import segment_object
     from recon.planning import TransitionProblem, plan_grasp
@@ -77,6 +79,15 @@ def build_scene(object_name: str = "003_cracker_box", stride: int = 8,
     if not res.success:
         raise RuntimeError(f"grasp execution failed: {res.reason}")
     intr = wc.camera_intrinsics
+    if stride is None:
+        from recon.planning.cost import CostSettings, beam_stride
+
+        world_from_object = (wc.kin.gripper_pose(wc.measured_q())
+                             @ np.linalg.inv(res.world_from_gripper_at_grasp))
+        centre = world_from_object[:3, :3] @ mesh.vertices.mean(axis=0) + world_from_object[:3, 3]
+        stride = beam_stride(CostSettings(), intr.fx, float(mesh.area), len(mesh.vertices),
+                             float(np.linalg.norm(centre - wc.world_from_camera[:3, 3])))
+    log(f"cost beam: every {stride}th pixel")
     camera = Camera(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, stride=stride,
                     near=intr.near, far=intr.far)
     problem = TransitionProblem(
