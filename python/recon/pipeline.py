@@ -646,13 +646,10 @@ def stage_artifacts(run: RunState) -> None:
                          trajectory="trajectory.json")
     plan = d["plan"]
     trajectory = {
-        "frame_of_ply_files": "ycb", "joint_names": list(run.robot.kinematics.joint_names),
-        "grasp_trajectory": d["grasp_plan"].trajectory, "transition_trajectory": plan.trajectory,
-        "q_grasp": d["grasp"].q_grasp, "planner": run.planner,
+        "frame_of_ply_files": "ycb", **_plans_record(run),
         "planner_history": [{k: v for k, v in e.items() if k != "elites"}  # in the recording
                             for e in plan.history],
-        "planner_timings": plan.timings, "gripper_from_ycb_true": d["gripper_from_ycb_true"],
-        "icp": fused.icp,
+        "gripper_from_ycb_true": d["gripper_from_ycb_true"], "icp": fused.icp,
     }
     (out / "trajectory.json").write_text(json.dumps(jsonable(trajectory), indent=1))
     for name in save_frames([d["frame0"], *d["frames"]], out, run.config.output):
@@ -756,24 +753,31 @@ def run_pipeline(
     return jsonable(run.metrics)  # type: ignore[no-any-return]
 
 
+def _plans_record(run: RunState) -> dict[str, Any]:
+    """The plans a run has made so far (joint radians), for ``trajectory.json``."""
+    d = run.data
+    record: dict[str, Any] = {"planner": run.planner}
+    if run.robot is not None:
+        record["joint_names"] = list(run.robot.kinematics.joint_names)
+    record["grasp_trajectory"] = d["grasp_plan"].trajectory
+    if "grasp" in d:
+        record["q_grasp"] = d["grasp"].q_grasp
+    if "plan" in d:
+        record.update(transition_trajectory=d["plan"].trajectory,
+                      planner_timings=d["plan"].timings)
+    return record
+
+
 def _save_plans_of_failed_run(run: RunState) -> None:
     """``trajectory.json`` of a run that failed after planning: the plans it had made (joint
     radians) and why it failed, so a failure can be replayed and diagnosed."""
     d = run.data
     if run.metrics["success"] or "trajectory" in run.artifacts or "grasp_plan" not in d:
         return
-    record: dict[str, Any] = {"failed": True, "failure_reason": run.metrics["failure_reason"],
-                              "planner": run.planner,
-                              "grasp_trajectory": d["grasp_plan"].trajectory}
-    if run.robot is not None:
-        record["joint_names"] = list(run.robot.kinematics.joint_names)
-    if "grasp" in d:
-        record["q_grasp"] = d["grasp"].q_grasp
+    record = {"failed": True, "failure_reason": run.metrics["failure_reason"],
+              **_plans_record(run)}
     if "frame_lifted" in d:
         record["q_lifted"] = d["frame_lifted"].q
-    if "plan" in d:
-        record.update(transition_trajectory=d["plan"].trajectory,
-                      planner_timings=d["plan"].timings)
     try:
         write_json_atomic(run.out / "trajectory.json", jsonable(record))
     except (OSError, TypeError, ValueError) as exc:  # diagnostics must not hide the result

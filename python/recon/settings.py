@@ -48,6 +48,14 @@ def check_non_negative(obj: Any, *names: str) -> None:
             raise _fail(name, f"must be >= 0, got {value!r}")
 
 
+def check_integer(obj: Any, *names: str) -> None:
+    """Raise ValueError unless every named field of ``obj`` is an integer (not a bool)."""
+    for name in names:
+        value = getattr(obj, name)
+        if isinstance(value, bool) or int(value) != value:
+            raise _fail(name, f"must be an integer, got {value!r}")
+
+
 def check_fraction(obj: Any, name: str, *, open_low: bool = True) -> None:
     """Raise ValueError unless field ``name`` lies in (0, 1] (or [0, 1) if not ``open_low``)."""
     value = getattr(obj, name)

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from recon.settings import check_non_negative, check_positive
+from recon.settings import check_integer, check_non_negative, check_positive
 from recon.spatial import cross3
 
 from .base import (
@@ -115,9 +115,7 @@ class TransitionSettings:
         check_non_negative(self, "p_t", "w_goal_rotation", "w_path_rotation", "w_smooth",
                            "table_margin", "limit_tolerance", "activation_distance",
                            "check_substeps")
-        if int(self.check_substeps) != self.check_substeps:
-            raise ValueError(f"invalid setting `transition.check_substeps`: must be an integer, "
-                             f"got {self.check_substeps!r}")
+        check_integer(self, "check_substeps")
 
 
 @dataclass
