@@ -264,6 +264,11 @@ def test_cone_is_checked_inside_segments_not_only_at_waypoints(scene, problem):
     waypoints_only = TransitionModel(problem, TransitionSettings(check_substeps=0))
     assert waypoints_only.violations(found)["cone"] <= 1e-3
     assert not model.feasible_batch(found[None])[0]
+    for bad in (traj, np.zeros((1, len(traj), 6)), np.zeros((1, 0, 7)),
+                np.where(np.arange(traj.size).reshape(traj.shape) == 3, np.nan, traj)[None]):
+        for fn in (model.densify, model.violations_batch, model.feasible_batch):
+            with pytest.raises(ValueError, match="`trajectories`"):
+                fn(bad)
     with pytest.raises(ValueError, match="check_substeps"):
         TransitionSettings(check_substeps=-1)
     with pytest.raises(ValueError, match="check_substeps"):

@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from recon.settings import check_integer, check_non_negative, check_positive
 from recon.spatial import cross3
+from recon.validation import as_array, invalid
 
 from .base import (
     POSITION_SCALE,
@@ -213,11 +214,18 @@ class TransitionModel:
         v = self.violations_batch(np.asarray(trajectory, dtype=np.float64)[None])
         return {k: float(a[0]) for k, a in v.items()}
 
+    def _trajectories(self, trajectories: Any) -> np.ndarray:
+        """(B, M, n) float64, finite, M >= 1; else a ValueError naming ``trajectories``."""
+        trajs = as_array(trajectories, "trajectories", (None, None, self.n))
+        if trajs.shape[1] < 1:
+            raise invalid("trajectories", f"needs at least one waypoint, got {trajs.shape}")
+        return trajs
+
     def densify(self, trajectories: np.ndarray) -> np.ndarray:
         """(B, M (k + 1), n) configurations the arm passes through: for each segment (the one
         from ``q_start`` included) ``k = check_substeps`` evenly spaced interior configurations
         of its linear joint interpolation, then its end waypoint."""
-        trajs = np.asarray(trajectories, dtype=np.float64)
+        trajs = self._trajectories(trajectories)
         k = int(self.settings.check_substeps)
         if k == 0:
             return trajs
@@ -233,7 +241,7 @@ class TransitionModel:
         """:meth:`violations` of B trajectories (B, M, n) at once; values (B,). The cone and
         the table are checked at the waypoints and, with ``inside_segments``, inside the
         segments (:meth:`densify`)."""
-        trajs = np.asarray(trajectories, dtype=np.float64)
+        trajs = self._trajectories(trajectories)
         b, _, n = trajs.shape
         lim = np.maximum(np.max(self.kin.lower - trajs, axis=(1, 2)),
                          np.max(trajs - self.kin.upper, axis=(1, 2)))
