@@ -213,6 +213,8 @@ def test_two_node_cluster_retries_a_killed_worker_and_loses_nothing(tmp_path):
 
 BAD_ADDRESS = """
 import json, socket, sys, time
+import ray  # imported before the clock starts: the bound is on failing to connect, not on a
+            # first import that compiles Ray's bytecode (slow on a fresh install, as in CI)
 from recon.cli import main
 closed = socket.socket(); closed.bind(("127.0.0.1", 0)); port = closed.getsockname()[1]
 closed.close()                         # nothing listens here
