@@ -188,3 +188,28 @@ def test_the_hand_model_is_the_links_after_the_last_arm_joint_and_catches_finger
         box_only = away_from_gripper(points, kin.gripper_mesh(finger_position=jaws), 0.005)
         assert box_only.mean() > 0.2  # the box model leaves much of the hand outside
         assert not away_from_gripper(points, hand, 0.005).any()
+
+
+def test_error_scale_scales_the_sensor_noise_with_the_calibration_errors():
+    """``world.error_scale`` multiplies the sensor's random noise too: against the noise-free
+    render of the same scene, the depth residual's variance above the scale-0 floor (the
+    disparity quantisation, which stays) grows as the scale squared."""
+    from recon.raycast import Camera
+    from recon.sim.adapters import SimWorld
+
+    var, drawn = {}, {}
+    for x in (0.0, 1.0, 2.0):
+        with SimWorld("003_cracker_box", 1, WorldSettings(error_scale=x)) as world:
+            wc, ws = world.workcell, world._workcell_scene()
+            measured = wc.capture(colour=False).depth
+            exact = ws.scene.render(Camera.from_intrinsics(wc.camera_intrinsics),
+                                    wc.world_from_camera, ws.true_poses()).depth
+            both = np.isfinite(measured) & np.isfinite(exact)
+            r = measured[both] - exact[both]
+            r = r[np.abs(r) < 0.03]  # drop flying pixels at edges (their own draw)
+            assert r.size > 50_000
+            var[x], drawn[x] = float(r.var()), world.truth.drawn_errors
+    assert [drawn[x]["sensor_axial_sigma_scale"] for x in var] == [0.0, 1.0, 2.0]
+    assert drawn[0.0]["camera_error_mm"] == 0.0 and drawn[2.0]["camera_error_mm"] > 0.0
+    assert var[0.0] < 0.5 * var[1.0]
+    assert (var[2.0] - var[0.0]) / (var[1.0] - var[0.0]) == pytest.approx(4.0, rel=0.2)

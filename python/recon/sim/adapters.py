@@ -331,7 +331,14 @@ class SimWorld:
         cam = Camera.from_intrinsics(wc.camera_intrinsics)
         if s.value("depth_source") == "sensor":
             model = sensor if sensor is not None else SensorModel()
-            model = dataclasses.replace(model, seed=int(model.seed) * 1_000_003 + seed)
+            # the world's error scale scales the sensor's random noise with the other errors
+            model = dataclasses.replace(
+                model, seed=int(model.seed) * 1_000_003 + seed,
+                axial_sigma_scale=model.axial_sigma_scale * s.error_scale,
+                lateral_sigma_scale=model.lateral_sigma_scale * s.error_scale)
+            self.truth.drawn_errors.update(
+                sensor_axial_sigma_scale=model.axial_sigma_scale,
+                sensor_lateral_sigma_scale=model.lateral_sigma_scale)
             count = iter(range(10**9))
             wc.depth_renderer = lambda: model.capture(
                 ws.scene, cam, wc.world_from_camera, ws.true_poses(), frame=next(count)).depth

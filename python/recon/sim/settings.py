@@ -4,7 +4,7 @@ Two presets: ``ideal`` (exact calibration and encoders, the object held rigidly:
 and ``realistic`` (a calibration error of the camera drawn per seed, encoder offsets drawn per
 seed plus read noise, the object held by a friction-limited grasp that can slip). Every knob is
 its own setting (``None`` = the preset's value), so one error source can be swept alone, and
-``error_scale`` multiplies all of them at once.
+``error_scale`` multiplies all of them at once, together with the depth sensor's random noise.
 """
 
 from __future__ import annotations
@@ -45,7 +45,10 @@ class WorldSettings:
     gui : bool, open PyBullet's GUI instead of running headless
     depth_noise : bool, seeded Kinect-like axial noise on every depth frame
     error_scale : float
-        Multiplies every calibration and encoder sigma (0 = exact, 2 = twice the preset's).
+        Multiplies every calibration and encoder sigma and the structured-light sensor's axial
+        and lateral noise (``sensor.axial_sigma_scale``, ``sensor.lateral_sigma_scale``):
+        0 = exact calibration and encoders and a noise-free sensor (its quantisation, shadows,
+        dropouts and edge pixels stay), 2 = twice the preset's errors.
     camera_translation_sigma : float or None, metres per axis of the believed camera position
     camera_rotation_sigma_deg : float or None, degrees per axis of the believed orientation
     encoder_offset_sigma : float or None, radians: a fixed offset per joint, drawn per seed
