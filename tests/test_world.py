@@ -213,3 +213,39 @@ def test_error_scale_scales_the_sensor_noise_with_the_calibration_errors():
     assert drawn[0.0]["camera_error_mm"] == 0.0 and drawn[2.0]["camera_error_mm"] > 0.0
     assert var[0.0] < 0.5 * var[1.0]
     assert (var[2.0] - var[0.0]) / (var[1.0] - var[0.0]) == pytest.approx(4.0, rel=0.2)
+
+
+def test_decimated_robot_meshes_draw_the_robot_the_full_meshes_draw():
+    """The realistic world renders decimated robot meshes (``max_faces=5000``) for the sensor
+    and the self-filter: in the first view they cover the full meshes' robot pixels (before the
+    vertices were merged ahead of decimation, only half of them), and where both see the robot
+    the depth agrees to the decimation's error."""
+    from recon.raycast import Camera
+    from recon.sim import Workcell
+    from recon.sim.scene import WorkcellScene
+
+    with Workcell("003_cracker_box", seed=0) as wc:
+        cam = Camera.from_intrinsics(wc.camera_intrinsics)
+        full, fine = WorkcellScene(wc, max_faces=None), WorkcellScene(wc, max_faces=5000)
+        try:
+            poses = full.true_poses()
+            a = full.scene.render(cam, wc.world_from_camera, poses)
+            b = fine.scene.render(cam, wc.world_from_camera, poses)
+        finally:
+            full.close()
+            fine.close()
+    robot_a, robot_b = np.isin(a.instance, full.robot), np.isin(b.instance, fine.robot)
+    assert robot_a.sum() > 20_000
+
+    def iou(x: np.ndarray, y: np.ndarray) -> float:
+        return float((x & y).sum() / (x | y).sum())
+
+    # measured: 0.951 over the robot (old decimation: 0.479); the misses are slits in the
+    # pedestal, an open mesh (8k boundary edges) behind the work space; 0.995 without it
+    assert iou(robot_a, robot_b) > 0.93
+    pedestal = [i for i, n in enumerate(full.scene.names) if "PEDESTAL" in n]
+    assert len(pedestal) == 1
+    assert iou(robot_a & ~np.isin(a.instance, pedestal),
+               robot_b & ~np.isin(b.instance, pedestal)) > 0.98
+    both = robot_a & robot_b
+    assert np.median(np.abs(a.depth[both] - b.depth[both])) < 1e-3

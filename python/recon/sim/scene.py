@@ -39,7 +39,9 @@ def load_visual_mesh(path: str | Path, max_faces: int | None = None) -> trimesh.
         Decimate with ``fast-simplification`` to at most about this many faces (``None``: keep).
     """
     path = Path(path)
-    key = hashlib.sha1(f"{path.resolve()}:{path.stat().st_mtime_ns}:{max_faces}".encode())
+    # "merged": decimated meshes since the vertices are merged first (older caches were not)
+    key = hashlib.sha1(
+        f"{path.resolve()}:{path.stat().st_mtime_ns}:{max_faces}:merged".encode())
     cached = cache_dir() / "sensor_meshes" / f"{path.stem}-{key.hexdigest()[:12]}.npz"
     if cached.is_file():
         data = np.load(cached)
@@ -49,6 +51,12 @@ def load_visual_mesh(path: str | Path, max_faces: int | None = None) -> trimesh.
     if max_faces is not None and len(faces) > max_faces:
         import fast_simplification
 
+        # A DAE mesh loads with its vertices split by normal: a soup of disconnected patches,
+        # which edge collapse tears apart (the decimated robot had holes the sensor saw
+        # through: robot-pixel IoU 0.48 against the full meshes in the first view, 0.95 merged,
+        # the rest slits in the open pedestal mesh). Merge by position first.
+        mesh.merge_vertices(merge_tex=True, merge_norm=True)
+        vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
         vertices, faces = fast_simplification.simplify(
             vertices, faces, target_reduction=1.0 - max_faces / len(faces))
     cached.parent.mkdir(parents=True, exist_ok=True)
@@ -82,8 +90,9 @@ class WorkcellScene:
     workcell : recon.sim.Workcell
     max_faces : int or None
         Decimate robot meshes above this many faces (``None``: the visual meshes as PyBullet
-        draws them, 428k faces; 5000 gives 137k faces and renders ~3x faster; its depth error
-        against the full meshes has not been measured yet).
+        draws them, 428k faces; 5000 gives 137k faces and renders ~3x faster; in the
+        workcell's first view its robot pixels match the full meshes' with IoU 0.95, 0.995
+        without the pedestal, an open mesh that decimation slits, behind the work space).
 
     Attributes
     ----------
