@@ -439,3 +439,33 @@ def test_the_table_plane_stays_fixed_in_the_camera_frame_when_the_camera_pose_ch
     assert not np.allclose(moved.signed_distance(transform_points(w_c1, in_camera)),
                            plane.signed_distance(transform_points(w_c1, in_camera)))
     assert _table(run) is plane
+
+
+def test_a_run_keeps_blas_on_one_thread_and_restores_the_callers_setting(fake_setup, tmp_path):
+    """Every stage runs with BLAS on one thread (as in a sweep's workers), whatever the
+    caller's setting, which is restored after the run."""
+    from fakes import FakeWorld
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from recon.config import apply_overrides
+    from recon.pipeline import STAGES, replace_stage
+
+    def blas_threads() -> list[int]:
+        return [d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"]
+
+    seen: list[int] = []
+
+    def spy(run):
+        seen.extend(blas_threads())
+        _grasp_plan_stub(run)
+
+    config = apply_overrides(load_config(), ["evaluation.n_samples=5000",
+                                             "meshing.poisson_depth=7"])
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = blas_threads()
+        metrics = run_pipeline(config, "003_cracker_box", "fake-recon", 0, tmp_path,
+                               world_factory=lambda o, s, c: FakeWorld(0.0, fake_setup[1]),
+                               stages=replace_stage(STAGES, "grasp_plan", spy))
+        assert blas_threads() == before
+    assert metrics["success"], metrics["failure_reason"]
+    assert seen and set(seen) == {1} and max(before) == 2

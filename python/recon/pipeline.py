@@ -714,7 +714,24 @@ def run_pipeline(
         The content of ``out_dir/metrics.json``: object, planner, seed, success,
         failure_reason, failed_stage, the metrics of recon.evaluate (mm), entropy_planned,
         n_frames, timings_s (per stage, seconds), and diagnostics.
+
+    Notes
+    -----
+    BLAS runs on one thread for the whole run, as in a sweep's workers: every matrix product
+    here is skinny ((n, 3) points by (3, 3)), where a multi-threaded OpenBLAS spent 10x the
+    work in thread hand-offs on a busy machine (a realistic run's fusion took 21 s instead of
+    11 s), and a run's numbers do not depend on whether ``recon run`` or a worker ran it.
     """
+    from recon.planning.base import blas_single_thread
+
+    with blas_single_thread():
+        return _run(config, object_name, planner, seed, out_dir, world_factory, stages,
+                    progress)
+
+
+def _run(config: Config, object_name: str, planner: str, seed: int, out_dir: str | Path,
+         world_factory: WorldFactory | None, stages: tuple[tuple[str, Stage], ...],
+         progress: Callable[[str, float], None] | None) -> dict[str, Any]:
     run = RunState(config, object_name, planner, int(seed), Path(out_dir),
                    world_factory or _sim_world)
     run.out.mkdir(parents=True, exist_ok=True)
