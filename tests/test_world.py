@@ -249,3 +249,38 @@ def test_decimated_robot_meshes_draw_the_robot_the_full_meshes_draw():
                robot_b & ~np.isin(b.instance, pedestal)) > 0.98
     both = robot_a & robot_b
     assert np.median(np.abs(a.depth[both] - b.depth[both])) < 1e-3
+
+
+def test_realistic_colour_frames_come_from_the_scene_renderer_with_the_simulators_masks(
+        monkeypatch):
+    """The sensor world draws its colour frames with the ray caster (no TinyRenderer pass):
+    the object's pixels are those of TinyRenderer's segmentation of the same state, in the
+    object's colour, and the robot's agree up to the decimated meshes."""
+    import pybullet as p
+
+    from recon.sim.adapters import SimWorld
+    from recon.sim.workcell import _object_colour
+
+    with SimWorld("003_cracker_box", 0, WorldSettings(preset="realistic")) as world:
+        wc = world.workcell
+        tiny, calls = p.getCameraImage, []
+        monkeypatch.setattr(p, "getCameraImage", lambda *a, **k: calls.append(1) or tiny(*a, **k))
+        frame = wc.capture()
+        assert calls == []  # no TinyRenderer pass
+        intr = wc.camera_intrinsics
+        seg = np.asarray(tiny(
+            intr.width, intr.height, viewMatrix=wc._view, projectionMatrix=wc._proj,
+            renderer=p.ER_TINY_RENDERER, shadow=0, physicsClientId=wc.client_id)[4]
+        ).reshape(intr.height, intr.width)
+    assert frame.rgb.shape == (intr.height, intr.width, 3) and frame.rgb.dtype == np.uint8
+
+    def iou(a: np.ndarray, b: np.ndarray) -> float:
+        return float((a & b).sum() / (a | b).sum())
+
+    assert iou(frame.object_mask_true, seg == wc.object_id) > 0.98
+    assert iou(frame.robot_mask, seg == wc.robot_id) > 0.9
+    pixels = frame.rgb[frame.object_mask_true].astype(np.float64)
+    colour = np.asarray(_object_colour("003_cracker_box")) * 255
+    # shaded between 35 % and 100 % of the object's colour: the same hue
+    ratio = pixels / np.maximum(colour, 1.0)
+    assert np.all(ratio[:, colour > 50] > 0.3) and np.all(ratio[:, colour > 50] < 1.01)

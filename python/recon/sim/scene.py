@@ -12,7 +12,7 @@ joint angles (believed encoder readings, for the self-filter) in a private kinem
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +82,11 @@ def _shape_mesh(shape: tuple[Any, ...], max_faces: int | None) -> trimesh.Trimes
     return None
 
 
+#: TinyRenderer's light direction in the workcell (``Workcell.capture``), unit
+_LIGHT_IN_WORLD = np.array([0.6, -0.2, 1.0]) / np.linalg.norm([0.6, -0.2, 1.0])
+_BACKGROUND = (1.0, 1.0, 1.0)  # as TinyRenderer's
+
+
 class WorkcellScene:
     """Sensor scene of a workcell: one instance per robot visual shape, then table, object.
 
@@ -106,7 +111,7 @@ class WorkcellScene:
 
     def __init__(self, workcell: Any, max_faces: int | None = 5000) -> None:
         cid, robot_id = workcell.client_id, workcell.robot_id
-        meshes, names, links, local = [], [], [], []
+        meshes, names, links, local, colours = [], [], [], [], []
         for shape in p.getVisualShapeData(robot_id, physicsClientId=cid):
             mesh = _shape_mesh(shape, max_faces)
             if mesh is None or len(mesh.faces) == 0:
@@ -115,11 +120,14 @@ class WorkcellScene:
             # The visual frame is given in the URDF link frame (checked against TinyRenderer).
             link_from_visual = _pose(shape[5], shape[6])
             meshes.append(mesh)
+            colours.append(shape[7][:3])
             names.append(f"robot:{link}:{Path(shape[4].decode()).stem or shape[2]}")
             links.append(link)
             local.append(link_from_visual)
         self.robot = np.arange(len(meshes), dtype=np.int64)
         table = p.getVisualShapeData(workcell.table_id, physicsClientId=cid)[0]
+        #: (k, 3) the simulator's colour of every instance, for :meth:`colour_frame`
+        self.colours = np.array([*colours, table[7][:3], (0.5, 0.5, 0.5)], dtype=np.float64)
         meshes += [trimesh.creation.box(extents=table[3][:3]), workcell.object_mesh_ycb]
         names += ["table", "object"]
         self.table, self.object = len(meshes) - 2, len(meshes) - 1
@@ -177,6 +185,28 @@ class WorkcellScene:
             p.resetJointState(self._fk_robot, self._joint_index[name], float(value),
                               physicsClientId=self._fk_client)
         return self._link_frames(self._fk_client, self._fk_robot)
+
+    def colour_frame(self, camera: Any, world_from_camera: np.ndarray,
+                     object_rgb: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A shaded colour image of the true scene (for the PNG outputs only) and its truth
+        masks: ``(rgb (H, W, 3) uint8, robot_mask, object_mask)``.
+
+        Lambertian shading of the exact render's normals under TinyRenderer's light direction,
+        one flat colour per shape (the simulator's, :attr:`colours`; ``object_rgb`` for the
+        object), so the realistic world needs no TinyRenderer pass for its colour frames.
+        """
+        r = self.scene.render(camera, world_from_camera, self.true_poses())
+        base = self.colours.copy()
+        base[self.object] = np.asarray(object_rgb, dtype=np.float64)[:3]
+        light = np.asarray(world_from_camera)[:3, :3].T @ _LIGHT_IN_WORLD
+        hit = r.instance >= 0
+        # the normal faces the camera; the light is above: shade by how much it faces the light
+        shade = 0.35 + 0.65 * np.clip(np.nan_to_num(r.normal) @ light, 0.0, 1.0)
+        rgb = np.full((*r.depth.shape, 3), _BACKGROUND, dtype=np.float64)
+        rgb[hit] = base[r.instance[hit]] * shade[hit, None]
+        robot_mask = np.isin(r.instance, self.robot)
+        return (np.clip(rgb * 255.0, 0, 255).astype(np.uint8), robot_mask,
+                r.instance == self.object)
 
     def close(self) -> None:
         """Disconnect the private kinematics client."""

@@ -558,18 +558,24 @@ class Workcell:
     #: optional ``() -> (H, W) depth`` of the current true state (a sensor model); replaces
     #: TinyRenderer's depth and ``depth_noise`` when set
     depth_renderer: Any = None
+    #: optional ``() -> (rgb, robot_mask, object_mask)`` of the current true state; replaces
+    #: TinyRenderer for the colour frames of a world with a ``depth_renderer``
+    colour_renderer: Any = None
 
     def capture(self, colour: bool = True) -> Frame:
         """Render one RGB-D frame from the fixed camera (see :class:`Frame`).
 
         TinyRenderer draws the colour image and the segmentation (and the depth unless a
-        ``depth_renderer`` is set). With a ``depth_renderer`` and ``colour=False`` it is
-        skipped: the frame has depth only (``rgb``, ``robot_mask`` and ``object_mask_true``
+        ``depth_renderer`` is set; with a ``colour_renderer`` too, that draws the colour and
+        the masks instead). With a ``depth_renderer`` and ``colour=False`` no colour is
+        drawn: the frame has depth only (``rgb``, ``robot_mask`` and ``object_mask_true``
         are None), for the frames nothing looks at in colour.
         """
         intr = self.camera_intrinsics
         rgb = robot_mask = object_mask = None
-        if colour or self.depth_renderer is None:
+        if colour and self.depth_renderer is not None and self.colour_renderer is not None:
+            rgb, robot_mask, object_mask = self.colour_renderer()
+        elif colour or self.depth_renderer is None:
             _, _, rgba, zbuf, seg = p.getCameraImage(
                 intr.width,
                 intr.height,
