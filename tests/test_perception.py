@@ -271,3 +271,47 @@ def test_the_in_hand_table_cut_follows_the_frames_table_noise():
     for bad in (np.array([0.001, np.nan] * 40), np.zeros((40, 2))):
         with pytest.raises(ValueError, match="`height`"):
             table_cut(bad, s)
+
+
+def test_the_box_window_holds_every_pixel_that_sees_the_box_and_the_window_filters_agree():
+    """``gripper_box_window``: every point inside the in-hand box, at random poses in front of
+    the camera, projects into the window; and the pipeline's usable pixels computed on the
+    window alone are exactly the whole image's inside it (random depth with steps, random
+    robot masks)."""
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    from recon.perception import PerceptionSettings, gripper_box_window
+    from recon.pipeline import _usable_pixels
+
+    rng = np.random.default_rng(7)
+    s = PerceptionSettings()
+    intr = SimpleNamespace(fx=525.0, fy=525.0, cx=319.5, cy=239.5)
+    lo = np.asarray(s.gripper_box_centre) - np.asarray(s.gripper_box_half_extents)
+    hi = np.asarray(s.gripper_box_centre) + np.asarray(s.gripper_box_half_extents)
+    for _ in range(50):
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+        pose[:3, 3] = rng.uniform([-0.5, -0.4, 0.8], [0.5, 0.4, 1.6])
+        rows, cols = gripper_box_window(intr, pose, (480, 640), s)
+        pts = transform_points(pose, rng.uniform(lo, hi, (2000, 3)))
+        u = np.rint(intr.fx * pts[:, 0] / pts[:, 2] + intr.cx)
+        v = np.rint(intr.fy * pts[:, 1] / pts[:, 2] + intr.cy)
+        seen = (u >= 0) & (u < 640) & (v >= 0) & (v < 480)
+        assert np.all((u[seen] >= cols.start) & (u[seen] < cols.stop))
+        assert np.all((v[seen] >= rows.start) & (v[seen] < rows.stop))
+    behind = np.eye(4)
+    behind[2, 3] = 0.1  # the box reaches behind the camera: the whole image
+    assert gripper_box_window(intr, behind, (480, 640), s) == (slice(0, 480), slice(0, 640))
+    for k in range(20):
+        depth = 1.0 + 0.3 * (rng.random((48, 64)) < 0.2) + rng.normal(0, 0.002, (48, 64))
+        depth[rng.random((48, 64)) < 0.05] = np.inf
+        frame = SimpleNamespace(depth=depth, robot_mask=rng.random((48, 64)) < 0.02)
+        r0, c0 = rng.integers(0, 40), rng.integers(0, 56)
+        window = (slice(r0, r0 + rng.integers(1, 48 - r0)),
+                  slice(c0, c0 + rng.integers(1, 64 - c0)))
+        whole = _usable_pixels(frame, s, edges=bool(k % 2))
+        part = _usable_pixels(frame, s, edges=bool(k % 2), window=window)
+        np.testing.assert_array_equal(part[window], whole[window])
+        assert not part.sum() > part[window].sum()

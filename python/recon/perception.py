@@ -33,6 +33,7 @@ __all__ = [
     "euclidean_clusters",
     "fit_plane_ransac",
     "depth_edges",
+    "gripper_box_window",
     "object_pixels_in_hand",
     "object_points_in_hand",
     "table_cut",
@@ -487,6 +488,38 @@ def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
         return valid & (((high - z) > jump * z) | ((z - low) > jump * z))
 
 
+def gripper_box_window(intrinsics: Any, camera_from_gripper: np.ndarray, shape: tuple[int, ...],
+                       settings: PerceptionSettings | None = None) -> tuple[slice, slice]:
+    """The smallest window of pixels ``(rows, cols)`` holding the projection of the in-hand
+    box (``gripper_box_centre +- gripper_box_half_extents``): every pixel whose point can be
+    in the box lies inside, since a box in front of the camera projects into the convex hull
+    of its projected corners. The whole image if a corner is not in front of the camera.
+
+    Parameters
+    ----------
+    intrinsics : object with fx, fy, cx, cy
+    camera_from_gripper : (4, 4) float64, the believed gripper pose in the camera frame
+    shape : (H, W) of the image
+    """
+    from itertools import product
+
+    from recon.spatial import intrinsics_tuple
+
+    s = settings or PerceptionSettings()
+    h, w = int(shape[0]), int(shape[1])
+    corners = np.asarray(s.gripper_box_centre) + np.array(list(product((-1, 1), repeat=3))) \
+        * np.asarray(s.gripper_box_half_extents)
+    c = transform_points(as_array(camera_from_gripper, "camera_from_gripper", (4, 4)), corners)
+    if not (np.all(np.isfinite(c)) and np.all(c[:, 2] > 1e-6)):
+        return slice(0, h), slice(0, w)
+    fx, fy, cx, cy = intrinsics_tuple(intrinsics)
+    u, v = fx * c[:, 0] / c[:, 2] + cx, fy * c[:, 1] / c[:, 2] + cy
+    # pixel (row, col) back-projects through (u, v) = (col, row): one pixel of slack for rounding
+    c0, c1 = int(np.clip(np.floor(u.min()) - 1, 0, w)), int(np.clip(np.ceil(u.max()) + 2, 0, w))
+    r0, r1 = int(np.clip(np.floor(v.min()) - 1, 0, h)), int(np.clip(np.ceil(v.max()) + 2, 0, h))
+    return slice(r0, r1), slice(c0, c1)
+
+
 def object_pixels_in_hand(
     depth: np.ndarray,
     intrinsics: Any,
@@ -508,10 +541,16 @@ def object_pixels_in_hand(
     """
     from recon.spatial import backproject
 
-    valid = np.isfinite(depth) & (depth > 0) & np.asarray(keep, dtype=bool)
+    s = settings or PerceptionSettings()
+    # only the pixels that can see the box are back-projected (the same mask, ~6x cheaper)
+    window = gripper_box_window(intrinsics, np.linalg.inv(np.asarray(world_from_camera))
+                                @ np.linalg.inv(np.asarray(gripper_from_world)),
+                                np.shape(depth), s)
+    valid = np.zeros(np.shape(depth), dtype=bool)
+    valid[window] = (np.isfinite(depth[window]) & (depth[window] > 0)
+                     & np.asarray(keep, dtype=bool)[window])
     rows, cols = np.nonzero(valid)
     points = transform_points(world_from_camera, backproject(depth, intrinsics, valid))
-    s = settings or PerceptionSettings()
     ok = _in_hand(points, transform_points(gripper_from_world, points), table, s)
     mask = np.zeros(np.shape(depth), dtype=bool)
     mask[rows[ok], cols[ok]] = True

@@ -108,28 +108,55 @@ class RunState:
     artifacts: dict[str, str] = field(default_factory=dict)
 
 
-def _usable_pixels(frame: Any, p: Any, edges: bool = True) -> np.ndarray:
+def _usable_pixels(frame: Any, p: Any, edges: bool = True,
+                   window: tuple[slice, slice] | None = None) -> np.ndarray:
     """(H, W) bool: pixels that are neither the robot (its mask dilated by
     ``robot_mask_dilation``) nor, with ``edges``, at a depth discontinuity (flying pixels,
     ``edge_jump``). The first view keeps its edges: a sphere's rim against the table is one,
-    and the segmentation needs the points near the table to find the object resting on it."""
+    and the segmentation needs the points near the table to find the object resting on it.
+
+    With a ``window`` (rows, cols) only the pixels inside it are decided (the rest are False),
+    exactly as on the whole image: the filters run on the window grown by their reach."""
     from scipy.ndimage import binary_dilation
 
     from recon.perception import depth_edges
 
-    robot = np.asarray(frame.robot_mask, dtype=bool)
+    depth, robot = np.asarray(frame.depth), np.asarray(frame.robot_mask, dtype=bool)
+    inner: tuple[slice, slice] = (slice(None), slice(None))
+    if window is not None:
+        reach = max(1, int(p.robot_mask_dilation))  # 3x3 edge test; dilation's L1 reach
+        rows, cols = window
+        r0, c0 = max(rows.start - reach, 0), max(cols.start - reach, 0)
+        grown = (slice(r0, min(rows.stop + reach, depth.shape[0])),
+                 slice(c0, min(cols.stop + reach, depth.shape[1])))
+        depth, robot = depth[grown], robot[grown]
+        inner = (slice(rows.start - r0, rows.stop - r0), slice(cols.start - c0, cols.stop - c0))
     if p.robot_mask_dilation > 0 and robot.any():
         robot = binary_dilation(robot, iterations=p.robot_mask_dilation)
-    usable: np.ndarray = ~robot & ~depth_edges(frame.depth, p.edge_jump if edges else 0.0)
-    return usable
+    usable: np.ndarray = ~robot & ~depth_edges(depth, p.edge_jump if edges else 0.0)
+    if window is None:
+        return usable
+    out = np.zeros(np.shape(frame.depth), dtype=bool)
+    out[window] = usable[inner]
+    return out
 
 
-def _frame_points_in_world(frame: Any, p: Any, edges: bool = True) -> np.ndarray:
-    """The usable pixels of a frame (:func:`_usable_pixels`) as points in the world
-    (believed extrinsics)."""
+def _frame_points_in_world(frame: Any, p: Any, edges: bool = True,
+                           window: tuple[slice, slice] | None = None) -> np.ndarray:
+    """The usable pixels of a frame (:func:`_usable_pixels`, in ``window`` if given) as
+    points in the world (believed extrinsics)."""
     points_in_camera = backproject(frame.depth, frame.intrinsics,
-                                   _usable_pixels(frame, p, edges))
+                                   _usable_pixels(frame, p, edges, window))
     return transform_points(np.asarray(frame.world_from_camera), points_in_camera)
+
+
+def _box_window(frame: Any, gripper_from_world: np.ndarray, p: Any) -> tuple[slice, slice]:
+    """The pixels of ``frame`` that can see the in-hand box at ``gripper_from_world``."""
+    from recon.perception import gripper_box_window
+
+    camera_from_gripper = (np.linalg.inv(np.asarray(frame.world_from_camera))
+                           @ np.linalg.inv(gripper_from_world))
+    return gripper_box_window(frame.intrinsics, camera_from_gripper, np.shape(frame.depth), p)
 
 
 # ------------------------------------------------------------------------------- stages
@@ -340,8 +367,10 @@ def _in_hand_clouds(run: RunState, world_from_object: Sequence[np.ndarray | None
 
     p = run.config.perception
     clouds, centres = [], []
-    views = [(f, _frame_points_in_world(f, p), _table(run, f),
-              np.linalg.inv(np.asarray(f.world_from_gripper))) for f in run.data["frames"]]
+    # (frame, its points in the world or None, table, the pose the box test uses)
+    views: list[tuple[Any, np.ndarray | None, Any, np.ndarray]] = [
+        (f, None, _table(run, f), np.linalg.inv(np.asarray(f.world_from_gripper)))
+        for f in run.data["frames"]]
     if run.config.fusion.use_first_view:
         # last, so that ICP aligns it to the in-hand model (the grasp may have moved the
         # object); its points are segmented already (no table test)
@@ -354,6 +383,9 @@ def _in_hand_clouds(run: RunState, world_from_object: Sequence[np.ndarray | None
                   np.linalg.inv(w_o) if w_o is not None else g_w)
                  for (f, pts, tab, g_w), w_o in zip(views, world_from_object, strict=True)]
     for frame, points_in_world, table_or_none, gripper_from_world in views:
+        if points_in_world is None:  # only the pixels that can see the box
+            points_in_world = _frame_points_in_world(
+                frame, p, window=_box_window(frame, gripper_from_world, p))
         clouds.append(object_points_in_hand(points_in_world, table_or_none,
                                             gripper_from_world, p))
         centres.append(transform_points(
@@ -401,8 +433,9 @@ def _tsdf_inputs(run: RunState) -> tuple[list[Any], list[np.ndarray], list[np.nd
         grippers.append(run.data["world_from_gripper_at_grasp"])
     masks = []
     for frame, world_from_gripper in zip(frames, grippers, strict=True):
+        window = _box_window(frame, np.linalg.inv(world_from_gripper), p)
         masks.append(object_pixels_in_hand(
-            frame.depth, frame.intrinsics, _usable_pixels(frame, p),
+            frame.depth, frame.intrinsics, _usable_pixels(frame, p, window=window),
             np.asarray(frame.world_from_camera),
             _table(run, frame), np.linalg.inv(world_from_gripper), p))
     return frames, grippers, masks
