@@ -8,7 +8,7 @@
 use nalgebra::{Isometry3, Point3, Vector3};
 use rayon::prelude::*;
 
-use crate::camera::Pinhole;
+use crate::camera::{DepthQuads, Pinhole};
 use crate::error::{FusionError, Result};
 
 /// Bytes per voxel: an `f32` TSDF value and an `f32` weight.
@@ -17,6 +17,9 @@ pub const BYTES_PER_VOXEL: u128 = 8;
 /// Largest depth step between neighbouring pixels, in pixel footprints, that integration
 /// accepts as one surface (tan 80 degrees: steeper is grazing or an occlusion edge).
 const MAX_SLOPE: f64 = 5.7;
+
+/// Voxels of a column whose projection is tested against the frame's depth bounds at once.
+const INTEGRATE_CHUNK: usize = 16;
 
 /// Settings of a [`TsdfVolume`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -64,6 +67,72 @@ pub struct Prediction {
     pub points_in_object: Vec<Vector3<f64>>,
     /// Outward unit normals in the object frame (valid where `depth` is finite).
     pub normals_in_object: Vec<Vector3<f64>>,
+}
+
+/// The voxels of one grid column (`p0 + k step`, camera frame) that can project into the
+/// bounding box of a frame's sampleable quads in front of its far limit: each bound is a half
+/// space, linear in `k` once multiplied by `z > 0`, so they cut the column to an interval. The
+/// bounds are loosened (0.01 pixel, 1 um) and the interval widened by a voxel each side, far
+/// beyond the rounding of this arithmetic: the per-voxel tests stay the exact ones.
+struct ColumnCull {
+    fx: f64,
+    fy: f64,
+    cx: f64,
+    cy: f64,
+    /// `u` of a sampleable point is in `[u[0], u[1])`.
+    u: [f64; 2],
+    /// `v` of a sampleable point is in `[v[0], v[1])`.
+    v: [f64; 2],
+    /// Largest camera z of a voxel that can be updated.
+    z_far: f64,
+    nz: usize,
+}
+
+impl ColumnCull {
+    /// Inclusive `k` range of the column starting at `p0` (camera frame) with voxel step
+    /// `step`; `None` if empty.
+    fn range(&self, p0: &Vector3<f64>, step: &Vector3<f64>) -> Option<(usize, usize)> {
+        const PIX: f64 = 0.01;
+        let (mut lo, mut hi) = (0.0f64, (self.nz - 1) as f64);
+        // keep a + b k >= 0
+        let mut keep = |a: f64, b: f64| {
+            if b > 0.0 {
+                lo = lo.max(-a / b);
+            } else if b < 0.0 {
+                hi = hi.min(-a / b);
+            } else if !(a >= 0.0) {
+                hi = f64::NEG_INFINITY;
+            }
+        };
+        // z >= 0 (the exact test is z > 1e-9) and z <= z_far
+        keep(p0.z, step.z);
+        keep(self.z_far + 1e-6 - p0.z, -step.z);
+        // u >= u0 - PIX: fx x + (cx - u0 + PIX) z >= 0; u <= u1 + PIX likewise.
+        let (u0, u1) = (self.u[0] - PIX, self.u[1] + PIX);
+        keep(
+            self.fx * p0.x + (self.cx - u0) * p0.z,
+            self.fx * step.x + (self.cx - u0) * step.z,
+        );
+        keep(
+            -self.fx * p0.x + (u1 - self.cx) * p0.z,
+            -self.fx * step.x + (u1 - self.cx) * step.z,
+        );
+        let (v0, v1) = (self.v[0] - PIX, self.v[1] + PIX);
+        keep(
+            self.fy * p0.y + (self.cy - v0) * p0.z,
+            self.fy * step.y + (self.cy - v0) * step.z,
+        );
+        keep(
+            -self.fy * p0.y + (v1 - self.cy) * p0.z,
+            -self.fy * step.y + (v1 - self.cy) * step.z,
+        );
+        if !(lo <= hi) {
+            return None;
+        }
+        let k_lo = (lo.floor() - 1.0).max(0.0) as usize;
+        let k_hi = ((hi.ceil() + 1.0).min((self.nz - 1) as f64)) as usize;
+        (k_lo <= k_hi).then_some((k_lo, k_hi))
+    }
 }
 
 impl TsdfVolume {
@@ -164,7 +233,8 @@ impl TsdfVolume {
         camera_from_object: &Isometry3<f64>,
     ) -> Result<usize> {
         cam.check_depth(depth, "depth")?;
-        if !depth.par_iter().any(|d| d.is_finite() && *d > 0.0) {
+        let quads = DepthQuads::new(depth, cam, MAX_SLOPE);
+        if !quads.any_valid() {
             return Err(FusionError::invalid(
                 "depth",
                 "no valid pixels (all NaN, inf or <= 0)",
@@ -176,9 +246,24 @@ impl TsdfVolume {
             self.opts.truncation,
             self.opts.max_weight,
         );
+        let Some([u_lo, u_hi, v_lo, v_hi]) = quads.bbox() else {
+            return Ok(0);
+        };
+        // A voxel farther than this behind every depth is left alone (sdf < -trunc).
+        let z_far = quads.max_depth() + trunc;
         let rot = camera_from_object.rotation.to_rotation_matrix();
         let step_k = rot * Vector3::new(0.0, 0.0, v);
         let origin = self.origin;
+        let cull = ColumnCull {
+            fx: cam.fx,
+            fy: cam.fy,
+            cx: cam.cx,
+            cy: cam.cy,
+            u: [u_lo as f64, u_hi as f64 + 1.0],
+            v: [v_lo as f64, v_hi as f64 + 1.0],
+            z_far,
+            nz,
+        };
         let updated = self
             .tsdf
             .par_chunks_mut(ny * nz)
@@ -189,23 +274,44 @@ impl TsdfVolume {
                 for j in 0..ny {
                     let p0 = origin + Vector3::new(i as f64 * v, j as f64 * v, 0.0);
                     let mut pc = camera_from_object * Point3::from(p0);
-                    for k in 0..nz {
-                        if k > 0 {
+                    let Some((k_lo, k_hi)) = cull.range(&pc.coords, &step_k) else {
+                        continue;
+                    };
+                    // The same running sum as over the whole column, so that every voxel's
+                    // camera-frame position is the same to the last bit.
+                    for _ in 0..k_lo {
+                        pc += step_k;
+                    }
+                    let (ts, ws) = (&mut ts[j * nz..(j + 1) * nz], &mut ws[j * nz..(j + 1) * nz]);
+                    let mut start = quads.approx_uvz(&pc.coords);
+                    for k0 in (k_lo..=k_hi).step_by(INTEGRATE_CHUNK) {
+                        let n = INTEGRATE_CHUNK.min(k_hi + 1 - k0);
+                        // Voxels k0..k0+n lie on the segment from here to voxel k0+n.
+                        let end = quads.approx_uvz(&(pc + step_k * n as f64).coords);
+                        let behind = quads.span_behind(&start, &end, trunc);
+                        start = end;
+                        if behind {
+                            for _ in 0..n {
+                                pc += step_k;
+                            }
+                            continue;
+                        }
+                        for k in k0..k0 + n {
+                            let here = pc;
                             pc += step_k;
+                            let Some(d) = quads.sample(&here.coords) else {
+                                continue;
+                            };
+                            let sdf = d - here.z;
+                            if sdf < -trunc {
+                                continue;
+                            }
+                            let f = (sdf / trunc).min(1.0) as f32;
+                            let w = ws[k];
+                            ts[k] = (ts[k] * w + f) / (w + 1.0);
+                            ws[k] = (w + 1.0).min(wmax);
+                            updated += 1;
                         }
-                        let Some(d) = cam.sample_depth(depth, &pc.coords, MAX_SLOPE) else {
-                            continue;
-                        };
-                        let sdf = d - pc.z;
-                        if sdf < -trunc {
-                            continue;
-                        }
-                        let idx = j * nz + k;
-                        let f = (sdf / trunc).min(1.0) as f32;
-                        let w = ws[idx];
-                        ts[idx] = (ts[idx] * w + f) / (w + 1.0);
-                        ws[idx] = (w + 1.0).min(wmax);
-                        updated += 1;
                     }
                 }
                 updated
@@ -430,6 +536,157 @@ mod tests {
             bad_normal * 50 < n,
             "{bad_normal} of {n} normals off by > 25 degrees"
         );
+    }
+
+    /// Deterministic pseudo-random numbers in [0, 1) (splitmix64).
+    pub(crate) struct Rng(pub(crate) u64);
+    impl Rng {
+        pub(crate) fn next(&mut self) -> f64 {
+            self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        }
+        pub(crate) fn range(&mut self, lo: f64, hi: f64) -> f64 {
+            lo + (hi - lo) * self.next()
+        }
+    }
+
+    /// The straightforward integration the fast one must reproduce bit for bit: every voxel
+    /// of every column, `Pinhole::sample_depth` per voxel.
+    fn integrate_reference(
+        vol: &mut TsdfVolume,
+        depth: &[f64],
+        cam: &Pinhole,
+        camera_from_object: &Isometry3<f64>,
+    ) -> usize {
+        let [nx, ny, nz] = vol.dims;
+        let (v, trunc, wmax) = (
+            vol.opts.voxel_size,
+            vol.opts.truncation,
+            vol.opts.max_weight,
+        );
+        let step_k = camera_from_object.rotation.to_rotation_matrix() * Vector3::new(0.0, 0.0, v);
+        let mut updated = 0;
+        for i in 0..nx {
+            for j in 0..ny {
+                let p0 = vol.origin + Vector3::new(i as f64 * v, j as f64 * v, 0.0);
+                let mut pc = camera_from_object * Point3::from(p0);
+                for k in 0..nz {
+                    if k > 0 {
+                        pc += step_k;
+                    }
+                    let Some(d) = cam.sample_depth(depth, &pc.coords, MAX_SLOPE) else {
+                        continue;
+                    };
+                    let sdf = d - pc.z;
+                    if sdf < -trunc {
+                        continue;
+                    }
+                    let idx = vol.index(i, j, k);
+                    let f = (sdf / trunc).min(1.0) as f32;
+                    let w = vol.weight[idx];
+                    vol.tsdf[idx] = (vol.tsdf[idx] * w + f) / (w + 1.0);
+                    vol.weight[idx] = (w + 1.0).min(wmax);
+                    updated += 1;
+                }
+            }
+        }
+        updated
+    }
+
+    /// A random frame: a sphere and a tilted plane behind it, depth noise, dropped pixels
+    /// (scattered and in runs), depth steps and pixels with inf, 0 or negative depth.
+    fn random_frame(rng: &mut Rng, cam: &Pinhole, centre: Vector3<f64>) -> Vec<f64> {
+        let mut depth = sphere_depth(cam, centre, rng.range(0.02, 0.06));
+        let (tilt_u, tilt_v) = (rng.range(-2e-3, 2e-3), rng.range(-2e-3, 2e-3));
+        let (drop, run) = (rng.range(0.0, 0.3), rng.range(0.0, 0.02));
+        let mut dropping = 0;
+        for v in 0..cam.height {
+            for u in 0..cam.width {
+                let d = &mut depth[v * cam.width + u];
+                if !d.is_finite() && rng.next() < 0.7 {
+                    // background plane
+                    *d = centre.z + 0.04 + tilt_u * u as f64 + tilt_v * v as f64;
+                }
+                *d += rng.range(-5e-4, 5e-4);
+                if rng.next() < run {
+                    dropping = (rng.next() * 12.0) as usize;
+                }
+                let x = rng.next();
+                if dropping > 0 || x < drop {
+                    dropping = dropping.saturating_sub(1);
+                    *d = [f64::NAN, f64::INFINITY, 0.0, -0.3][(rng.next() * 4.0) as usize];
+                } else if x < drop + 0.01 {
+                    *d += rng.range(-0.05, 0.05); // a depth step
+                }
+            }
+        }
+        depth
+    }
+
+    #[test]
+    fn fast_integration_is_the_reference_bit_for_bit() {
+        let mut rng = Rng(7);
+        for case in 0..12 {
+            let (w, h) = (
+                [64, 80, 2, 33][case % 4],
+                [48, 60, 2, 1 + case % 3 * 20][case % 4],
+            );
+            let f = rng.range(40.0, 120.0);
+            let cam = Pinhole::new(
+                f,
+                f * rng.range(0.9, 1.1),
+                w as f64 / 2.0 + rng.range(-5.0, 5.0),
+                h as f64 / 2.0 + rng.range(-5.0, 5.0),
+                w,
+                h,
+            )
+            .unwrap();
+            let opts = VolumeOptions {
+                voxel_size: rng.range(0.002, 0.006),
+                truncation: rng.range(0.008, 0.02),
+                max_weight: [64.0, 3.0][case % 2],
+                ..Default::default()
+            };
+            let mut fast =
+                TsdfVolume::new([-0.07, -0.06, -0.05], [0.06, 0.07, 0.08], opts).unwrap();
+            let mut slow = fast.clone();
+            for _ in 0..4 {
+                // The camera 0.1-0.5 m away looking roughly at the volume; sometimes so close
+                // or so far off-axis that part of the volume is behind it or outside the image.
+                let axis = Vector3::new(
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                );
+                let t = Vector3::new(
+                    rng.range(-0.08, 0.08),
+                    rng.range(-0.08, 0.08),
+                    rng.range(0.03, 0.5),
+                );
+                let pose = Isometry3::new(t, axis * rng.range(0.0, 3.0));
+                let depth = random_frame(&mut rng, &cam, Vector3::new(0.0, 0.0, t.z));
+                let a = fast.integrate(&depth, &cam, &pose);
+                if !depth.iter().any(|d| d.is_finite() && *d > 0.0) {
+                    assert!(a.is_err());
+                    continue;
+                }
+                let b = integrate_reference(&mut slow, &depth, &cam, &pose);
+                assert_eq!(a.unwrap(), b, "case {case}: voxels updated");
+            }
+            assert!(
+                fast.n_observed() > 0 || case % 4 >= 2,
+                "case {case}: nothing observed"
+            );
+            for (x, y) in fast.tsdf.iter().zip(&slow.tsdf) {
+                assert_eq!(x.to_bits(), y.to_bits(), "case {case}: tsdf");
+            }
+            for (x, y) in fast.weight.iter().zip(&slow.weight) {
+                assert_eq!(x.to_bits(), y.to_bits(), "case {case}: weight");
+            }
+        }
     }
 
     #[test]
