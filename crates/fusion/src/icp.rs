@@ -22,7 +22,7 @@ use rayon::prelude::*;
 
 use crate::camera::Pinhole;
 use crate::error::{FusionError, Result};
-use crate::volume::{Prediction, TsdfVolume};
+use crate::volume::{Prediction, RayCaster, TsdfVolume};
 
 /// Settings of [`track`].
 #[derive(Debug, Clone, PartialEq)]
@@ -138,7 +138,7 @@ impl Normal {
 }
 
 /// Half-width, in pixels, of the window whose points give an observed normal.
-const NORMAL_RADIUS: isize = 3;
+const NORMAL_RADIUS: isize = 3; // the window tables below assume 7 x 7
 /// Fewest valid window points (the centre included) for a normal.
 const NORMAL_MIN_POINTS: usize = 8;
 
@@ -149,66 +149,170 @@ const NORMAL_MIN_POINTS: usize = 8;
 /// alone turned a structured-light sensor's disparity steps (1.4 mm per pixel at 1 m) into
 /// tilts of 20-40 degrees, and the normal test of the association then rejected nearly all
 /// correspondences.
-fn observed(depth: &[f64], cam: &Pinhole, stride: usize) -> Vec<(Vector3<f64>, Vector3<f64>)> {
-    let rows: Vec<usize> = (0..cam.height).step_by(stride).collect();
+///
+/// Per pixel of the full image (`None`: no point or no normal); a pixel's result does not
+/// depend on the pyramid level, so [`observed`] picks every level's points from one image.
+fn observed_image(depth: &[f64], cam: &Pinhole) -> Vec<Option<(Vector3<f64>, Vector3<f64>)>> {
+    // `cam.ray(u, v)` is `(rx[u], ry[v], 1)`: tables instead of two divisions per lookup.
+    let rx: Vec<f64> = (0..cam.width).map(|u| cam.ray(u as f64, 0.0).x).collect();
+    let ry: Vec<f64> = (0..cam.height).map(|v| cam.ray(0.0, v as f64).y).collect();
+    let (rx, ry) = (&rx, &ry);
     let point = move |u: isize, v: isize| {
         if u < 0 || v < 0 || u >= cam.width as isize || v >= cam.height as isize {
             return None;
         }
         let d = depth[v as usize * cam.width + u as usize];
-        (d.is_finite() && d > 0.0).then(|| cam.ray(u as f64, v as f64) * d)
+        (d.is_finite() && d > 0.0).then(|| Vector3::new(rx[u as usize], ry[v as usize], 1.0) * d)
     };
-    rows.par_iter()
-        .flat_map_iter(|&v| {
-            (0..cam.width).step_by(stride).filter_map(move |u| {
-                let (u, v) = (u as isize, v as isize);
-                let p = point(u, v)?;
-                // A jump over 5 pixel footprints per pixel is an occlusion edge, not a surface.
-                let foot = 5.0 * p.z / cam.fx.min(cam.fy);
-                let (mut sum, mut n) = (Vector3::zeros(), 0usize);
-                let mut window = [Vector3::zeros(); 49];
-                for dv in -NORMAL_RADIUS..=NORMAL_RADIUS {
-                    for du in -NORMAL_RADIUS..=NORMAL_RADIUS {
-                        let Some(q) = point(u + du, v + dv) else {
-                            continue;
-                        };
-                        let pixels = ((du * du + dv * dv) as f64).sqrt();
-                        if (q - p).norm() > (foot * pixels).max(0.005) {
-                            continue;
+    // Distances of the window's pixels from its centre.
+    let mut pixel_dist = [0.0f64; 49];
+    for dv in -NORMAL_RADIUS..=NORMAL_RADIUS {
+        for du in -NORMAL_RADIUS..=NORMAL_RADIUS {
+            pixel_dist[((dv + NORMAL_RADIUS) * 7 + du + NORMAL_RADIUS) as usize] =
+                ((du * du + dv * dv) as f64).sqrt();
+        }
+    }
+    let mut out = vec![None; cam.width * cam.height];
+    out.par_chunks_mut(cam.width)
+        .enumerate()
+        .for_each(|(v, row)| {
+            for (u, o) in row.iter_mut().enumerate() {
+                *o = (|| {
+                    let (u, v) = (u as isize, v as isize);
+                    let p = point(u, v)?;
+                    // A jump over 5 pixel footprints per pixel is an occlusion edge, not a surface.
+                    let foot = 5.0 * p.z / cam.fx.min(cam.fy);
+                    let (mut sum, mut n) = (Vector3::zeros(), 0usize);
+                    let mut window = [Vector3::zeros(); 49];
+                    for dv in -NORMAL_RADIUS..=NORMAL_RADIUS {
+                        for du in -NORMAL_RADIUS..=NORMAL_RADIUS {
+                            let Some(q) = point(u + du, v + dv) else {
+                                continue;
+                            };
+                            let pixels = pixel_dist
+                                [((dv + NORMAL_RADIUS) * 7 + du + NORMAL_RADIUS) as usize];
+                            if (q - p).norm() > (foot * pixels).max(0.005) {
+                                continue;
+                            }
+                            window[n] = q;
+                            sum += q;
+                            n += 1;
                         }
-                        window[n] = q;
-                        sum += q;
-                        n += 1;
                     }
-                }
-                if n < NORMAL_MIN_POINTS {
-                    return None;
-                }
-                let mean = sum / n as f64;
-                let mut cov = Matrix3::zeros();
-                for q in &window[..n] {
-                    let e = q - mean;
-                    cov += e * e.transpose();
-                }
-                let eig = cov.symmetric_eigen();
-                let k = eig.eigenvalues.imin();
-                // a line of points (one row) has no plane
-                let mut sorted = [eig.eigenvalues[0], eig.eigenvalues[1], eig.eigenvalues[2]];
-                sorted.sort_by(f64::total_cmp);
-                if !(sorted[1] > 1.5 * sorted[0]) {
-                    return None;
-                }
-                let nrm: Vector3<f64> = eig.eigenvectors.column(k).into_owned();
-                Some((p, if nrm.dot(&p) > 0.0 { -nrm } else { nrm }))
-            })
+                    if n < NORMAL_MIN_POINTS {
+                        return None;
+                    }
+                    let mean = sum / n as f64;
+                    let mut cov = Matrix3::zeros();
+                    for q in &window[..n] {
+                        let e = q - mean;
+                        cov += e * e.transpose();
+                    }
+                    let eig = cov.symmetric_eigen();
+                    let k = eig.eigenvalues.imin();
+                    // a line of points (one row) has no plane
+                    let mut sorted = [eig.eigenvalues[0], eig.eigenvalues[1], eig.eigenvalues[2]];
+                    sorted.sort_by(f64::total_cmp);
+                    if !(sorted[1] > 1.5 * sorted[0]) {
+                        return None;
+                    }
+                    let nrm: Vector3<f64> = eig.eigenvectors.column(k).into_owned();
+                    Some((p, if nrm.dot(&p) > 0.0 { -nrm } else { nrm }))
+                })();
+            }
+        });
+    out
+}
+
+/// The observed points of every `stride`-th pixel (rows and columns), in row-major order.
+fn observed(
+    all: &[Option<(Vector3<f64>, Vector3<f64>)>],
+    cam: &Pinhole,
+    stride: usize,
+) -> Vec<(Vector3<f64>, Vector3<f64>)> {
+    (0..cam.height)
+        .step_by(stride)
+        .flat_map(|v| {
+            (0..cam.width)
+                .step_by(stride)
+                .filter_map(move |u| all[v * cam.width + u])
         })
         .collect()
+}
+
+/// The model as the association of one pyramid level sees it: the hit (point, normal, object
+/// frame) of a pixel of the level's camera ray cast at the level's predicted pose.
+enum Model<'a> {
+    /// Every pixel ray cast.
+    Full(Prediction),
+    /// The pixels the observed points fall on at the predicted pose (and their 8 neighbours)
+    /// ray cast up front; any other pixel an iterate needs is cast when asked. The same values
+    /// as `Full`, from the ~5 % of the rays that the association can reach.
+    Sparse {
+        caster: RayCaster<'a>,
+        /// Index into `hits` per pixel, `u32::MAX`: not cast up front.
+        slot: Vec<u32>,
+        hits: Vec<Option<(Vector3<f64>, Vector3<f64>)>>,
+    },
+}
+
+impl<'a> Model<'a> {
+    fn sparse(
+        volume: &'a TsdfVolume,
+        pts: &[(Vector3<f64>, Vector3<f64>)],
+        level_cam: &Pinhole,
+        camera_from_object_pred: &Isometry3<f64>,
+        object_from_camera: &Isometry3<f64>,
+    ) -> Self {
+        let (w, h) = (level_cam.width, level_cam.height);
+        if w * h >= u32::MAX as usize {
+            return Model::Full(volume.raycast(level_cam, camera_from_object_pred));
+        }
+        let mut want = vec![false; w * h];
+        for (q, _) in pts {
+            let s = (object_from_camera * Point3::from(*q)).coords;
+            let c = camera_from_object_pred * Point3::from(s);
+            let Some((u, v)) = level_cam.project(&c.coords) else {
+                continue;
+            };
+            for vv in v.saturating_sub(1)..(v + 2).min(h) {
+                for uu in u.saturating_sub(1)..(u + 2).min(w) {
+                    want[vv * w + uu] = true;
+                }
+            }
+        }
+        let pixels: Vec<usize> = (0..w * h).filter(|&i| want[i]).collect();
+        let caster = RayCaster::new(volume, level_cam, camera_from_object_pred);
+        let hits: Vec<_> = pixels
+            .par_iter()
+            .map(|&i| caster.cast(i % w, i / w).map(|(_, p, n)| (p, n)))
+            .collect();
+        let mut slot = vec![u32::MAX; w * h];
+        for (k, &i) in pixels.iter().enumerate() {
+            slot[i] = k as u32;
+        }
+        Model::Sparse { caster, slot, hits }
+    }
+
+    /// The model's (point, normal) at pixel `(u, v)` (index `i`), if its ray hits.
+    #[inline]
+    fn hit(&self, i: usize, u: usize, v: usize) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        match self {
+            Model::Full(pred) => pred.depth[i]
+                .is_finite()
+                .then(|| (pred.points_in_object[i], pred.normals_in_object[i])),
+            Model::Sparse { caster, slot, hits } => match slot[i] {
+                u32::MAX => caster.cast(u, v).map(|(_, p, n)| (p, n)),
+                k => hits[k as usize],
+            },
+        }
+    }
 }
 
 /// One association + linearisation pass.
 fn linearise(
     pts: &[(Vector3<f64>, Vector3<f64>)],
-    pred: &Prediction,
+    pred: &Model,
     level_cam: &Pinhole,
     camera_from_object_pred: &Isometry3<f64>,
     object_from_camera: &Isometry3<f64>,
@@ -226,10 +330,9 @@ fn linearise(
                     return acc;
                 };
                 let i = v * level_cam.width + u;
-                if !pred.depth[i].is_finite() {
+                let Some((p, n)) = pred.hit(i, u, v) else {
                     return acc;
-                }
-                let (p, n) = (pred.points_in_object[i], pred.normals_in_object[i]);
+                };
                 let e = s - p;
                 if !(e.norm() < opts.max_distance)
                     || !(n.dot(&(object_from_camera.rotation * nq)) > opts.min_normal_cos)
@@ -243,8 +346,15 @@ fn linearise(
                     opts.huber_delta / r.abs()
                 };
                 let sxn = s.cross(&n);
-                let j = Vector6::new(sxn.x, sxn.y, sxn.z, n.x, n.y, n.z);
-                acc.h += j * j.transpose() * w;
+                let j = [sxn.x, sxn.y, sxn.z, n.x, n.y, n.z];
+                // The upper triangle of `j j^T w` (mirrored once summed): element (a, b) is
+                // `(j_a j_b) w` either way, so the sums are those of the full product.
+                for a in 0..6 {
+                    for b in a..6 {
+                        acc.h[(a, b)] += j[a] * j[b] * w;
+                    }
+                }
+                let j = Vector6::from(j);
                 acc.g += j * (w * r);
                 acc.n += 1;
                 acc.sse += r * r;
@@ -252,7 +362,13 @@ fn linearise(
             })
         })
         .collect();
-    partial.into_iter().fold(Normal::zero(), Normal::add)
+    let mut sum = partial.into_iter().fold(Normal::zero(), Normal::add);
+    for a in 0..6 {
+        for b in 0..a {
+            sum.h[(a, b)] = sum.h[(b, a)];
+        }
+    }
+    sum
 }
 
 /// Correspondences per parallel work item of [`linearise`].
@@ -269,6 +385,19 @@ pub fn track(
     cam: &Pinhole,
     prior_camera_from_object: &Isometry3<f64>,
     opts: &IcpOptions,
+) -> Result<IcpResult> {
+    track_with(volume, depth, cam, prior_camera_from_object, opts, false)
+}
+
+/// [`track`], ray casting every pixel of every level (`full_raycast`) or only those the
+/// association reaches: the same result either way.
+fn track_with(
+    volume: &TsdfVolume,
+    depth: &[f64],
+    cam: &Pinhole,
+    prior_camera_from_object: &Isometry3<f64>,
+    opts: &IcpOptions,
+    full_raycast: bool,
 ) -> Result<IcpResult> {
     cam.check_depth(depth, "depth")?;
     if opts.iterations.is_empty() || opts.iterations.len() > 6 {
@@ -316,12 +445,17 @@ pub fn track(
     let mut converged = false;
     let levels = opts.iterations.len();
     let mut last = Normal::zero();
+    let all = observed_image(depth, cam);
     for (l, &iters) in opts.iterations.iter().enumerate() {
         let stride = 1usize << (levels - 1 - l);
         let level_cam = cam.subsampled(stride);
-        let pts = observed(depth, cam, stride);
+        let pts = observed(&all, cam, stride);
         let pose_pred = object_from_camera.inverse();
-        let pred = volume.raycast(&level_cam, &pose_pred);
+        let pred = if full_raycast {
+            Model::Full(volume.raycast(&level_cam, &pose_pred))
+        } else {
+            Model::sparse(volume, &pts, &level_cam, &pose_pred, &object_from_camera)
+        };
         let min_n = (opts.min_inliers / (stride * stride)).max(6);
         converged = false;
         for _ in 0..iters {
@@ -608,6 +742,32 @@ mod tests {
             ..IcpOptions::default()
         };
         assert!(track(&vol, &depth, &cam, &prior, &bad).is_err());
+    }
+
+    #[test]
+    fn casting_only_the_reachable_pixels_changes_nothing() {
+        // The sparse model (rays for the pixels the association reaches, the rest cast on
+        // demand) against the full ray cast of every level: the same iterates bit for bit,
+        // from priors near and far (far: the association walks off the pre-cast pixels).
+        let cam = Pinhole::new(260.0, 260.0, 80.0, 60.0, 160, 120).unwrap();
+        let a = Vector3::new(0.05, 0.035, 0.025);
+        let mut vol = TsdfVolume::new([-0.07; 3], [0.07; 3], VolumeOptions::default()).unwrap();
+        for w in [Vector3::new(0.6, 0.6, 0.0), Vector3::new(0.4, 0.8, 0.2)] {
+            let pose = Isometry3::new(Vector3::new(0.0, 0.0, 0.5), w);
+            vol.integrate(&box_depth(&cam, &pose, a), &cam, &pose)
+                .unwrap();
+        }
+        let truth = Isometry3::new(Vector3::new(0.0, 0.0, 0.5), Vector3::new(0.55, 0.65, 0.1));
+        let depth = box_depth(&cam, &truth, a);
+        for (t, r) in [(0.005, 0.05), (0.015, 0.15), (0.0, 0.0)] {
+            let delta = Isometry3::new(Vector3::new(t, -t, 0.5 * t), Vector3::new(r, -0.5 * r, r));
+            let prior = truth * delta;
+            let opts = IcpOptions::default();
+            let sparse = track_with(&vol, &depth, &cam, &prior, &opts, false).unwrap();
+            let full = track_with(&vol, &depth, &cam, &prior, &opts, true).unwrap();
+            assert!(full.iterations > 0);
+            assert_eq!(sparse, full, "prior {t} m, {r} rad");
+        }
     }
 
     #[test]

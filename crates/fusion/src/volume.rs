@@ -69,6 +69,18 @@ pub struct Prediction {
     pub normals_in_object: Vec<Vector3<f64>>,
 }
 
+/// `round(x)` (half away from zero, as `f64::round`) as an index if it is in `0..n`, without
+/// libm's `round` call: `round(x)` is in `0..n` exactly when `-0.5 < x < n - 0.5`.
+#[inline]
+fn round_index(x: f64, n: usize) -> Option<usize> {
+    if !(x > -0.5 && x < n as f64 - 0.5) {
+        return None;
+    }
+    let t = x as i64; // toward zero: 0 on (-0.5, 0)
+                      // `x - t` is exact; ties go up, away from zero (x >= 0 here when the fraction is >= 0.5).
+    Some(t as usize + usize::from(x - t as f64 >= 0.5))
+}
+
 /// The voxels of one grid column (`p0 + k step`, camera frame) that can project into the
 /// bounding box of a frame's sampleable quads in front of its far limit: each bound is a half
 /// space, linear in `k` once multiplied by `z > 0`, so they cut the column to an interval. The
@@ -330,11 +342,7 @@ impl TsdfVolume {
     fn nearest(&self, g: &Vector3<f64>) -> Option<f32> {
         let mut c = [0usize; 3];
         for a in 0..3 {
-            let x = g[a].round();
-            if !(x >= 0.0 && x < self.dims[a] as f64) {
-                return None;
-            }
-            c[a] = x as usize;
+            c[a] = round_index(g[a], self.dims[a])?;
         }
         let idx = self.index(c[0], c[1], c[2]);
         (self.weight[idx] > 0.0).then(|| self.tsdf[idx])
@@ -348,24 +356,35 @@ impl TsdfVolume {
         let mut c = [0usize; 3];
         let mut f = [0.0f64; 3];
         for a in 0..3 {
-            let x = g[a].floor();
-            if !(x >= 0.0 && x + 1.0 < self.dims[a] as f64) {
+            // `floor(x) >= 0 && floor(x) + 1 < n` is `0 <= x < n - 1` (NaN fails); for x >= 0
+            // truncation is the floor and `x - floor(x)` is exact. libm's floor is a call.
+            let x = g[a];
+            if !(x >= 0.0 && x < (self.dims[a] - 1) as f64) {
                 return None;
             }
-            c[a] = x as usize;
-            f[a] = g[a] - x;
+            c[a] = x as i64 as usize;
+            f[a] = x - c[a] as f64;
         }
+        // The corners in the order (di, dj, dk) = 000, 001, ..., 111, each weight the product
+        // x-factor * y-factor * z-factor: the arithmetic of the plain triple loop.
+        let base = self.index(c[0], c[1], c[2]);
+        let (si, sj) = (self.dims[1] * self.dims[2], self.dims[2]);
+        let (ts, ws) = (
+            &self.tsdf[base..base + si + sj + 2],
+            &self.weight[base..base + si + sj + 2],
+        );
+        let fx = [1.0 - f[0], f[0]];
+        let fy = [1.0 - f[1], f[1]];
+        let fz = [1.0 - f[2], f[2]];
         let (mut acc, mut sum) = (0.0, 0.0);
         for corner in 0..8 {
             let (di, dj, dk) = (corner >> 2 & 1, corner >> 1 & 1, corner & 1);
-            let idx = self.index(c[0] + di, c[1] + dj, c[2] + dk);
-            if !(self.weight[idx] > 0.0) {
+            let idx = di * si + dj * sj + dk;
+            if !(ws[idx] > 0.0) {
                 continue;
             }
-            let w = (if di == 1 { f[0] } else { 1.0 - f[0] })
-                * (if dj == 1 { f[1] } else { 1.0 - f[1] })
-                * (if dk == 1 { f[2] } else { 1.0 - f[2] });
-            acc += w * self.tsdf[idx] as f64;
+            let w = fx[di] * fy[dj] * fz[dk];
+            acc += w * ts[idx] as f64;
             sum += w;
         }
         (sum >= 0.5).then(|| acc / sum)
@@ -443,11 +462,7 @@ impl TsdfVolume {
 
     /// Predict the model's depth and normals in `cam` seen from `camera_from_object`.
     pub fn raycast(&self, cam: &Pinhole, camera_from_object: &Isometry3<f64>) -> Prediction {
-        let object_from_camera = camera_from_object.inverse();
-        let inv_v = 1.0 / self.opts.voxel_size;
-        // Camera centre in grid coordinates; rays are parameterised by z-depth.
-        let o = (object_from_camera.translation.vector - self.origin) * inv_v;
-        let rot = object_from_camera.rotation;
+        let caster = RayCaster::new(self, cam, camera_from_object);
         let n = cam.width * cam.height;
         let mut depth = vec![f64::INFINITY; n];
         let mut points = vec![Vector3::zeros(); n];
@@ -459,17 +474,11 @@ impl TsdfVolume {
             .enumerate()
             .for_each(|(r, ((dr, pr), nr))| {
                 for u in 0..cam.width {
-                    let ray = cam.ray(u as f64, r as f64);
-                    let d = rot * ray * inv_v; // grid units per metre of z-depth
-                    let Some((t, g)) = self.march(&o, &d, d.norm()) else {
-                        continue;
-                    };
-                    let Some(nrm) = self.normal(&g) else {
-                        continue;
-                    };
-                    dr[u] = t;
-                    pr[u] = self.origin + g * self.opts.voxel_size;
-                    nr[u] = nrm;
+                    if let Some((t, p, nrm)) = caster.cast(u, r) {
+                        dr[u] = t;
+                        pr[u] = p;
+                        nr[u] = nrm;
+                    }
                 }
             });
         Prediction {
@@ -477,6 +486,48 @@ impl TsdfVolume {
             points_in_object: points,
             normals_in_object: normals,
         }
+    }
+}
+
+/// Ray casting of one volume into one camera, pixel by pixel: [`RayCaster::cast`] of a pixel is
+/// what [`TsdfVolume::raycast`] puts there, so a caller that needs a few pixels (ICP's
+/// association) can cast only those.
+pub(crate) struct RayCaster<'a> {
+    vol: &'a TsdfVolume,
+    cam: Pinhole,
+    /// Camera centre in grid coordinates.
+    o: Vector3<f64>,
+    rot: nalgebra::UnitQuaternion<f64>,
+    inv_v: f64,
+}
+
+impl<'a> RayCaster<'a> {
+    pub(crate) fn new(
+        vol: &'a TsdfVolume,
+        cam: &Pinhole,
+        camera_from_object: &Isometry3<f64>,
+    ) -> Self {
+        let object_from_camera = camera_from_object.inverse();
+        let inv_v = 1.0 / vol.opts.voxel_size;
+        RayCaster {
+            vol,
+            cam: *cam,
+            o: (object_from_camera.translation.vector - vol.origin) * inv_v,
+            rot: object_from_camera.rotation,
+            inv_v,
+        }
+    }
+
+    /// `(z-depth, point in object, outward normal in object)` of pixel `(u, v)`, if its ray
+    /// hits the model.
+    #[inline]
+    pub(crate) fn cast(&self, u: usize, v: usize) -> Option<(f64, Vector3<f64>, Vector3<f64>)> {
+        let ray = self.cam.ray(u as f64, v as f64);
+        // Rays are parameterised by z-depth.
+        let d = self.rot * ray * self.inv_v; // grid units per metre of z-depth
+        let (t, g) = self.vol.march(&self.o, &d, d.norm())?;
+        let nrm = self.vol.normal(&g)?;
+        Some((t, self.vol.origin + g * self.vol.opts.voxel_size, nrm))
     }
 }
 
@@ -686,6 +737,94 @@ mod tests {
             for (x, y) in fast.weight.iter().zip(&slow.weight) {
                 assert_eq!(x.to_bits(), y.to_bits(), "case {case}: weight");
             }
+        }
+    }
+
+    #[test]
+    fn fast_rounding_is_libm_rounding() {
+        let mut rng = Rng(11);
+        let n = 57;
+        let special = [
+            -0.5,
+            -0.49999999999999994,
+            -0.0,
+            0.0,
+            0.49999999999999994,
+            0.5,
+            1.5,
+            2.5,
+            55.5,
+            56.49999999999999,
+            56.5,
+            57.0,
+            1e300,
+            -1e300,
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            0.5000000000000001,
+            -0.5000000000000001,
+        ];
+        let xs = special
+            .into_iter()
+            .chain((0..100_000).map(|_| rng.range(-3.0, 60.0)));
+        for x in xs {
+            let r = x.round();
+            let want = (r >= 0.0 && r < n as f64).then_some(r as usize);
+            assert_eq!(round_index(x, n), want, "round {x}");
+        }
+        let vol = TsdfVolume::new([0.0; 3], [0.01, 0.02, 0.03], VolumeOptions::default()).unwrap();
+        let mut vol = vol;
+        for (i, t) in vol.tsdf.iter_mut().enumerate() {
+            *t = (i as f32 * 0.37).sin();
+        }
+        for (i, w) in vol.weight.iter_mut().enumerate() {
+            *w = if i % 7 == 3 {
+                0.0
+            } else {
+                1.0 + (i % 5) as f32
+            };
+        }
+        for _ in 0..100_000 {
+            let g = Vector3::new(
+                rng.range(-1.0, 8.0),
+                rng.range(-1.0, 13.0),
+                rng.range(-1.0, 18.0),
+            );
+            let g = if rng.next() < 0.1 {
+                g.map(f64::round)
+            } else {
+                g
+            };
+            // reference: libm floor
+            let mut c = [0usize; 3];
+            let mut f = [0.0; 3];
+            let mut inside = true;
+            for a in 0..3 {
+                let x = g[a].floor();
+                inside &= x >= 0.0 && x + 1.0 < vol.dims[a] as f64;
+                c[a] = x.max(0.0) as usize;
+                f[a] = g[a] - x;
+            }
+            let want = inside.then(|| {
+                let (mut acc, mut sum) = (0.0, 0.0);
+                for corner in 0..8 {
+                    let (di, dj, dk) = (corner >> 2 & 1, corner >> 1 & 1, corner & 1);
+                    let idx = vol.index(c[0] + di, c[1] + dj, c[2] + dk);
+                    if vol.weight[idx] > 0.0 {
+                        let w = (if di == 1 { f[0] } else { 1.0 - f[0] })
+                            * (if dj == 1 { f[1] } else { 1.0 - f[1] })
+                            * (if dk == 1 { f[2] } else { 1.0 - f[2] });
+                        acc += w * vol.tsdf[idx] as f64;
+                        sum += w;
+                    }
+                }
+                (sum >= 0.5).then(|| acc / sum)
+            });
+            assert_eq!(
+                vol.trilinear(&g).map(f64::to_bits),
+                want.flatten().map(f64::to_bits)
+            );
         }
     }
 
