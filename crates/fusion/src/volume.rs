@@ -428,6 +428,9 @@ impl TsdfVolume {
         }
         // Step lengths in voxels, converted to `t`.
         let trunc_vox = self.opts.truncation / self.opts.voxel_size;
+        // The step in unobserved and in free space (value 1): `0.8 * 1.0` is 0.8, so both are
+        // this one quotient, computed once per ray instead of once per step.
+        let free_step = (0.8 * trunc_vox).max(0.5) / dist_per_t;
         let mut t = t0;
         let mut prev: Option<(f64, f32)> = None;
         while t <= t1 {
@@ -437,7 +440,7 @@ impl TsdfVolume {
                     // Unobserved: any surface ahead has an observed band at least one
                     // truncation deep in front of it, so a step of 0.8 truncation cannot skip it.
                     prev = None;
-                    t += (0.8 * trunc_vox).max(0.5) / dist_per_t;
+                    t += free_step;
                 }
                 Some(val) if val <= 0.0 => {
                     let (tp, vp) = prev?; // entered behind a surface: back face, no hit
@@ -452,8 +455,11 @@ impl TsdfVolume {
                 }
                 Some(val) => {
                     prev = Some((t, val));
-                    let step = (0.8 * val as f64 * trunc_vox).max(0.5);
-                    t += step / dist_per_t;
+                    t += if val == 1.0 {
+                        free_step
+                    } else {
+                        (0.8 * val as f64 * trunc_vox).max(0.5) / dist_per_t
+                    };
                 }
             }
         }
