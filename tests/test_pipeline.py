@@ -469,3 +469,31 @@ def test_a_run_keeps_blas_on_one_thread_and_restores_the_callers_setting(fake_se
         assert blas_threads() == before
     assert metrics["success"], metrics["failure_reason"]
     assert seen and set(seen) == {1} and max(before) == 2
+
+
+def test_a_segmented_object_too_large_to_be_one_is_a_typed_failure(tmp_path):
+    """A first view whose object cluster is a 1 m bar lying on the table (the segmentation
+    merged the object with its surroundings) fails the segmentation stage by name, before the
+    GPIS stage is given a metre-sized cloud; a 20 cm box on the same table passes."""
+    from recon.config import apply_overrides
+    from recon.pipeline import RunState, StageFailure, stage_segmentation
+
+    rng = np.random.default_rng(3)
+    table = np.column_stack([rng.uniform(0.2, 1.4, 20000), rng.uniform(-0.8, 0.8, 20000),
+                             np.zeros(20000)])
+
+    def scene(length: float) -> np.ndarray:
+        bar = np.column_stack([rng.uniform(0.5, 0.5 + length, 4000),
+                               rng.uniform(0.0, 0.05, 4000), rng.uniform(0.0, 0.08, 4000)])
+        return np.vstack([table, bar])
+
+    config = apply_overrides(load_config(), [])
+    for length, fails in ((1.0, True), (0.2, False)):
+        run = RunState(config, "003_cracker_box", "direct", 0, tmp_path)
+        run.data["points0_in_world"] = scene(length)
+        if fails:
+            with pytest.raises(StageFailure, match="perception.max_object_extent"):
+                stage_segmentation(run)
+        else:
+            stage_segmentation(run)
+            assert 0.19 < np.ptp(run.data["object_points_in_world"][:, 0]) < 0.21

@@ -78,6 +78,11 @@ class PerceptionSettings:
         the jaw tips, +z).
     robot_mask_dilation : int
         Pixels dilated around the robot mask before dropping them (mask edges are mixed).
+    max_object_extent : float, metres
+        A segmented object whose bounding-box diagonal is longer is a typed failure of the
+        segmentation (merged with its surroundings, e.g. under a large calibration error),
+        not a GPIS over a metre-sized cloud (which took over 10 minutes at error scale 4).
+        The paper's and the generalisation set's objects span 0.08-0.35 m.
     edge_jump : float
         In the in-hand frames, pixels whose depth differs from one of their 8 neighbours' by
         more than this share of their own depth are dropped before anything else
@@ -99,11 +104,12 @@ class PerceptionSettings:
     gripper_box_half_extents: tuple[float, float, float] = (0.16, 0.16, 0.20)
     gripper_box_centre: tuple[float, float, float] = (0.0, 0.0, 0.08)
     robot_mask_dilation: int = 2
+    max_object_extent: float = 0.5
     edge_jump: float = 0.02
 
     def __post_init__(self) -> None:
         check_positive(self, "plane_threshold", "max_height", "cluster_tolerance",
-                       "min_cluster_size")
+                       "min_cluster_size", "max_object_extent")
         check_non_negative(self, "support_tolerance", "merge_distance", "robot_mask_dilation",
                            "edge_jump", "table_noise_k", "table_band")
 

@@ -186,6 +186,11 @@ def stage_segmentation(run: RunState) -> None:
     run.metrics["n_segmented_points"] = int(len(points))
     if len(points) < s.min_cluster_size:
         raise StageFailure(f"only {len(points)} object points segmented")
+    extent = float(np.linalg.norm(np.ptp(points, axis=0)))
+    if extent > s.max_object_extent:
+        raise StageFailure(
+            f"the segmented object spans {extent:.2f} m (> perception.max_object_extent = "
+            f"{s.max_object_extent} m): merged with its surroundings")
     run.data["object_points_in_world"] = points
     # The support plane as measured (believed frame): the camera is static, so it holds for
     # every later frame, whereas the nominal table box is off by the calibration error (a
