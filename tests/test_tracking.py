@@ -295,3 +295,36 @@ def _open3d_mesh(o3d, depths, poses, truncation) -> trimesh.Trimesh:
         vbg.integrate(blocks, img, intr, ext, 1.0, 3.0, truncation / VOXEL)
     m = vbg.extract_triangle_mesh(weight_threshold=1.0).to_legacy()
     return trimesh.Trimesh(np.asarray(m.vertices), np.asarray(m.triangles))
+
+
+def _quantised(depth: np.ndarray, fb: float = 300.0 * 0.075, step: float = 0.125) -> np.ndarray:
+    """Depth through a structured-light sensor's disparity quantisation (focal x baseline
+    ``fb`` in px m, 1/8-pixel steps): exact otherwise, so only the terraces remain."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        disparity = np.round(fb / depth / step) * step
+        return np.where(np.isfinite(depth) & (disparity > 0), fb / disparity, np.inf)
+
+
+def test_depth_smoothing_keeps_a_plane_removes_terraces_and_fills_nothing():
+    """``smooth_depth`` (the tracker's opt-in pre-filter, ``depth_smoothing_px``): a plane stays
+    the plane away from its border and holes, a quantised plane's terraces shrink to under a
+    third, invalid pixels stay invalid and none is created; 0 is the identity."""
+    from recon.tracking import smooth_depth
+
+    # the filter itself: a plane stays a plane inside, terraces go, nothing is filled in
+    rows, cols = np.mgrid[0:60, 0:80]
+    plane = 0.9 + 0.002 * cols + 0.001 * rows
+    plane[20:25, 30:35] = np.nan
+    smooth = smooth_depth(plane, 2.0)
+    inner = np.zeros_like(plane, dtype=bool)
+    inner[6:-6, 6:-6] = True
+    inner[14:31, 24:41] = False  # near the hole the support is one-sided
+    assert np.abs(smooth - plane)[inner].max() < 1e-9
+    assert np.array_equal(np.isnan(smooth), np.isnan(plane))
+    terraced = _quantised(plane)
+    raw, filtered = (terraced - plane)[inner], (smooth_depth(terraced, 2.0) - plane)[inner]
+    assert filtered.std() < 0.3 * raw.std()
+    assert smooth_depth(plane, 0.0) is not None and np.array_equal(
+        smooth_depth(plane, 0.0), plane, equal_nan=True)
+    with pytest.raises(ValueError, match="sigma_px"):
+        smooth_depth(plane, -1.0)

@@ -460,7 +460,8 @@ def _tsdf_fusion(run: RunState) -> None:
     if track:
         res = track_and_fuse(volume, [f.depth for f in frames], frames[0].intrinsics,
                              [f.world_from_camera for f in frames], grippers, grippers[0],
-                             masks, t.icp(), t.max_lost_frames, t.no_overlap)
+                             masks, t.icp(), t.max_lost_frames, t.no_overlap,
+                             t.depth_smoothing_px)
         if res.failure:
             why = ", ".join(f"{f.index}: {f.reason}" for f in res.frames if f.status == "skipped")
             raise StageFailure(f"tracking_lost at frame {res.lost_at_frame} (skipped {why})")

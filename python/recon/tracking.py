@@ -50,6 +50,7 @@ __all__ = [
     "TSDFVolume",
     "TrackingResult",
     "add_error",
+    "smooth_depth",
     "track_and_fuse",
 ]
 
@@ -72,6 +73,38 @@ def _depth(depth: ArrayLike, mask: ArrayLike | None, name: str = "depth") -> NDA
     return d
 
 
+def smooth_depth(depth: ArrayLike, sigma_px: float) -> NDArray[np.float64]:
+    """Depth smoothed by a normalised Gaussian convolution over its valid pixels.
+
+    The tracker's depth pre-filter (KinectFusion filters its depth bilaterally before ICP for
+    the same reason): a structured-light sensor quantises disparity, so a slanted face comes
+    out as terraces that stay put in the camera while the object moves; frame-to-model ICP
+    then locks onto the terraces and the estimate lags the motion. Only valid pixels (finite,
+    > 0) are averaged and kept; none is filled, and a pixel with less than 30 % of the
+    kernel's weight on valid neighbours becomes invalid (NaN).
+
+    Parameters
+    ----------
+    depth : (h, w) float, metres (``inf``/``NaN``/<= 0 invalid, e.g. outside the object)
+    sigma_px : float >= 0, the Gaussian's sigma in pixels; 0 returns the depth unchanged
+    """
+    from scipy.ndimage import gaussian_filter
+
+    d = _array(depth, "depth", np.float64, (None, None))
+    if not (np.isfinite(sigma_px) and sigma_px >= 0):
+        raise ValueError(f"invalid argument `sigma_px`: must be a finite number >= 0, "
+                         f"got {sigma_px!r}")
+    if sigma_px == 0:
+        return d
+    valid = np.isfinite(d) & (d > 0)
+    num = gaussian_filter(np.where(valid, d, 0.0), sigma_px, truncate=2.5)
+    den = gaussian_filter(valid.astype(np.float64), sigma_px, truncate=2.5)
+    out = np.full(d.shape, np.nan)
+    keep = valid & (den > 0.3)
+    out[keep] = num[keep] / den[keep]
+    return out
+
+
 @dataclass(frozen=True)
 class TrackingSettings:
     """The TSDF model and the frame-to-model ICP of in-hand tracking (config ``[tracking]``).
@@ -86,6 +119,13 @@ class TrackingSettings:
     no_overlap : {"kinematics", "skip"}, a frame ICP finds too few correspondences for (see
         :func:`track_and_fuse`)
     min_weight : float, marching cubes keeps voxels observed at least this much
+    depth_smoothing_px : float >= 0
+        Sigma (pixels) of :func:`smooth_depth` on every frame the tracker registers and fuses
+        into its model (0: off, the default). The point cloud that Poisson meshes is not
+        smoothed. Opt-in while it is measured: at 2 px it removed the drift of the cracker
+        box carried by the direct planner at error scale 0 (ADD mean 25.5 -> 0.3 mm, 4.8 ->
+        0.3 mm), but on synthetic quantised frames of the box it raised the maximum ADD in
+        some poses (0.9 -> 9.8 mm in the worst).
     icp_iterations, icp_max_distance, icp_huber_delta, icp_min_inliers, icp_max_rms,
     icp_min_normal_cos, icp_tolerance, icp_prior_rotation_sigma, icp_prior_translation_sigma :
         see :class:`ICPSettings`
@@ -99,6 +139,7 @@ class TrackingSettings:
     max_lost_frames: int = 3
     no_overlap: str = "kinematics"
     min_weight: float = 1.0
+    depth_smoothing_px: float = 0.0
     icp_iterations: tuple[int, ...] = (10, 6, 4)
     icp_max_distance: float = 0.02
     icp_huber_delta: float = 0.002
@@ -114,7 +155,7 @@ class TrackingSettings:
                        "max_lost_frames", "icp_max_distance", "icp_huber_delta",
                        "icp_min_inliers", "icp_max_rms", "icp_prior_rotation_sigma",
                        "icp_prior_translation_sigma")
-        check_non_negative(self, "margin", "min_weight")
+        check_non_negative(self, "margin", "min_weight", "depth_smoothing_px")
         check_choice(self, "no_overlap", ("kinematics", "skip"))
 
     def icp(self) -> ICPSettings:
@@ -454,7 +495,8 @@ def track_and_fuse(volume: TSDFVolume, depths: Sequence[ArrayLike], intrinsics: 
                    world_from_object_initial: ArrayLike,
                    masks: Sequence[ArrayLike | None] | None = None,
                    settings: ICPSettings | None = None,
-                   max_lost_frames: int = 3, no_overlap: str = "skip") -> TrackingResult:
+                   max_lost_frames: int = 3, no_overlap: str = "skip",
+                   depth_smoothing_px: float = 0.0) -> TrackingResult:
     """Track the in-hand object frame by frame against its own model and fuse each frame.
 
     If ``volume`` is empty, frame 0 is fused at ``world_from_object_initial`` (the believed
@@ -486,6 +528,9 @@ def track_and_fuse(volume: TSDFVolume, depths: Sequence[ArrayLike], intrinsics: 
         yet (a small first model, a turn to an unseen side): skip it, or fuse it at the
         kinematic prediction (status ``"predicted"``; it neither fails nor counts towards
         ``max_lost_frames``), which is what the motion prior would return without data.
+    depth_smoothing_px : float >= 0
+        Smooth every (masked) frame with :func:`smooth_depth` before it is registered and
+        fused (0: off).
 
     Returns
     -------
@@ -509,7 +554,7 @@ def track_and_fuse(volume: TSDFVolume, depths: Sequence[ArrayLike], intrinsics: 
     result = TrackingResult(w_o, np.linalg.inv(w_c) @ w_o, frames, volume)
     for t in range(n):
         mask = None if masks is None else masks[t]
-        depth = _depth(depths[t], mask, f"depths[{t}]")
+        depth = smooth_depth(_depth(depths[t], mask, f"depths[{t}]"), depth_smoothing_px)
         if t > 0:
             w_o[t] = w_g[t] @ np.linalg.inv(w_g[last]) @ w_o[last]
         status = _track_one(volume, depth, intrinsics, w_c[t], w_o, t, settings)
