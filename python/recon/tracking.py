@@ -122,10 +122,12 @@ class TrackingSettings:
     depth_smoothing_px : float >= 0
         Sigma (pixels) of :func:`smooth_depth` on every frame the tracker registers and fuses
         into its model (0: off, the default). The point cloud that Poisson meshes is not
-        smoothed. Opt-in while it is measured: at 2 px it removed the drift of the cracker
-        box carried by the direct planner at error scale 0 (ADD mean 25.5 -> 0.3 mm, 4.8 ->
-        0.3 mm), but on synthetic quantised frames of the box it raised the maximum ADD in
-        some poses (0.9 -> 9.8 mm in the worst).
+        smoothed. Off by default, measured at 2 px: it removes the drift of a box carried
+        by the direct planner (cracker, ADD mean 25.5 -> 0.3 mm and 4.8 -> 0.3 mm at error
+        scale 0, 1.34 -> 0.36 mm at scale 1), but where the object turns it makes tracking
+        worse (recon-aware cracker 1.67 -> 4.22 mm, recon-aware mustard 0.17 -> 3.75 mm,
+        rotate-180 apple 0.66 -> 5.68 mm), as on synthetic quantised frames (max ADD
+        0.9 -> 9.8 mm in the worst pose).
     icp_iterations, icp_max_distance, icp_huber_delta, icp_min_inliers, icp_max_rms,
     icp_min_normal_cos, icp_tolerance, icp_prior_rotation_sigma, icp_prior_translation_sigma :
         see :class:`ICPSettings`
