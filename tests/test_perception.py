@@ -315,3 +315,29 @@ def test_the_box_window_holds_every_pixel_that_sees_the_box_and_the_window_filte
         part = _usable_pixels(frame, s, edges=bool(k % 2), window=window)
         np.testing.assert_array_equal(part[window], whole[window])
         assert not part.sum() > part[window].sum()
+
+
+def test_a_table_noisier_than_the_plane_threshold_is_cut_at_its_measured_noise():
+    """A first view whose table is measured +-8 mm thick (twice the realistic sensor noise):
+    its tail above the 5 mm plane threshold is one table-sized cluster, which the segmentation
+    recognises by its size (``max_object_extent``) and replaces by cutting at the table's
+    measured noise (``first_view_noise_k`` robust sigmas): the 8 cm box on it comes out, its
+    base lost only up to that cut. Without the retry the table-sized cluster is returned."""
+    from recon.perception import PerceptionSettings
+
+    rng = np.random.default_rng(5)
+    n = 150000
+    table = np.column_stack([rng.uniform(0.3, 1.3, n), rng.uniform(-0.6, 0.6, n),
+                             rng.normal(0.0, 0.008, n)])
+    g = np.stack(np.meshgrid(np.linspace(0.7, 0.78, 40), np.linspace(-0.04, 0.04, 40),
+                             np.linspace(0.0, 0.08, 40), indexing="ij"), -1).reshape(-1, 3)
+    box = g[(np.abs(g - [0.74, 0.0, 0.04]) > [0.039, 0.039, 0.039]).any(axis=1)]  # its shell
+    pts = np.vstack([table, box + rng.normal(0.0, 0.002, box.shape)])
+    seg = segment_object(pts, PerceptionSettings(), seed=0)
+    extent = np.ptp(seg.object_points, axis=0)
+    assert np.all(extent[:2] < 0.11) and 0.03 < extent[2] < 0.09, extent
+    assert seg.object_points[:, 2].min() > 0.01  # cut above the table's noise
+    raw = segment_object(pts, PerceptionSettings(first_view_noise_k=0.0), seed=0)
+    assert np.linalg.norm(np.ptp(raw.object_points, axis=0)) > 0.5
+    with pytest.raises(ValueError, match="first_view_noise_k"):
+        PerceptionSettings(first_view_noise_k=-1.0)

@@ -80,9 +80,16 @@ class PerceptionSettings:
         Pixels dilated around the robot mask before dropping them (mask edges are mixed).
     max_object_extent : float, metres
         A segmented object whose bounding-box diagonal is longer is a typed failure of the
-        segmentation (merged with its surroundings, e.g. under a large calibration error),
-        not a GPIS over a metre-sized cloud (which took over 10 minutes at error scale 4).
-        The paper's and the generalisation set's objects span 0.08-0.35 m.
+        segmentation (merged with its surroundings), not a GPIS over a metre-sized cloud
+        (which took over 10 minutes at error scale 4). The paper's and the generalisation
+        set's objects span 0.08-0.35 m.
+    first_view_noise_k : float
+        When the cluster found is longer than ``max_object_extent`` because the measured table
+        is thicker than ``plane_threshold`` (a noisy sensor: at twice the realistic sensor
+        noise every first view's table tail above 5 mm formed a 1.6 m cluster), the height
+        threshold rises to this many robust standard deviations of the table's measured
+        heights above their median (:func:`table_cut`'s rule) and the object is segmented
+        again; a cluster still too long is then the failure (0 disables the retry).
     edge_jump : float
         In the in-hand frames, pixels whose depth differs from one of their 8 neighbours' by
         more than this share of their own depth are dropped before anything else
@@ -105,13 +112,14 @@ class PerceptionSettings:
     gripper_box_centre: tuple[float, float, float] = (0.0, 0.0, 0.08)
     robot_mask_dilation: int = 2
     max_object_extent: float = 0.5
+    first_view_noise_k: float = 3.0
     edge_jump: float = 0.02
 
     def __post_init__(self) -> None:
         check_positive(self, "plane_threshold", "max_height", "cluster_tolerance",
                        "min_cluster_size", "max_object_extent")
         check_non_negative(self, "support_tolerance", "merge_distance", "robot_mask_dilation",
-                           "edge_jump", "table_noise_k", "table_band")
+                           "edge_jump", "table_noise_k", "table_band", "first_view_noise_k")
 
 
 @dataclass
@@ -365,15 +373,33 @@ def segment_object(
                              normal_hint=np.asarray(up, float))
     height = plane.signed_distance(points)
     lo = s.plane_threshold if s.min_height is None else float(s.min_height)
+    chosen, clusters = _object_cluster(points, plane, height, lo, s, work_area_centre, seed)
+    if (s.first_view_noise_k > 0
+            and np.linalg.norm(np.ptp(points[chosen], axis=0)) > s.max_object_extent):
+        # the table's noise tail above `lo` is one table-sized cluster: cut at its measured
+        # noise instead (the object still has to rest on the table, within the new cut)
+        noisy = max(lo, table_cut(height, PerceptionSettings(
+            table_margin=lo, table_noise_k=s.first_view_noise_k, table_band=s.table_band)))
+        chosen, clusters = _object_cluster(points, plane, height, noisy, s, work_area_centre,
+                                           seed, support=s.support_tolerance + noisy - lo)
+    return Segmentation(points[chosen], chosen, plane, clusters)
+
+
+def _object_cluster(points: np.ndarray, plane: Plane, height: np.ndarray, lo: float,
+                    s: PerceptionSettings, work_area_centre: np.ndarray | None, seed: int,
+                    support: float | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The object's cluster among the points between ``lo`` and ``max_height`` above the
+    plane that rest on it (lowest point within ``support``, default ``support_tolerance``),
+    and all the clusters."""
     above = _inside_table_prism(points, plane, (height > lo) & (height < s.max_height), seed)
     above = np.nonzero(above)[0]
     clusters = [above[c] for c in euclidean_clusters(points[above], s.cluster_tolerance,
                                                       s.min_cluster_size)]
-    supported = [c for c in clusters if height[c].min() <= s.support_tolerance]
+    reach = s.support_tolerance if support is None else support
+    supported = [c for c in clusters if height[c].min() <= reach]
     if not supported:
         raise ValueError("segment_object found no cluster resting on the table plane")
-    chosen = _pick_cluster(points, supported, work_area_centre, s.merge_distance)
-    return Segmentation(points[chosen], chosen, plane, clusters)
+    return _pick_cluster(points, supported, work_area_centre, s.merge_distance), clusters
 
 
 def object_points_in_hand(

@@ -539,15 +539,7 @@ def track_and_fuse(volume: TSDFVolume, depths: Sequence[ArrayLike], intrinsics: 
     TrackingResult
     """
     n = len(depths)
-    if n == 0:
-        raise ValueError("invalid argument `depths`: no frames")
-    if masks is not None and len(masks) != n:
-        raise ValueError(f"invalid argument `masks`: {len(masks)} masks for {n} frames")
-    if int(max_lost_frames) < 1:
-        raise ValueError("invalid argument `max_lost_frames`: must be >= 1")
-    if no_overlap not in ("skip", "kinematics"):
-        raise ValueError(f"invalid argument `no_overlap`: {no_overlap!r}; valid: skip, "
-                         "kinematics")
+    _check_tracking_arguments(n, masks, max_lost_frames, no_overlap)
     w_c = _poses_n(world_from_camera, "world_from_camera", n)
     w_g = _poses_n(world_from_gripper, "world_from_gripper", n)
     w_o = np.repeat(_pose(world_from_object_initial, "world_from_object_initial")[None], n, 0)
@@ -575,6 +567,19 @@ def track_and_fuse(volume: TSDFVolume, depths: Sequence[ArrayLike], intrinsics: 
             last, lost_in_row = t, 0
     result.camera_from_object = np.linalg.inv(w_c) @ w_o
     return result
+
+
+def _check_tracking_arguments(n: int, masks: Sequence[ArrayLike | None] | None,
+                              max_lost_frames: int, no_overlap: str) -> None:
+    if n == 0:
+        raise ValueError("invalid argument `depths`: no frames")
+    if masks is not None and len(masks) != n:
+        raise ValueError(f"invalid argument `masks`: {len(masks)} masks for {n} frames")
+    if int(max_lost_frames) < 1:
+        raise ValueError("invalid argument `max_lost_frames`: must be >= 1")
+    if no_overlap not in ("skip", "kinematics"):
+        raise ValueError(f"invalid argument `no_overlap`: {no_overlap!r}; valid: skip, "
+                         "kinematics")
 
 
 def _track_one(volume: TSDFVolume, depth: NDArray[np.float64], intrinsics: Any,
