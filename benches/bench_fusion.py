@@ -14,7 +14,9 @@ Peers: ``open3d.t.geometry.VoxelBlockGrid`` integrate / ``ray_cast`` and
 ``open3d.t.pipelines.registration.icp`` if open3d is installed, else a numpy reference of the
 integration step. Prints ratios (peer / ours; > 1 = recon faster) and ``uptime``.
 
-Usage: ``python benches/bench_fusion.py [--threads 2] [--repeat 5]``.
+Usage: ``python benches/bench_fusion.py [--threads 2] [--repeat 5] [--save out.npz]``;
+``--save`` writes our ray cast (depth, points, normals of every view, from its own pose) and the
+ICP result to compare builds output for output.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ def _args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--save", help="write our ray casts and ICP result to this .npz")
     return p.parse_args()
 
 
@@ -87,6 +90,12 @@ def ours(mesh, poses, depths, repeat):
     err = np.linalg.norm(inv(res.camera_from_object)[:3, 3] - inv(poses[0])[:3, 3])
     print(f"ours: volume {tuple(vol._core.dims)}, ICP {res.status}, {res.n_inliers} inliers, "
           f"camera position error {err * 1e3:.3f} mm")
+    if ARGS.save:
+        preds = [vol.raycast(K, W, H, p) for p in poses]
+        np.savez(ARGS.save, depth=np.stack([q.depth for q in preds]),
+                 points=np.stack([q.points_in_object for q in preds]),
+                 normals=np.stack([q.normals_in_camera for q in preds]),
+                 icp_pose=res.camera_from_object, icp_inliers=res.n_inliers, icp_rms=res.rms)
     return {"integrate": t_int, "raycast": t_ray, "icp": t_icp}
 
 
