@@ -21,6 +21,11 @@ const MAX_SLOPE: f64 = 5.7;
 /// Voxels of a column whose projection is tested against the frame's depth bounds at once.
 const INTEGRATE_CHUNK: usize = 16;
 
+/// `log2` of the edge of an occupancy block (8 voxels), see [`TsdfVolume::march`].
+const BLOCK_SHIFT: u32 = 3;
+/// Edge of an occupancy block, voxels.
+const BLOCK: usize = 1 << BLOCK_SHIFT;
+
 /// Settings of a [`TsdfVolume`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VolumeOptions {
@@ -56,6 +61,79 @@ pub struct TsdfVolume {
     tsdf: Vec<f32>,
     /// Integration weight; 0 = never observed.
     weight: Vec<f32>,
+    /// Which blocks of `BLOCK`^3 voxels the ray cast may not skip (see [`TsdfVolume::march`]).
+    occupancy: Occupancy,
+}
+
+/// A voxel is *occupied* when it is observed (`weight > 0`) and its value is not exactly 1:
+/// the only voxels at which [`TsdfVolume::march`] does anything but step `free_step` on.
+/// Block `b = (bx, by, bz)` covers voxels `BLOCK b ..= BLOCK b + BLOCK - 1` on each axis; its
+/// *apron* is that range widened by one voxel each side (clipped to the grid). `blocks[b]` is
+/// set whenever some voxel of b's apron is occupied (possibly also when none is: integration
+/// never clears a flag, so a voxel that returns to exactly 1 leaves it set; that costs speed,
+/// not correctness).
+#[derive(Debug, Clone)]
+struct Occupancy {
+    /// Blocks per axis, `ceil(dims / BLOCK)`.
+    nb: [usize; 3],
+    /// C order over `nb`.
+    blocks: Vec<bool>,
+    /// Per x-slice `i`, C order over `(by, bz)`: set when a voxel `(i, j, k)` with `j` in the
+    /// apron of `by` and `k` in the apron of `bz` is occupied. `blocks` is the OR of this
+    /// over the slices of each block's x-apron.
+    slices: Vec<bool>,
+    /// Smallest and largest block index per axis over the set blocks; `None`: none set.
+    bounds: Option<([usize; 3], [usize; 3])>,
+}
+
+/// Blocks whose apron holds voxel `v` of an axis with `nb` blocks: `lo..=hi`.
+#[inline]
+fn apron_blocks(v: usize, nb: usize) -> (usize, usize) {
+    (
+        v.saturating_sub(1) >> BLOCK_SHIFT,
+        ((v + 1) >> BLOCK_SHIFT).min(nb - 1),
+    )
+}
+
+impl Occupancy {
+    fn new(dims: [usize; 3]) -> Self {
+        let nb = dims.map(|n| n.div_ceil(BLOCK));
+        Occupancy {
+            nb,
+            blocks: vec![false; nb[0] * nb[1] * nb[2]],
+            slices: vec![false; dims[0] * nb[1] * nb[2]],
+            bounds: None,
+        }
+    }
+
+    /// `blocks` and `bounds` from `slices`.
+    fn update_blocks(&mut self, nx: usize) {
+        let [nbx, nby, nbz] = self.nb;
+        let plane = nby * nbz;
+        let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+        for bx in 0..nbx {
+            let (i0, i1) = (
+                (bx * BLOCK).saturating_sub(1),
+                (bx * BLOCK + BLOCK).min(nx - 1),
+            );
+            let out = &mut self.blocks[bx * plane..(bx + 1) * plane];
+            out.fill(false);
+            for i in i0..=i1 {
+                for (o, &s) in out.iter_mut().zip(&self.slices[i * plane..(i + 1) * plane]) {
+                    *o |= s;
+                }
+            }
+            for (q, &set) in out.iter().enumerate() {
+                if set {
+                    for (a, b) in [bx, q / nbz, q % nbz].into_iter().enumerate() {
+                        lo[a] = lo[a].min(b);
+                        hi[a] = hi[a].max(b);
+                    }
+                }
+            }
+        }
+        self.bounds = (lo[0] != usize::MAX).then_some((lo, hi));
+    }
 }
 
 /// Predicted model surface seen from a camera (row-major `height x width`).
@@ -195,6 +273,7 @@ impl TsdfVolume {
             opts,
             tsdf: vec![1.0; n as usize],
             weight: vec![0.0; n as usize],
+            occupancy: Occupancy::new(dims),
         })
     }
 
@@ -276,14 +355,19 @@ impl TsdfVolume {
             z_far,
             nz,
         };
+        let [_, nby, nbz] = self.occupancy.nb;
         let updated = self
             .tsdf
             .par_chunks_mut(ny * nz)
             .zip(self.weight.par_chunks_mut(ny * nz))
+            .zip(self.occupancy.slices.par_chunks_mut(nby * nbz))
             .enumerate()
-            .map(|(i, (ts, ws))| {
+            .map(|(i, ((ts, ws), occ))| {
                 let mut updated = 0usize;
+                // z-blocks of this column whose apron holds a voxel this frame left occupied.
+                let mut col = vec![false; nbz];
                 for j in 0..ny {
+                    let mut col_any = false;
                     let p0 = origin + Vector3::new(i as f64 * v, j as f64 * v, 0.0);
                     let mut pc = camera_from_object * Point3::from(p0);
                     let Some((k_lo, k_hi)) = cull.range(&pc.coords, &step_k) else {
@@ -320,15 +404,35 @@ impl TsdfVolume {
                             }
                             let f = (sdf / trunc).min(1.0) as f32;
                             let w = ws[k];
-                            ts[k] = (ts[k] * w + f) / (w + 1.0);
+                            let value = (ts[k] * w + f) / (w + 1.0);
+                            ts[k] = value;
                             ws[k] = (w + 1.0).min(wmax);
                             updated += 1;
+                            // The weight is now >= 1: occupied unless exactly 1.
+                            if value != 1.0 {
+                                let (lo, hi) = apron_blocks(k, nbz);
+                                col[lo] = true;
+                                col[hi] = true;
+                                col_any = true;
+                            }
                         }
+                    }
+                    if col_any {
+                        let (lo, hi) = apron_blocks(j, nby);
+                        for by in lo..=hi {
+                            for (o, c) in occ[by * nbz..(by + 1) * nbz].iter_mut().zip(&col) {
+                                *o |= *c;
+                            }
+                        }
+                        col.fill(false);
                     }
                 }
                 updated
             })
             .sum::<usize>();
+        if updated > 0 {
+            self.occupancy.update_blocks(self.dims[0]);
+        }
         Ok(updated)
     }
 
@@ -404,28 +508,35 @@ impl TsdfVolume {
 
     /// Cast one ray `o + t d` (grid coordinates; `t` in the caller's unit); first `+ -> -`
     /// zero crossing as `(t, point in grid coordinates)`.
+    ///
+    /// Samples `t0, t0 + s1, ...` from the box entry, each read at its nearest voxel: at an
+    /// unobserved voxel or one of value exactly 1 (*free-like*) the step is `free_step`, else
+    /// a step proportional to the value; the first sample <= 0 after a positive one is the hit.
+    ///
+    /// Empty-space skipping, exact: the result is bit for bit that of marching every sample
+    /// (`march_every_sample` in the tests). (1) A free-like sample neither returns nor reads
+    /// `prev`; it only steps `free_step` and sets `prev` to its own state. So in a run of
+    /// consecutive free-like samples only the last one's state reaches the sample after the
+    /// run, and the run's sample parameters are `t, t + free_step, ...` by the same float
+    /// additions whether or not they are looked up. (2) A sample whose point lies in block
+    /// b's region (`BLOCK b - 0.5 .. BLOCK b + BLOCK - 0.5` per axis, up to float error far
+    /// below half a voxel) has its nearest voxel in b's apron; if b is not flagged, that
+    /// voxel is not occupied (see [`Occupancy`], whose flags integration sets for every
+    /// voxel it leaves occupied), so the sample is free-like. (3) [`Self::first_occupied`]
+    /// returns the parameter `t_stop` where the ray enters the first flagged block at or
+    /// after `t` (or `None`: no flagged block before `t1`), so every sample in `[t, t_stop)`
+    /// is free-like by (2). Hence: add `free_step` up to the last sample below `t_stop`,
+    /// look that one up as usual (it sets `prev` as the run's last sample would), and go on;
+    /// with `None` no later sample can be a hit, and the full march also returns `None`.
+    /// A surface is therefore never skipped: a hit is a sample <= 0, whose voxel is occupied
+    /// and so its block flagged, and a flagged block is never skipped.
     fn march(
         &self,
         o: &Vector3<f64>,
         d: &Vector3<f64>,
         dist_per_t: f64,
     ) -> Option<(f64, Vector3<f64>)> {
-        let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
-        for a in 0..3 {
-            let hi = self.dims[a] as f64 - 1.0;
-            if d[a].abs() < 1e-15 {
-                if o[a] < 0.0 || o[a] > hi {
-                    return None;
-                }
-                continue;
-            }
-            let (ta, tb) = ((0.0 - o[a]) / d[a], (hi - o[a]) / d[a]);
-            t0 = t0.max(ta.min(tb));
-            t1 = t1.min(ta.max(tb));
-        }
-        if !(t0 < t1) {
-            return None;
-        }
+        let (t0, t1) = self.clip(o, d)?;
         // Step lengths in voxels, converted to `t`.
         let trunc_vox = self.opts.truncation / self.opts.voxel_size;
         // The step in unobserved and in free space (value 1): `0.8 * 1.0` is 0.8, so both are
@@ -433,7 +544,23 @@ impl TsdfVolume {
         let free_step = (0.8 * trunc_vox).max(0.5) / dist_per_t;
         let mut t = t0;
         let mut prev: Option<(f64, f32)> = None;
+        // Whether `t` follows a free-like sample (or is the first): then skipping may start.
+        let mut free = true;
+        // Where the ray leaves the flagged block found last: before it, nothing to skip.
+        let mut flagged_exit = f64::NEG_INFINITY;
         while t <= t1 {
+            if free && t >= flagged_exit {
+                let t_stop;
+                (t_stop, flagged_exit) = self.first_occupied(o, d, t, t1)?;
+                // The same additions as one step per sample; stop at the last sample < t_stop.
+                loop {
+                    let next = t + free_step;
+                    if !(next < t_stop) {
+                        break;
+                    }
+                    t = next;
+                }
+            }
             let g = o + d * t;
             match self.nearest(&g) {
                 None => {
@@ -441,6 +568,7 @@ impl TsdfVolume {
                     // truncation deep in front of it, so a step of 0.8 truncation cannot skip it.
                     prev = None;
                     t += free_step;
+                    free = true;
                 }
                 Some(val) if val <= 0.0 => {
                     let (tp, vp) = prev?; // entered behind a surface: back face, no hit
@@ -455,7 +583,8 @@ impl TsdfVolume {
                 }
                 Some(val) => {
                     prev = Some((t, val));
-                    t += if val == 1.0 {
+                    free = val == 1.0;
+                    t += if free {
                         free_step
                     } else {
                         (0.8 * val as f64 * trunc_vox).max(0.5) / dist_per_t
@@ -464,6 +593,120 @@ impl TsdfVolume {
             }
         }
         None
+    }
+
+    /// The parameter range `[t0, t1]` (`t0 >= 0`) of the ray `o + t d` (grid coordinates)
+    /// inside the grid's box of voxel centres.
+    #[inline]
+    fn clip(&self, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, f64)> {
+        let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+        for a in 0..3 {
+            let hi = self.dims[a] as f64 - 1.0;
+            if d[a].abs() < 1e-15 {
+                if o[a] < 0.0 || o[a] > hi {
+                    return None;
+                }
+                continue;
+            }
+            let (ta, tb) = ((0.0 - o[a]) / d[a], (hi - o[a]) / d[a]);
+            t0 = t0.max(ta.min(tb));
+            t1 = t1.min(ta.max(tb));
+        }
+        (t0 < t1).then_some((t0, t1))
+    }
+
+    /// Where the ray `o + t d` (grid coordinates) enters the first flagged block of the
+    /// occupancy map at or after `t` (`t` itself if the point at `t` is in one) and where it
+    /// leaves that block; `None` if it meets none before `t_end`. Float error in these
+    /// parameters moves the points they stand for by far less than the apron's half voxel of
+    /// slack (see [`Self::march`]).
+    #[inline]
+    fn first_occupied(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        t: f64,
+        t_end: f64,
+    ) -> Option<(f64, f64)> {
+        let occ = &self.occupancy;
+        let (lo, hi) = occ.bounds?;
+        let half = 0.5;
+        let edge = BLOCK as f64;
+        // Clip to the box of the flagged blocks' regions: outside it every block is unflagged.
+        let (mut ta, mut tb) = (t, t_end);
+        for a in 0..3 {
+            let (bl, bh) = (lo[a] as f64 * edge - half, (hi[a] + 1) as f64 * edge - half);
+            if d[a] == 0.0 {
+                if !(o[a] >= bl && o[a] <= bh) {
+                    return None;
+                }
+                continue;
+            }
+            let (sa, sb) = ((bl - o[a]) / d[a], (bh - o[a]) / d[a]);
+            ta = ta.max(sa.min(sb));
+            tb = tb.min(sa.max(sb));
+        }
+        if !(ta <= tb) {
+            return None;
+        }
+        // Amanatides-Woo walk over the blocks from `ta`.
+        let p = o + d * ta;
+        let mut b = [0usize; 3];
+        let mut t_next = [f64::INFINITY; 3];
+        let mut t_delta = [f64::INFINITY; 3];
+        let mut up = [false; 3];
+        for a in 0..3 {
+            let x = ((p[a] + half) / edge).floor();
+            b[a] = if x >= hi[a] as f64 {
+                hi[a]
+            } else if x > lo[a] as f64 {
+                x as usize
+            } else {
+                lo[a]
+            };
+            if d[a] > 0.0 {
+                up[a] = true;
+                t_next[a] = ((b[a] + 1) as f64 * edge - half - o[a]) / d[a];
+                t_delta[a] = edge / d[a];
+            } else if d[a] < 0.0 {
+                t_next[a] = (b[a] as f64 * edge - half - o[a]) / d[a];
+                t_delta[a] = -edge / d[a];
+            }
+        }
+        let [_, nby, nbz] = occ.nb;
+        let mut t_enter = ta;
+        loop {
+            let a = if t_next[0] <= t_next[1] {
+                if t_next[0] <= t_next[2] {
+                    0
+                } else {
+                    2
+                }
+            } else if t_next[1] <= t_next[2] {
+                1
+            } else {
+                2
+            };
+            if occ.blocks[(b[0] * nby + b[1]) * nbz + b[2]] {
+                return Some((t_enter, t_next[a]));
+            }
+            t_enter = t_next[a];
+            if !(t_enter <= tb) {
+                return None;
+            }
+            if up[a] {
+                if b[a] == hi[a] {
+                    return None;
+                }
+                b[a] += 1;
+            } else {
+                if b[a] == lo[a] {
+                    return None;
+                }
+                b[a] -= 1;
+            }
+            t_next[a] += t_delta[a];
+        }
     }
 
     /// Predict the model's depth and normals in `cam` seen from `camera_from_object`.
@@ -832,6 +1075,224 @@ mod tests {
                 want.flatten().map(f64::to_bits)
             );
         }
+    }
+
+    /// The ray march before empty-space skipping: every sample looked up.
+    fn march_every_sample(
+        vol: &TsdfVolume,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        dist_per_t: f64,
+    ) -> Option<(f64, Vector3<f64>)> {
+        let (t0, t1) = vol.clip(o, d)?;
+        let trunc_vox = vol.opts.truncation / vol.opts.voxel_size;
+        let free_step = (0.8 * trunc_vox).max(0.5) / dist_per_t;
+        let mut t = t0;
+        let mut prev: Option<(f64, f32)> = None;
+        while t <= t1 {
+            let g = o + d * t;
+            match vol.nearest(&g) {
+                None => {
+                    prev = None;
+                    t += free_step;
+                }
+                Some(val) if val <= 0.0 => {
+                    let (tp, vp) = prev?;
+                    let fp = vol.trilinear(&(o + d * tp)).unwrap_or(vp as f64);
+                    let fc = vol.trilinear(&g).unwrap_or(val as f64);
+                    let th = if fp - fc > 1e-12 {
+                        tp + (t - tp) * fp / (fp - fc)
+                    } else {
+                        t
+                    };
+                    return Some((th, o + d * th));
+                }
+                Some(val) => {
+                    prev = Some((t, val));
+                    t += if val == 1.0 {
+                        free_step
+                    } else {
+                        (0.8 * val as f64 * trunc_vox).max(0.5) / dist_per_t
+                    };
+                }
+            }
+        }
+        None
+    }
+
+    /// The occupancy map computed from scratch: the flags of exactly the blocks whose apron
+    /// holds an occupied voxel.
+    fn occupancy_from_scratch(vol: &TsdfVolume) -> Occupancy {
+        let mut occ = Occupancy::new(vol.dims);
+        let [nx, ny, nz] = vol.dims;
+        let [_, nby, nbz] = occ.nb;
+        for i in 0..nx {
+            for j in 0..ny {
+                for k in 0..nz {
+                    let idx = vol.index(i, j, k);
+                    if vol.weight[idx] > 0.0 && vol.tsdf[idx] != 1.0 {
+                        let (y0, y1) = apron_blocks(j, nby);
+                        let (z0, z1) = apron_blocks(k, nbz);
+                        for by in y0..=y1 {
+                            for bz in z0..=z1 {
+                                occ.slices[(i * nby + by) * nbz + bz] = true;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        occ.update_blocks(nx);
+        occ
+    }
+
+    /// Every pixel of `cam` at `pose`: the skipping march against the full one, bit for bit.
+    /// Returns the number of hits.
+    fn assert_march_exact(vol: &TsdfVolume, cam: &Pinhole, pose: &Isometry3<f64>) -> usize {
+        let caster = RayCaster::new(vol, cam, pose);
+        let mut hits = 0;
+        for v in 0..cam.height {
+            for u in 0..cam.width {
+                let d = caster.rot * cam.ray(u as f64, v as f64) * caster.inv_v;
+                let fast = vol.march(&caster.o, &d, d.norm());
+                let slow = march_every_sample(vol, &caster.o, &d, d.norm());
+                let bits = |r: Option<(f64, Vector3<f64>)>| {
+                    r.map(|(t, g)| [t, g.x, g.y, g.z].map(f64::to_bits))
+                };
+                assert_eq!(bits(fast), bits(slow), "pixel ({u}, {v})");
+                hits += usize::from(slow.is_some());
+            }
+        }
+        hits
+    }
+
+    /// A camera pose looking from `eye` (object frame) at `target`.
+    fn look_at(eye: Vector3<f64>, target: Vector3<f64>, rng: &mut Rng) -> Isometry3<f64> {
+        let up = Vector3::new(
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+        );
+        let object_from_camera = Isometry3::face_towards(
+            &Point3::from(eye),
+            &Point3::from(target),
+            &(up + Vector3::new(0.0, 0.0, 1e-3)),
+        );
+        object_from_camera.inverse()
+    }
+
+    #[test]
+    fn skipping_empty_blocks_is_the_full_march_bit_for_bit() {
+        let mut rng = Rng(23);
+        for case in 0..8 {
+            let (w, h) = [(64, 48), (40, 30), (1, 1), (17, 9)][case % 4];
+            let f = rng.range(30.0, 90.0);
+            let cam = Pinhole::new(f, f, w as f64 / 2.0, h as f64 / 2.0, w, h).unwrap();
+            let opts = VolumeOptions {
+                voxel_size: rng.range(0.002, 0.005),
+                truncation: rng.range(0.004, 0.02),
+                ..Default::default()
+            };
+            let mut vol = TsdfVolume::new([-0.07, -0.06, -0.05], [0.06, 0.07, 0.08], opts).unwrap();
+            // Integrated frames: the map as integration keeps it.
+            for _ in 0..3 {
+                let axis = Vector3::new(
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                );
+                let t = Vector3::new(
+                    rng.range(-0.03, 0.03),
+                    rng.range(-0.03, 0.03),
+                    rng.range(0.15, 0.4),
+                );
+                let pose = Isometry3::new(t, axis * rng.range(0.0, 3.0));
+                let depth = random_frame(&mut rng, &cam, Vector3::new(0.0, 0.0, t.z));
+                if depth.iter().any(|d| d.is_finite() && *d > 0.0) {
+                    vol.integrate(&depth, &cam, &pose).unwrap();
+                }
+            }
+            // The kept map flags at least the blocks it must.
+            let exact = occupancy_from_scratch(&vol);
+            for (b, (&kept, &want)) in vol.occupancy.blocks.iter().zip(&exact.blocks).enumerate() {
+                assert!(kept || !want, "case {case}: block {b} not flagged");
+            }
+            let mut hits = 0;
+            for _ in 0..6 {
+                // Cameras outside, on the box surface and inside the volume.
+                let r = [0.3, 0.1, 0.02][(rng.next() * 3.0) as usize];
+                let dir = Vector3::new(
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                )
+                .normalize();
+                let target = Vector3::new(
+                    rng.range(-0.03, 0.03),
+                    rng.range(-0.03, 0.03),
+                    rng.range(-0.03, 0.03),
+                );
+                let pose = look_at(dir * r, target, &mut rng);
+                hits += assert_march_exact(&vol, &cam, &pose);
+            }
+            assert!(hits > 0 || w * h < 10, "case {case}: no ray hit");
+        }
+    }
+
+    #[test]
+    fn skipping_is_exact_on_scattered_voxels() {
+        // Random sparse voxels of any value (<= 0, in (0, 1), exactly 1, > 1, NaN) in an
+        // unobserved volume, the map computed from scratch: every flag the map could miss
+        // would show as a pixel whose march differs.
+        let mut rng = Rng(5);
+        let cam = Pinhole::new(40.0, 40.0, 24.0, 18.0, 48, 36).unwrap();
+        let mut hits = 0;
+        for case in 0..6 {
+            let mut vol = TsdfVolume::new([0.0; 3], [0.1, 0.08, 0.12], Default::default()).unwrap();
+            let n = vol.tsdf.len();
+            let density = [1e-3, 1e-2, 5e-2][case % 3];
+            for _ in 0..((n as f64 * density) as usize).max(1) {
+                let idx = (rng.next() * n as f64) as usize;
+                vol.weight[idx] = 1.0 + (rng.next() * 3.0).floor() as f32;
+                vol.tsdf[idx] = match (rng.next() * 6.0) as usize {
+                    0 => rng.range(-1.0, 0.0) as f32,
+                    1 | 2 => rng.range(0.0, 1.0) as f32,
+                    3 => 1.0,
+                    4 => 1.5,
+                    _ => f32::NAN,
+                };
+            }
+            // Voxels never observed but holding a value (weight 0): not occupied.
+            for _ in 0..100 {
+                let idx = (rng.next() * n as f64) as usize;
+                if vol.weight[idx] == 0.0 {
+                    vol.tsdf[idx] = -0.5;
+                }
+            }
+            vol.occupancy = occupancy_from_scratch(&vol);
+            for _ in 0..8 {
+                let centre = Vector3::new(0.05, 0.04, 0.06);
+                let dir = Vector3::new(
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                )
+                .normalize();
+                let eye = centre + dir * rng.range(0.0, 0.3);
+                let target = centre + Vector3::new(rng.range(-0.02, 0.02), 0.0, 0.0);
+                hits += assert_march_exact(&vol, &cam, &look_at(eye, target, &mut rng));
+            }
+        }
+        assert!(hits > 20, "only {hits} rays hit");
+    }
+
+    #[test]
+    fn empty_volume_casts_nothing() {
+        let vol = TsdfVolume::new([-0.05; 3], [0.05; 3], Default::default()).unwrap();
+        assert!(vol.occupancy.bounds.is_none());
+        let cam = Pinhole::new(50.0, 50.0, 16.0, 12.0, 32, 24).unwrap();
+        let pred = vol.raycast(&cam, &Isometry3::translation(0.0, 0.0, 0.3));
+        assert!(pred.depth.iter().all(|d| d.is_infinite()));
     }
 
     #[test]
