@@ -542,6 +542,7 @@ impl TsdfVolume {
         // The step in unobserved and in free space (value 1): `0.8 * 1.0` is 0.8, so both are
         // this one quotient, computed once per ray instead of once per step.
         let free_step = (0.8 * trunc_vox).max(0.5) / dist_per_t;
+        let inv_d = d.map(|x| 1.0 / x);
         let mut t = t0;
         let mut prev: Option<(f64, f32)> = None;
         // Whether `t` follows a free-like sample (or is the first): then skipping may start.
@@ -551,7 +552,7 @@ impl TsdfVolume {
         while t <= t1 {
             if free && t >= flagged_exit {
                 let t_stop;
-                (t_stop, flagged_exit) = self.first_occupied(o, d, t, t1)?;
+                (t_stop, flagged_exit) = self.first_occupied(o, d, &inv_d, t, t1)?;
                 // The same additions as one step per sample; stop at the last sample < t_stop.
                 loop {
                     let next = t + free_step;
@@ -625,6 +626,7 @@ impl TsdfVolume {
         &self,
         o: &Vector3<f64>,
         d: &Vector3<f64>,
+        inv_d: &Vector3<f64>,
         t: f64,
         t_end: f64,
     ) -> Option<(f64, f64)> {
@@ -642,7 +644,7 @@ impl TsdfVolume {
                 }
                 continue;
             }
-            let (sa, sb) = ((bl - o[a]) / d[a], (bh - o[a]) / d[a]);
+            let (sa, sb) = ((bl - o[a]) * inv_d[a], (bh - o[a]) * inv_d[a]);
             ta = ta.max(sa.min(sb));
             tb = tb.min(sa.max(sb));
         }
@@ -656,21 +658,22 @@ impl TsdfVolume {
         let mut t_delta = [f64::INFINITY; 3];
         let mut up = [false; 3];
         for a in 0..3 {
-            let x = ((p[a] + half) / edge).floor();
-            b[a] = if x >= hi[a] as f64 {
-                hi[a]
-            } else if x > lo[a] as f64 {
-                x as usize
-            } else {
+            // floor((p + 0.5) / BLOCK) clamped to lo..=hi; truncation is the floor for x >= 0.
+            let x = (p[a] + half) * (1.0 / edge);
+            b[a] = if !(x >= lo[a] as f64) {
                 lo[a]
+            } else if x >= hi[a] as f64 {
+                hi[a]
+            } else {
+                x as usize
             };
             if d[a] > 0.0 {
                 up[a] = true;
-                t_next[a] = ((b[a] + 1) as f64 * edge - half - o[a]) / d[a];
-                t_delta[a] = edge / d[a];
+                t_next[a] = ((b[a] + 1) as f64 * edge - half - o[a]) * inv_d[a];
+                t_delta[a] = edge * inv_d[a];
             } else if d[a] < 0.0 {
-                t_next[a] = (b[a] as f64 * edge - half - o[a]) / d[a];
-                t_delta[a] = -edge / d[a];
+                t_next[a] = (b[a] as f64 * edge - half - o[a]) * inv_d[a];
+                t_delta[a] = -edge * inv_d[a];
             }
         }
         let [_, nby, nbz] = occ.nb;
@@ -716,13 +719,17 @@ impl TsdfVolume {
         let mut depth = vec![f64::INFINITY; n];
         let mut points = vec![Vector3::zeros(); n];
         let mut normals = vec![Vector3::zeros(); n];
-        depth
+        // Pixels outside the window miss (see `RayCaster::window`): cast only the window.
+        let ([u0, u1], [v0, v1]) = caster.window();
+        let rows = v0 * cam.width..v1 * cam.width;
+        depth[rows.clone()]
             .par_chunks_mut(cam.width)
-            .zip(points.par_chunks_mut(cam.width))
-            .zip(normals.par_chunks_mut(cam.width))
+            .zip(points[rows.clone()].par_chunks_mut(cam.width))
+            .zip(normals[rows].par_chunks_mut(cam.width))
             .enumerate()
             .for_each(|(r, ((dr, pr), nr))| {
-                for u in 0..cam.width {
+                let r = r + v0;
+                for u in u0..u1 {
                     if let Some((t, p, nrm)) = caster.cast(u, r) {
                         dr[u] = t;
                         pr[u] = p;
@@ -748,6 +755,7 @@ pub(crate) struct RayCaster<'a> {
     o: Vector3<f64>,
     rot: nalgebra::UnitQuaternion<f64>,
     inv_v: f64,
+    camera_from_object: Isometry3<f64>,
 }
 
 impl<'a> RayCaster<'a> {
@@ -764,7 +772,57 @@ impl<'a> RayCaster<'a> {
             o: (object_from_camera.translation.vector - vol.origin) * inv_v,
             rot: object_from_camera.rotation,
             inv_v,
+            camera_from_object: *camera_from_object,
         }
+    }
+
+    /// Pixel ranges `u0..u1`, `v0..v1` outside which every ray misses: the bounding box, one
+    /// pixel wider, of the projection of the box of flagged blocks (clipped to the grid).
+    /// A ray that hits meets a flagged block inside the grid (see [`TsdfVolume::march`]) at
+    /// a point `p` of z-depth `t >= 0`, and its pixel is `p`'s projection; with every corner
+    /// of that convex box in front of the camera, the projections of its points lie in the
+    /// convex hull of the corners' projections. The whole image if a corner is not in front
+    /// (z <= 1 um); empty ranges if no block is flagged.
+    pub(crate) fn window(&self) -> ([usize; 2], [usize; 2]) {
+        let (w, h) = (self.cam.width, self.cam.height);
+        let Some((lo, hi)) = self.vol.occupancy.bounds else {
+            return ([0, 0], [0, 0]);
+        };
+        let edge = BLOCK as f64;
+        let (mut gl, mut gh) = ([0.0; 3], [0.0; 3]);
+        for a in 0..3 {
+            gl[a] = (lo[a] as f64 * edge - 0.5).max(0.0);
+            gh[a] = ((hi[a] + 1) as f64 * edge - 0.5).min(self.vol.dims[a] as f64 - 1.0);
+        }
+        let (mut umin, mut umax, mut vmin, mut vmax) = (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        );
+        for corner in 0..8 {
+            let g = Vector3::from_fn(|a, _| if corner >> a & 1 == 1 { gh[a] } else { gl[a] });
+            let p = self.vol.origin + g * self.vol.opts.voxel_size;
+            let c = self.camera_from_object * Point3::from(p);
+            if !(c.z > 1e-6) {
+                return ([0, w], [0, h]);
+            }
+            let (u, v) = (
+                self.cam.fx * c.x / c.z + self.cam.cx,
+                self.cam.fy * c.y / c.z + self.cam.cy,
+            );
+            umin = umin.min(u);
+            umax = umax.max(u);
+            vmin = vmin.min(v);
+            vmax = vmax.max(v);
+        }
+        // Pixel x is cast at x; keep floor(min) - 1 ..= ceil(max) + 1, clipped to the image.
+        let range = |a: f64, b: f64, n: usize| -> [usize; 2] {
+            let lo = (a.floor() - 1.0).clamp(0.0, n as f64) as usize;
+            let hi = (b.ceil() + 2.0).clamp(0.0, n as f64) as usize;
+            [lo, hi.max(lo)]
+        };
+        (range(umin, umax, w), range(vmin, vmax, h))
     }
 
     /// `(z-depth, point in object, outward normal in object)` of pixel `(u, v)`, if its ray
@@ -1284,6 +1342,65 @@ mod tests {
             }
         }
         assert!(hits > 20, "only {hits} rays hit");
+    }
+
+    #[test]
+    fn the_pixel_window_drops_only_misses() {
+        // The windowed ray cast against casting every pixel, bit for bit, from cameras far,
+        // near, inside the volume and with the object partly behind them.
+        let mut rng = Rng(31);
+        let cam = Pinhole::new(60.0, 60.0, 40.0, 30.0, 80, 60).unwrap();
+        let mut vol = TsdfVolume::new([-0.06; 3], [0.06; 3], VolumeOptions::default()).unwrap();
+        let centre = Vector3::new(0.0, 0.0, 0.3);
+        let depth = sphere_depth(&cam, centre, 0.03);
+        for axis in [
+            Vector3::zeros(),
+            Vector3::new(0.0, 3.0, 0.0),
+            Vector3::new(1.6, 0.0, 0.0),
+        ] {
+            let pose = Isometry3::new(Vector3::new(0.0, 0.0, 0.3), axis);
+            vol.integrate(&depth, &cam, &pose).unwrap();
+        }
+        let (mut culled, mut hits) = (0, 0);
+        for case in 0..24 {
+            let r = [0.6, 0.25, 0.08, 0.02][case % 4];
+            let dir = Vector3::new(
+                rng.range(-1.0, 1.0),
+                rng.range(-1.0, 1.0),
+                rng.range(-1.0, 1.0),
+            )
+            .normalize();
+            let target = Vector3::new(
+                rng.range(-0.03, 0.03),
+                rng.range(-0.03, 0.03),
+                rng.range(-0.03, 0.03),
+            );
+            let pose = look_at(dir * r, target, &mut rng);
+            let caster = RayCaster::new(&vol, &cam, &pose);
+            let ([u0, u1], [v0, v1]) = caster.window();
+            culled += usize::from((u1 - u0) * (v1 - v0) < cam.width * cam.height);
+            let pred = vol.raycast(&cam, &pose);
+            for v in 0..cam.height {
+                for u in 0..cam.width {
+                    let i = v * cam.width + u;
+                    let want = caster.cast(u, v);
+                    let got = pred.depth[i].is_finite().then(|| {
+                        (
+                            pred.depth[i],
+                            pred.points_in_object[i],
+                            pred.normals_in_object[i],
+                        )
+                    });
+                    let bits = |x: Option<(f64, Vector3<f64>, Vector3<f64>)>| {
+                        x.map(|(t, p, n)| [t, p.x, p.y, p.z, n.x, n.y, n.z].map(f64::to_bits))
+                    };
+                    assert_eq!(bits(got), bits(want), "case {case}, pixel ({u}, {v})");
+                    hits += usize::from(want.is_some());
+                }
+            }
+        }
+        assert!(culled > 4, "the window cut pixels in only {culled} cases");
+        assert!(hits > 1000, "only {hits} hits");
     }
 
     #[test]
