@@ -869,6 +869,8 @@ mod tests {
         let depth = sphere_depth(&cam, Vector3::new(0.0, 0.0, 0.5), 0.05);
         assert!(vol.integrate(&depth, &cam, &pose).unwrap() > 0);
         let pred = vol.raycast(&cam, &pose);
+        // Empty-space skipping changes nothing here either.
+        assert!(assert_march_exact(&vol, &cam, &pose) > 500);
         let (mut n, mut bad_depth, mut bad_normal) = (0, 0, 0);
         for i in 0..depth.len() {
             if pred.depth[i].is_finite() && depth[i].is_finite() {
