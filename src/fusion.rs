@@ -105,10 +105,13 @@ impl PyTsdfVolume {
         let t = pose(&camera_from_object, "camera_from_object")?;
         let vol = &self.inner;
         let p = py.detach(|| vol.raycast(&cam, &t));
+        // one allocation of the final size (a flat_map collect grew its vector ~20 times)
         let flat = |v: Vec<nalgebra::Vector3<f64>>| {
-            v.into_iter()
-                .flat_map(|x| [x.x, x.y, x.z])
-                .collect::<Vec<_>>()
+            let mut out = Vec::with_capacity(3 * v.len());
+            for x in &v {
+                out.extend_from_slice(x.as_slice());
+            }
+            out
         };
         Ok((
             p.depth.into_pyarray(py).reshape([height, width])?,
