@@ -299,5 +299,7 @@ def test_error_scales_sweep_one_folder_per_scale_and_plot(tmp_path, capsys):
     assert (tmp_path / "fig_error_scale.png").stat().st_size > 0
     (tmp_path / "error_scale.md").unlink()
     assert main(["report", "--out", str(tmp_path)]) == 0  # the report again, from the folders
-    assert "| 4 | recon-aware | 0.500 ± 0.000 (n=1)" in (tmp_path / "error_scale.md").read_text()
+    assert "| 4 | recon-aware | 1 / 1 | 0.500 ± 0.000 (n=1)" in (
+        tmp_path / "error_scale.md").read_text()
+    assert [(e["succeeded"], e["runs"]) for e in summary] == [(1, 1)] * 6
     assert main([*argv[:-3], "-1"], run_fn=scale_run) == 2

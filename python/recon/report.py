@@ -541,6 +541,7 @@ def error_scale_summary(root: str | Path) -> list[dict[str, Any]]:
         for plan in _ordered([str(r["planner"]) for r in rows], None):
             entry: dict[str, Any] = {"scale": scale, "planner": plan}
             mine = [r for r in rows if r["planner"] == plan]
+            entry.update(runs=len(mine), succeeded=sum(bool(r.get("success")) for r in mine))
             for metric, _ in ERROR_SCALE_METRICS:
                 vals = [v for v in (metric_value(r, metric) for r in mine) if v is not None]
                 entry[f"{metric}_mean"] = float(np.mean(vals)) if vals else None
@@ -560,13 +561,15 @@ def write_error_scale_report(root: str | Path) -> dict[str, Path]:
                          f"{str(root / (ERROR_SCALE_PREFIX + '*'))!r}")
     lines = ["# Reconstruction and tracking error against the world's error scale", "",
              "`world.error_scale` multiplies the realistic world's calibration and encoder "
-             "errors; mean ± std over objects and seeds (n runs).", "",
-             "| scale | planner | " + " | ".join(t for _, t in ERROR_SCALE_METRICS) + " |",
-             "|---|---|" + "---|" * len(ERROR_SCALE_METRICS)]
+             "errors and the sensor's random noise; mean ± std over the successful runs of "
+             "all objects and seeds (n runs).", "",
+             "| scale | planner | succeeded | " + " | ".join(t for _, t in ERROR_SCALE_METRICS)
+             + " |", "|---|---|---|" + "---|" * len(ERROR_SCALE_METRICS)]
     for e in summary:
         cells = [f"{_fmt(e[f'{m}_mean'], e[f'{m}_std'], 3 if 'fscore' in m else 2)} "
                  f"(n={e[f'{m}_n']})" for m, _ in ERROR_SCALE_METRICS]
-        lines.append(f"| {e['scale']:g} | {e['planner']} | " + " | ".join(cells) + " |")
+        lines.append(f"| {e['scale']:g} | {e['planner']} | {e['succeeded']} / {e['runs']} | "
+                     + " | ".join(cells) + " |")
     outputs = {"error_scale_md": root / "error_scale.md"}
     tmp = root / ".error_scale.md.tmp"
     tmp.write_text("\n".join(lines) + "\n")
