@@ -105,6 +105,10 @@ def main() -> None:
             t_ours = _best(fn, args.repeat)
             rows.append((f"{name}, {faces} faces", t_ours, t_same, t_full, build))
         ws.close()
+        if same != wc.client_id:
+            import pybullet as p
+
+            p.disconnect(same)
     load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     print(f"threads: {args.threads} (rayon); best of {args.repeat}; uptime: {load}")
     print("| frame | recon | TinyRenderer, same meshes | ratio | TinyRenderer, full meshes "

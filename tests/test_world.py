@@ -259,7 +259,7 @@ def test_realistic_colour_frames_come_from_the_scene_renderer_with_the_simulator
     import pybullet as p
 
     from recon.sim.adapters import SimWorld
-    from recon.sim.workcell import _object_colour
+    from recon.sim.workcell import object_colour
 
     with SimWorld("003_cracker_box", 0, WorldSettings(preset="realistic")) as world:
         wc = world.workcell
@@ -280,7 +280,7 @@ def test_realistic_colour_frames_come_from_the_scene_renderer_with_the_simulator
     assert iou(frame.object_mask_true, seg == wc.object_id) > 0.98
     assert iou(frame.robot_mask, seg == wc.robot_id) > 0.9
     pixels = frame.rgb[frame.object_mask_true].astype(np.float64)
-    colour = np.asarray(_object_colour("003_cracker_box")) * 255
+    colour = np.asarray(object_colour("003_cracker_box")) * 255
     # shaded between 35 % and 100 % of the object's colour: the same hue
     ratio = pixels / np.maximum(colour, 1.0)
     assert np.all(ratio[:, colour > 50] > 0.3) and np.all(ratio[:, colour > 50] < 1.01)

@@ -32,7 +32,7 @@ import numpy as np
 from recon.interfaces import DepthFrame, GraspOutcome, MotionOutcome
 
 from .settings import WorldSettings
-from .workcell import Frame, GraspPhysics, Workcell, _object_colour
+from .workcell import Frame, GraspPhysics, Workcell, object_colour
 
 __all__ = ["SimCamera", "SimRobot", "SimTruth", "SimWorld"]
 
@@ -342,7 +342,7 @@ class SimWorld:
             count = iter(range(10**9))
             wc.depth_renderer = lambda: model.capture(
                 ws.scene, cam, wc.world_from_camera, ws.true_poses(), frame=next(count)).depth
-            rgb = _object_colour(wc.object_name)
+            rgb = object_colour(wc.object_name)
             wc.colour_renderer = lambda: ws.colour_frame(cam, wc.world_from_camera, rgb)
         if not s.value("self_filter"):
             return None

@@ -61,6 +61,7 @@ __all__ = [
     "Frame",
     "GraspResult",
     "Workcell",
+    "object_colour",
 ]
 
 #: Table: top at z = TABLE_TOP (m), in front of the robot.
@@ -332,7 +333,7 @@ class Workcell:
         col = p.createCollisionShape(
             p.GEOM_MESH, fileName=str(object_collision_path(self.object_name)), physicsClientId=cid
         )
-        colour = _object_colour(self.object_name)
+        colour = object_colour(self.object_name)
         vis = p.createVisualShape(
             p.GEOM_MESH,
             fileName=str(object_visual_path(self.object_name)),
@@ -956,7 +957,7 @@ class Workcell:
         self.close()
 
 
-def _object_colour(object_name: str) -> list[float]:
+def object_colour(object_name: str) -> list[float]:
     """A fixed, name-derived colour that contrasts with the table (the meshes carry no texture)."""
     import zlib
 
