@@ -958,6 +958,22 @@ mod tests {
 
     /// A random frame: a sphere and a tilted plane behind it, depth noise, dropped pixels
     /// (scattered and in runs), depth steps and pixels with inf, 0 or negative depth.
+    /// A random camera-from-object pose: translation within +-`half_xy` sideways and `z`
+    /// ahead, rotation of up to 3 rad about a random axis; also returns the translation.
+    fn random_pose(rng: &mut Rng, half_xy: f64, z: (f64, f64)) -> (Isometry3<f64>, Vector3<f64>) {
+        let axis = Vector3::new(
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+        );
+        let t = Vector3::new(
+            rng.range(-half_xy, half_xy),
+            rng.range(-half_xy, half_xy),
+            rng.range(z.0, z.1),
+        );
+        (Isometry3::new(t, axis * rng.range(0.0, 3.0)), t)
+    }
+
     fn random_frame(rng: &mut Rng, cam: &Pinhole, centre: Vector3<f64>) -> Vec<f64> {
         let mut depth = sphere_depth(cam, centre, rng.range(0.02, 0.06));
         let (tilt_u, tilt_v) = (rng.range(-2e-3, 2e-3), rng.range(-2e-3, 2e-3));
@@ -1016,17 +1032,7 @@ mod tests {
             for _ in 0..4 {
                 // The camera 0.1-0.5 m away looking roughly at the volume; sometimes so close
                 // or so far off-axis that part of the volume is behind it or outside the image.
-                let axis = Vector3::new(
-                    rng.range(-1.0, 1.0),
-                    rng.range(-1.0, 1.0),
-                    rng.range(-1.0, 1.0),
-                );
-                let t = Vector3::new(
-                    rng.range(-0.08, 0.08),
-                    rng.range(-0.08, 0.08),
-                    rng.range(0.03, 0.5),
-                );
-                let pose = Isometry3::new(t, axis * rng.range(0.0, 3.0));
+                let (pose, t) = random_pose(&mut rng, 0.08, (0.03, 0.5));
                 let depth = random_frame(&mut rng, &cam, Vector3::new(0.0, 0.0, t.z));
                 let a = fast.integrate(&depth, &cam, &pose);
                 if !depth.iter().any(|d| d.is_finite() && *d > 0.0) {
@@ -1256,17 +1262,7 @@ mod tests {
             let mut vol = TsdfVolume::new([-0.07, -0.06, -0.05], [0.06, 0.07, 0.08], opts).unwrap();
             // Integrated frames: the map as integration keeps it.
             for _ in 0..3 {
-                let axis = Vector3::new(
-                    rng.range(-1.0, 1.0),
-                    rng.range(-1.0, 1.0),
-                    rng.range(-1.0, 1.0),
-                );
-                let t = Vector3::new(
-                    rng.range(-0.03, 0.03),
-                    rng.range(-0.03, 0.03),
-                    rng.range(0.15, 0.4),
-                );
-                let pose = Isometry3::new(t, axis * rng.range(0.0, 3.0));
+                let (pose, t) = random_pose(&mut rng, 0.03, (0.15, 0.4));
                 let depth = random_frame(&mut rng, &cam, Vector3::new(0.0, 0.0, t.z));
                 if depth.iter().any(|d| d.is_finite() && *d > 0.0) {
                     vol.integrate(&depth, &cam, &pose).unwrap();
