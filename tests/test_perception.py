@@ -304,6 +304,9 @@ def test_the_box_window_holds_every_pixel_that_sees_the_box_and_the_window_filte
     behind = np.eye(4)
     behind[2, 3] = 0.1  # the box reaches behind the camera: the whole image
     assert gripper_box_window(intr, behind, (480, 640), s) == (slice(0, 480), slice(0, 640))
+    for bad in (np.full((4, 4), np.nan), np.eye(3)):  # NaN, wrong shape
+        with pytest.raises(ValueError, match="camera_from_gripper"):
+            gripper_box_window(intr, bad, (480, 640), s)
     for k in range(20):
         depth = 1.0 + 0.3 * (rng.random((48, 64)) < 0.2) + rng.normal(0, 0.002, (48, 64))
         depth[rng.random((48, 64)) < 0.05] = np.inf
