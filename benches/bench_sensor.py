@@ -1,11 +1,13 @@
 """Depth frames of the workcell: recon's scene renderer and sensor model vs PyBullet TinyRenderer.
 
 Same 640x480 camera, one run, side by side; the machine load from ``uptime`` is printed with
-the ratios. Two scenes, each rendered by both: Baxter's visual meshes as PyBullet loads them
-(plus the table and the cracker box), and the decimated scene the realistic world renders
-(``max_faces=5000``), which TinyRenderer draws from a second PyBullet world holding exactly
-those meshes at the same poses. Run: ``python benches/bench_sensor.py [--repeat N]
-[--threads N]``.
+the ratios. Three frames: the depth pass alone (z-depth, instance and face ids: what
+TinyRenderer's depth and segmentation buffers hold, and what the robot self-filter renders),
+the full render (plus normals, incidence, range), and the structured-light frame. Two scenes,
+each rendered by both: Baxter's visual meshes as PyBullet loads them (plus the table and the
+cracker box), and the decimated scene the realistic world renders (``max_faces=5000``), which
+TinyRenderer draws from a second PyBullet world holding exactly those meshes at the same poses.
+Run: ``python benches/bench_sensor.py [--repeat N] [--threads N]``.
 """
 
 from __future__ import annotations
@@ -95,10 +97,14 @@ def main() -> None:
         def ideal(ws=ws):
             ws.scene.render(cam, wc.world_from_camera, ws.true_poses())
 
+        def depth(ws=ws):
+            ws.scene.render_depth(cam, wc.world_from_camera, ws.true_poses())
+
         def sensor(ws=ws, kinect=kinect):
             kinect.capture(ws.scene, cam, wc.world_from_camera, ws.true_poses())
 
-        for name, fn in (("render (depth, normal, ids)", ideal), ("kinect-v1 frame", sensor)):
+        for name, fn in (("depth frame (depth, ids)", depth),
+                         ("render (depth, normal, ids)", ideal), ("kinect-v1 frame", sensor)):
             ideal()  # warm
             t_same = _best(tiny_same, args.repeat)
             t_full = _best(tiny_full, args.repeat)

@@ -120,6 +120,28 @@ impl PyRayScene {
         Ok(d)
     }
 
+    /// Depth pass only: dict of depth, instance, face images.
+    fn render_depth<'py>(
+        &self,
+        py: Python<'py>,
+        camera: PyRef<'py, PyRayCamera>,
+        world_from_camera: PyReadonlyArray2<'py, f64>,
+        world_from_instance: PyReadonlyArray3<'py, f64>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let wc = pose(&world_from_camera, "world_from_camera")?;
+        let wi = poses(&world_from_instance, "world_from_instance")?;
+        let (scene, cam) = (self.inner.clone(), camera.inner.clone());
+        let img = py
+            .detach(|| scene.render_depth(&cam, &wc, &wi))
+            .map_err(raycast_err)?;
+        let (r, c) = (img.rows, img.cols);
+        let d = PyDict::new(py);
+        d.set_item("depth", image(py, img.depth, r, c)?)?;
+        d.set_item("instance", image(py, img.instance, r, c)?)?;
+        d.set_item("face", image(py, img.face, r, c)?)?;
+        Ok(d)
+    }
+
     /// Structured-light frame: dict of depth, status, instance, lit and the ideal images
     /// (`ideal_depth`, ...).
     #[allow(clippy::too_many_arguments)]

@@ -134,6 +134,12 @@ def test_bad_input_names_the_argument():
         scene.render(CAM, bad, _pose((0, 0, 1))[None])
     with pytest.raises(ValueError, match="`world_from_instance`: 2 poses for 1"):
         scene.render(CAM, np.eye(4), np.stack([np.eye(4)] * 2))
+    with pytest.raises(ValueError, match="`world_from_instance`: 2 poses for 1"):
+        scene.render_depth(CAM, np.eye(4), np.stack([np.eye(4)] * 2))
+    with pytest.raises(ValueError, match="`world_from_camera`"):
+        scene.render_depth(CAM, bad, _pose((0, 0, 1))[None])
+    with pytest.raises(ValueError, match="`camera`"):
+        scene.render_depth("camera", np.eye(4), _pose((0, 0, 1))[None])
     with pytest.raises(ValueError, match="`meshes`"):
         Scene([])
     with pytest.raises(ValueError, match="`vertices`"):
@@ -174,7 +180,12 @@ def test_scene_depth_matches_tinyrenderer(workcell_scene):
 
     wc, ws = workcell_scene
     intr = wc.camera_intrinsics
-    ours = ws.scene.render(Camera.from_intrinsics(intr), wc.world_from_camera, ws.true_poses())
+    cam = Camera.from_intrinsics(intr)
+    # the depth pass alone (what the self-filter renders), checked against TinyRenderer below
+    ours = ws.scene.render_depth(cam, wc.world_from_camera, ws.true_poses())
+    full = ws.scene.render(cam, wc.world_from_camera, ws.true_poses())
+    for name in ("depth", "instance", "face"):
+        np.testing.assert_array_equal(getattr(full, name), getattr(ours, name), err_msg=name)
     _, _, _, zbuf, _ = p.getCameraImage(intr.width, intr.height, viewMatrix=wc._view,
                                         projectionMatrix=wc._proj, renderer=p.ER_TINY_RENDERER,
                                         shadow=0, physicsClientId=wc.client_id)

@@ -202,6 +202,14 @@ class RayScene:
         """Keys: depth, range, cos_incidence (rows, cols) float64; normal (rows, cols, 3);
         instance, face (rows, cols) int64."""
         ...
+    def render_depth(
+        self,
+        camera: RayCamera,
+        world_from_camera: NDArray[np.float64],
+        world_from_instance: NDArray[np.float64],
+    ) -> dict[str, NDArray[Any]]:
+        """Keys: depth (rows, cols) float64; instance, face (rows, cols) int64."""
+        ...
     def kinect(
         self,
         camera: RayCamera,

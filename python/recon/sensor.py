@@ -48,7 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 from recon import _core
 from recon.raycast import Camera, Mesh, _array, _finite
 
-__all__ = ["MODELS", "STATUS", "Scene", "SceneRender", "SensorFrame", "SensorModel"]
+__all__ = ["MODELS", "STATUS", "Scene", "SceneDepth", "SceneRender", "SensorFrame", "SensorModel"]
 
 #: Valid values of ``SensorModel(model=...)`` (``[sensor] model``).
 MODELS = ("ideal", "kinect-v1")
@@ -77,8 +77,9 @@ class SceneRender:
         Distance along the ray; ``inf`` where nothing is hit.
     normal : (rows, cols, 3) float64
         Unit face normal in the camera frame, turned towards the camera; NaN where no hit.
-    incidence : (rows, cols) float64, radians
-        Angle between the ray and the normal, in ``[0, pi/2]``; NaN where no hit.
+    cos_incidence : (rows, cols) float64
+        Cosine of the angle between the ray and the normal, in ``[0, 1]``; NaN where no hit
+        (:attr:`incidence` is the angle).
     instance : (rows, cols) int64
         Index of the instance hit, ``-1`` where nothing is hit.
     face : (rows, cols) int64
@@ -88,16 +89,32 @@ class SceneRender:
     depth: NDArray[np.float64]
     range: NDArray[np.float64]
     normal: NDArray[np.float64]
-    incidence: NDArray[np.float64]
+    cos_incidence: NDArray[np.float64]
     instance: NDArray[np.int64]
     face: NDArray[np.int64]
 
+    @property
+    def incidence(self) -> NDArray[np.float64]:
+        """(rows, cols) float64, radians: the angle between the ray and the normal, in
+        ``[0, pi/2]``; NaN where no hit (computed on access: the renders of a run never
+        need it)."""
+        return np.arccos(self.cos_incidence)
+
     @classmethod
     def _from_raw(cls, raw: dict[str, Any], prefix: str = "") -> SceneRender:
-        with np.errstate(invalid="ignore"):
-            incidence = np.arccos(np.clip(raw[prefix + "cos_incidence"], 0.0, 1.0))
         return cls(raw[prefix + "depth"], raw[prefix + "range"], raw[prefix + "normal"],
-                   incidence, raw[prefix + "instance"], raw[prefix + "face"])
+                   raw[prefix + "cos_incidence"], raw[prefix + "instance"], raw[prefix + "face"])
+
+
+@dataclass(frozen=True)
+class SceneDepth:
+    """The depth pass of a :class:`Scene` alone (:meth:`Scene.render_depth`): the same
+    ``depth``, ``instance`` and ``face`` images as :class:`SceneRender`'s, without the shading
+    pass."""
+
+    depth: NDArray[np.float64]
+    instance: NDArray[np.int64]
+    face: NDArray[np.int64]
 
 
 def _pose(x: ArrayLike, name: str) -> NDArray[np.float64]:
@@ -174,6 +191,17 @@ class Scene:
             raise ValueError(f"invalid argument `camera`: expected a Camera, got {type(camera)}")
         wc, wi = self._poses(world_from_camera, world_from_instance)
         return SceneRender._from_raw(self._core.render(camera._core, wc, wi))
+
+    def render_depth(self, camera: Camera, world_from_camera: ArrayLike,
+                     world_from_instance: ArrayLike) -> SceneDepth:
+        """:meth:`render` without normals, incidence and range: the z-depth, instance and face
+        images only (bit-identical to :meth:`render`'s), what a depth frame or a robot
+        self-filter needs. Arguments as :meth:`render`."""
+        if not isinstance(camera, Camera):
+            raise ValueError(f"invalid argument `camera`: expected a Camera, got {type(camera)}")
+        wc, wi = self._poses(world_from_camera, world_from_instance)
+        raw = self._core.render_depth(camera._core, wc, wi)
+        return SceneDepth(raw["depth"], raw["instance"], raw["face"])
 
     def __repr__(self) -> str:
         return f"Scene({len(self)} instances)"

@@ -37,7 +37,7 @@ pub use geom::{Aabb, Affine, Vec3};
 pub use kdtree::KdTree;
 pub use mesh::{Hit, RayHits, TriMesh};
 pub use render::{render, DepthImage};
-pub use scene::{Scene, SceneImage};
+pub use scene::{Scene, SceneDepth, SceneImage};
 pub use sensor::{kinect_frame, status, KinectFrame, KinectParams};
 pub use visibility::{
     visible, Occluder, Target, Visibility, VisibilityCsr, VisibilityOptions, WaypointVisibility,

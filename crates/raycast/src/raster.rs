@@ -291,6 +291,14 @@ impl Band<'_> {
     }
 }
 
+/// `vec![value; n]`, written in parallel: a frame's megabytes of fresh pages fault in on every
+/// thread instead of one.
+pub(crate) fn filled<T: Copy + Send + Sync>(value: T, n: usize) -> Vec<T> {
+    let mut v = Vec::new();
+    rayon::iter::repeat_n(value, n).collect_into_vec(&mut v);
+    v
+}
+
 /// Rasterise `meshes[k]` at `camera_from_mesh[k]`; instance ids are `ids[k]`.
 pub(crate) fn rasterize(
     g: &Grid,
@@ -305,9 +313,9 @@ pub(crate) fn rasterize(
         .collect();
     let n = g.rows * g.cols;
     let mut out = Raster {
-        depth: vec![f64::INFINITY; n],
-        face: vec![-1; n],
-        instance: vec![-1; n],
+        depth: filled(f64::INFINITY, n),
+        face: filled(-1i64, n),
+        instance: filled(-1i64, n),
     };
     let band_rows = g.rows.div_ceil(BANDS).max(1);
     let chunk = band_rows * g.cols;

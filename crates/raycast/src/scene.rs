@@ -7,6 +7,8 @@
 
 use std::sync::Arc;
 
+use rayon::prelude::*;
+
 use crate::camera::Camera;
 use crate::error::{RaycastError, Result};
 use crate::geom::{Aabb, Affine, Vec3};
@@ -38,6 +40,22 @@ pub struct SceneImage {
     /// Cosine of the incidence angle (between the ray and the normal), in `[0, 1]`; NaN where
     /// nothing is hit.
     pub cos_incidence: Vec<f64>,
+    /// Index of the instance hit, `-1` where nothing is hit.
+    pub instance: Vec<i64>,
+    /// Face index (in the hit instance's mesh), `-1` where nothing is hit.
+    pub face: Vec<i64>,
+}
+
+/// The depth pass of a [`Scene`] alone ([`Scene::render_depth`]): what a depth frame and a
+/// robot self-filter need, without the shading quantities of [`SceneImage`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct SceneDepth {
+    /// Rows of the beam.
+    pub rows: usize,
+    /// Columns of the beam.
+    pub cols: usize,
+    /// z-depth of the nearest hit, metres; `inf` where nothing is hit within `[near, far]`.
+    pub depth: Vec<f64>,
     /// Index of the instance hit, `-1` where nothing is hit.
     pub instance: Vec<i64>,
     /// Face index (in the hit instance's mesh), `-1` where nothing is hit.
@@ -76,9 +94,22 @@ impl Scene {
         order: &[usize],
     ) -> DepthImage {
         if let Some(g) = Grid::of(camera) {
-            let meshes: Vec<&TriMesh> = order.iter().map(|&k| &*self.meshes[k]).collect();
-            let poses: Vec<Affine> = order.iter().map(|&k| camera_from_instance[k]).collect();
-            let ids: Vec<i64> = order.iter().map(|&k| k as i64).collect();
+            // Instances whose bounding box no ray can reach (out of view or clip range) are
+            // skipped before their vertices are transformed; the footprint is conservative.
+            let seen: Vec<usize> = order
+                .iter()
+                .copied()
+                .filter(|&k| {
+                    let corners = self.meshes[k]
+                        .bounds()
+                        .corners()
+                        .map(|c| camera_from_instance[k].point(c));
+                    camera.footprint(&corners).is_some()
+                })
+                .collect();
+            let meshes: Vec<&TriMesh> = seen.iter().map(|&k| &*self.meshes[k]).collect();
+            let poses: Vec<Affine> = seen.iter().map(|&k| camera_from_instance[k]).collect();
+            let ids: Vec<i64> = seen.iter().map(|&k| k as i64).collect();
             let r = rasterize(&g, &meshes, &poses, &ids);
             return DepthImage {
                 rows: g.rows,
@@ -158,12 +189,27 @@ impl Scene {
         Ok(self.render_in_camera(camera, &camera_from_instance))
     }
 
-    /// [`Scene::render`] with poses already in the camera frame (validated length).
-    pub(crate) fn render_in_camera(
+    /// [`Scene::render`] without the shading pass: z-depth, instance and face images, the same
+    /// as [`Scene::render`]'s to the bit.
+    pub fn render_depth(
         &self,
         camera: &Camera,
-        camera_from_instance: &[Affine],
-    ) -> SceneImage {
+        world_from_camera: &Affine,
+        world_from_instance: &[Affine],
+    ) -> Result<SceneDepth> {
+        let camera_from_instance = self.camera_poses(world_from_camera, world_from_instance)?;
+        let img = self.nearest(camera, &camera_from_instance);
+        Ok(SceneDepth {
+            rows: img.rows,
+            cols: img.cols,
+            depth: img.depth,
+            instance: img.mesh,
+            face: img.face,
+        })
+    }
+
+    /// Nearest hits of every instance, instance ids in `img.mesh` (poses in the camera frame).
+    fn nearest(&self, camera: &Camera, camera_from_instance: &[Affine]) -> DepthImage {
         // Near to far: a near hit bounds every later cast of the same ray.
         let near_z: Vec<f64> = self
             .meshes
@@ -173,20 +219,25 @@ impl Scene {
             .collect();
         let mut order: Vec<usize> = (0..self.meshes.len()).collect();
         order.sort_by(|&a, &b| near_z[a].total_cmp(&near_z[b]));
-        let img = self.primary(camera, camera_from_instance, &order);
+        self.primary(camera, camera_from_instance, &order)
+    }
+
+    /// [`Scene::render`] with poses already in the camera frame (validated length).
+    pub(crate) fn render_in_camera(
+        &self,
+        camera: &Camera,
+        camera_from_instance: &[Affine],
+    ) -> SceneImage {
+        let img = self.nearest(camera, camera_from_instance);
         let dirs = camera.directions();
-        let n = img.depth.len();
-        let mut normal = vec![[f64::NAN; 3]; n];
-        let mut cos_incidence = vec![f64::NAN; n];
-        let mut instance = vec![-1i64; n];
         // Normals map with the inverse transpose of camera_from_instance's linear part.
         let inv: Vec<Affine> = camera_from_instance.iter().map(|p| p.inverse()).collect();
-        for k in 0..n {
-            if img.mesh[k] < 0 {
-                continue;
-            }
-            let inst = img.mesh[k] as usize;
-            instance[k] = inst as i64;
+        // Every output is computed per pixel in parallel straight into its fresh buffer (a
+        // sequential fill of ~15 MB per frame, page faults included, cost more than the cast).
+        // The hit face's normal in the camera frame (unnormalised), its length and its dot with
+        // the ray; None where nothing is hit.
+        let hit = |k: usize| {
+            let inst = usize::try_from(img.mesh[k]).ok()?;
             let nm = self.meshes[inst].normals()[img.face[k] as usize];
             let m = &inv[inst].m;
             let mut nc = [0.0; 3];
@@ -195,13 +246,27 @@ impl Scene {
             }
             let l = (nc[0] * nc[0] + nc[1] * nc[1] + nc[2] * nc[2]).sqrt();
             let d = dirs[k];
-            let mut c = (nc[0] * d[0] + nc[1] * d[1] + nc[2] * d[2]) / l;
-            let s = if c > 0.0 { -1.0 / l } else { 1.0 / l };
-            c = c.abs().min(1.0);
-            normal[k] = [nc[0] * s, nc[1] * s, nc[2] * s];
-            cos_incidence[k] = c;
-        }
-        let range = (0..n).map(|k| img.depth[k] / dirs[k][2]).collect();
+            Some((nc, l, (nc[0] * d[0] + nc[1] * d[1] + nc[2] * d[2]) / l))
+        };
+        let (mut normal, mut cos_incidence) = (Vec::new(), Vec::new());
+        (0..img.depth.len())
+            .into_par_iter()
+            .map(|k| match hit(k) {
+                Some((nc, l, c)) => {
+                    let s = if c > 0.0 { -1.0 / l } else { 1.0 / l };
+                    ([nc[0] * s, nc[1] * s, nc[2] * s], c.abs().min(1.0))
+                }
+                None => ([f64::NAN; 3], f64::NAN),
+            })
+            .unzip_into_vecs(&mut normal, &mut cos_incidence);
+        let mut range = Vec::new();
+        img.depth
+            .par_iter()
+            .zip(dirs.par_iter())
+            .map(|(z, d)| z / d[2])
+            .collect_into_vec(&mut range);
+        // The raster's instance image is already -1 where nothing is hit.
+        let instance = img.mesh;
         SceneImage {
             range,
             rows: img.rows,

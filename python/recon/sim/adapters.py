@@ -367,7 +367,7 @@ class SimWorld:
                        "rotation_deg": float(np.degrees(reg.rotation)),
                        "rms_before_mm": reg.rms_before * 1000,
                        "rms_after_mm": reg.rms_after * 1000}
-            rendered = robot.render(cam, world_from_camera, poses).depth
+            rendered = robot.render_depth(cam, world_from_camera, poses).depth
             keep = self_filter(depth, rendered, margin=s.self_filter_margin)
             return ~keep, world_from_camera, log
 
