@@ -5,7 +5,9 @@ Kinect-like) by recon.raycast from 10 views around it, 0.6 m away, fused at 2 mm
 truncation of 8 mm. Timed per frame, best of ``--repeat``:
 
 - integration of one frame into a model that already holds the other views;
-- ray casting the model into the camera (depth + normals);
+- ray casting the model into the camera (depth, points, normals), into fresh arrays and,
+  as a tracker would, into the previous prediction's arrays (``out=``; Open3D's row repeats its
+  one ray cast, which allocates through its own caching memory manager);
 - ICP of a frame from a prior 5 mm / 3 degrees off (ours: pyramid point-to-plane with projective
   association; Open3D: ``t.pipelines.registration.icp`` point-to-plane, KD-tree association,
   the frame's point cloud against the model's ray-cast cloud with normals).
@@ -84,6 +86,8 @@ def ours(mesh, poses, depths, repeat):
     prior = poses[0] @ pose(np.radians([3.0, 0, 0]), (0.0, 0.005, 0.0))
     t_int = best(lambda: vol.integrate(depths[0], K, poses[0]), repeat)
     t_ray = best(lambda: vol.raycast(K, W, H, poses[0]), repeat)
+    out = vol.raycast(K, W, H, poses[1])  # a tracker's previous prediction, overwritten
+    t_ray_out = best(lambda: vol.raycast(K, W, H, poses[0], out=out), repeat)
     res = vol.track(depths[0], K, prior)
     t_icp = best(lambda: vol.track(depths[0], K, prior), repeat)
     inv = np.linalg.inv
@@ -96,7 +100,7 @@ def ours(mesh, poses, depths, repeat):
                  points=np.stack([q.points_in_object for q in preds]),
                  normals=np.stack([q.normals_in_camera for q in preds]),
                  icp_pose=res.camera_from_object, icp_inliers=res.n_inliers, icp_rms=res.rms)
-    return {"integrate": t_int, "raycast": t_ray, "icp": t_icp}
+    return {"integrate": t_int, "raycast": t_ray, "raycast, out=": t_ray_out, "icp": t_icp}
 
 
 def open3d_peer(o3d, poses, depths, repeat):
@@ -186,8 +190,8 @@ def main() -> None:
     except ImportError:
         name, peer = "numpy reference", numpy_peer(mesh, poses, depths, ARGS.repeat)
     print(f"\n| step (per frame) | recon.tracking | {name} | ratio |\n|---|---|---|---|")
-    for step in ("integrate", "raycast", "icp"):
-        p = peer.get(step)
+    for step in ("integrate", "raycast", "raycast, out=", "icp"):
+        p = peer.get(step.split(",")[0])  # the peer's ray cast allocates its own tensors
         cells = (f"{p * 1e3:.1f} ms", f"{p / mine[step]:.2f}x") if p else ("-", "-")
         print(f"| {step} | {mine[step] * 1e3:.1f} ms | {cells[0]} | {cells[1]} |")
     print(f"| tracked + fused frame (icp + integrate) | "

@@ -86,8 +86,11 @@ impl PyTsdfVolume {
         py.detach(|| vol.integrate(d, &cam, &t)).map_err(fusion_err)
     }
 
-    /// Predicted (depth (h, w), points_in_object (h, w, 3), normals_in_object (h, w, 3)).
+    /// Predicted (depth (h, w), points_in_object (h, w, 3), normals_in_camera (h, w, 3)),
+    /// written by the core straight into numpy arrays: fresh ones, or the `out` arrays (C
+    /// contiguous, shapes as returned; checked in `recon.tracking`), which are returned.
     #[allow(clippy::type_complexity)]
+    #[pyo3(signature = (intrinsics, width, height, camera_from_object, out=None))]
     fn raycast<'py>(
         &self,
         py: Python<'py>,
@@ -95,6 +98,11 @@ impl PyTsdfVolume {
         width: usize,
         height: usize,
         camera_from_object: PyReadonlyArray2<'_, f64>,
+        out: Option<(
+            Bound<'py, PyArray2<f64>>,
+            Bound<'py, PyArray3<f64>>,
+            Bound<'py, PyArray3<f64>>,
+        )>,
     ) -> PyResult<(
         Bound<'py, PyArray2<f64>>,
         Bound<'py, PyArray3<f64>>,
@@ -103,25 +111,30 @@ impl PyTsdfVolume {
         let k = intrinsics;
         let cam = Pinhole::new(k.0, k.1, k.2, k.3, width, height).map_err(fusion_err)?;
         let t = pose(&camera_from_object, "camera_from_object")?;
-        let vol = &self.inner;
-        let p = py.detach(|| vol.raycast(&cam, &t));
-        // one allocation of the final size (a flat_map collect grew its vector ~20 times)
-        let flat = |v: Vec<nalgebra::Vector3<f64>>| {
-            let mut out = Vec::with_capacity(3 * v.len());
-            for x in &v {
-                out.extend_from_slice(x.as_slice());
-            }
-            out
-        };
-        Ok((
-            p.depth.into_pyarray(py).reshape([height, width])?,
-            flat(p.points_in_object)
-                .into_pyarray(py)
-                .reshape([height, width, 3])?,
-            flat(p.normals_in_object)
-                .into_pyarray(py)
-                .reshape([height, width, 3])?,
-        ))
+        // Fresh arrays are calloc'd: their pages are only touched by the core's parallel writes.
+        let (depth, points, normals) = out.unwrap_or_else(|| {
+            (
+                PyArray2::<f64>::zeros(py, [height, width], false),
+                PyArray3::<f64>::zeros(py, [height, width, 3], false),
+                PyArray3::<f64>::zeros(py, [height, width, 3], false),
+            )
+        });
+        {
+            // try_readwrite: overlapping `out` arrays are an error, not aliased `&mut`s.
+            let borrow = |e: numpy::BorrowError| {
+                PyValueError::new_err(format!("invalid argument `out`: {e}"))
+            };
+            let mut d = depth.try_readwrite().map_err(borrow)?;
+            let mut p = points.try_readwrite().map_err(borrow)?;
+            let mut n = normals.try_readwrite().map_err(borrow)?;
+            let d = d.as_slice_mut()?;
+            let p = p.as_slice_mut()?.as_chunks_mut::<3>().0;
+            let n = n.as_slice_mut()?.as_chunks_mut::<3>().0;
+            let vol = &self.inner;
+            py.detach(|| vol.raycast_into(&cam, &t, d, p, n))
+                .map_err(fusion_err)?;
+        }
+        Ok((depth, points, normals))
     }
 
     /// ICP of a (h, w) depth frame against the model: (camera_from_object (4, 4), status name,

@@ -13,7 +13,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from recon.raycast import Camera, Mesh
-from recon.tracking import ICPSettings, TSDFVolume, add_error, track_and_fuse
+from recon.tracking import ICPSettings, Prediction, TSDFVolume, add_error, track_and_fuse
 
 VOXEL = 0.002
 K = (300.0, 300.0, 160.0, 120.0)  # 320 x 240
@@ -97,6 +97,30 @@ def test_raycast_matches_rendered_depth(cracker, cracker_model, camera):
     rays = np.stack([u, v, np.ones_like(u)], axis=-1)
     facing = np.einsum("ijk,ijk->ij", pred.normals_in_camera, rays)[both]
     assert np.mean(facing < 0) > 0.99
+
+
+def test_raycast_into_out_arrays(cracker_model):
+    pose, other = _pose([0.3, 0.9, 0.1]), _pose([1.2, -0.4, 0.3])
+    fresh = cracker_model.raycast(K, 320, 240, pose)
+    out = cracker_model.raycast(K, 320, 240, other)  # another view's arrays, overwritten
+    again = cracker_model.raycast(K, 320, 240, pose, out=out)
+    assert again.depth is out.depth and again.normals_in_camera is out.normals_in_camera
+    for name in ("depth", "points_in_object", "normals_in_camera"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(fresh, name), err_msg=name)
+    # The object-frame points lie on their pixels' rays at their depths.
+    hit = np.isfinite(fresh.depth)
+    in_cam = fresh.points_in_object[hit] @ pose[:3, :3].T + pose[:3, 3]
+    np.testing.assert_allclose(in_cam[:, 2], fresh.depth[hit], atol=1e-9)
+    with pytest.raises(ValueError, match="`out.depth`"):
+        cracker_model.raycast(K, 320, 241, pose, out=out)
+    f32 = Prediction(out.depth.astype(np.float32), out.points_in_object, out.normals_in_camera)
+    with pytest.raises(ValueError, match="`out.depth`"):
+        cracker_model.raycast(K, 320, 240, pose, out=f32)
+    shared = Prediction(out.depth, out.points_in_object, out.points_in_object)
+    with pytest.raises(ValueError, match="`out`"):
+        cracker_model.raycast(K, 320, 240, pose, out=shared)
+    with pytest.raises(ValueError, match="`out`"):
+        cracker_model.raycast(K, 320, 240, pose, out=(out.depth,))
 
 
 @pytest.mark.parametrize("axis", [0, 1, 2])

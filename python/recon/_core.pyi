@@ -158,7 +158,11 @@ class TsdfVolume:
         width: int,
         height: int,
         camera_from_object: NDArray[np.float64],
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]: ...
+        out: tuple[NDArray[np.float64], ...] | None = None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """(depth (h, w), points_in_object (h, w, 3), normals_in_camera (h, w, 3)), written
+        into ``out`` when given."""
+        ...
     def track(
         self,
         depth: NDArray[np.float64],

@@ -351,13 +351,18 @@ class TSDFVolume:
                                         _pose(camera_from_object, "camera_from_object")))
 
     def raycast(self, intrinsics: Any, width: int, height: int,
-                camera_from_object: ArrayLike) -> Prediction:
+                camera_from_object: ArrayLike, out: Prediction | None = None) -> Prediction:
         """Predict the model surface seen by a ``height x width`` camera at ``camera_from_object``
-        ((4, 4) float64); see :class:`Prediction`."""
+        ((4, 4) float64); see :class:`Prediction`.
+
+        ``out``: a :class:`Prediction` of the same size (say, the previous frame's) whose arrays
+        are overwritten and returned instead of fresh ones (saving a frame's ~17 MB of new
+        pages); its arrays must be writeable, C-contiguous float64 and not overlap.
+        """
         pose = _pose(camera_from_object, "camera_from_object")
-        depth, points, normals = self._core.raycast(intrinsics_tuple(intrinsics), int(width),
-                                                    int(height), pose)
-        return Prediction(depth, points, normals @ pose[:3, :3].T)
+        arrays = None if out is None else _out_arrays(out, int(height), int(width))
+        return Prediction(*self._core.raycast(intrinsics_tuple(intrinsics), int(width),
+                                              int(height), pose, arrays))
 
     def track(self, depth: ArrayLike, intrinsics: Any, prior_camera_from_object: ArrayLike,
               mask: ArrayLike | None = None, settings: ICPSettings | None = None) -> ICPResult:
@@ -481,6 +486,25 @@ class TrackingResult:
     def frames_tracked(self) -> int:
         """Number of frames registered by ICP (the initialised frame not included)."""
         return sum(f.status == "tracked" for f in self.frames)
+
+
+def _out_arrays(out: Prediction, height: int, width: int) -> tuple[NDArray[np.float64], ...]:
+    """The arrays of a ``raycast(out=...)`` Prediction, checked: writeable, C-contiguous
+    float64 of the cast's shapes."""
+    if not isinstance(out, Prediction):
+        raise ValueError(f"invalid argument `out`: expected a Prediction, got {type(out)}")
+    arrays = (out.depth, out.points_in_object, out.normals_in_camera)
+    names = ("depth", "points_in_object", "normals_in_camera")
+    for name, a, shape in zip(names, arrays, ((height, width), (height, width, 3),
+                                              (height, width, 3)), strict=True):
+        if not isinstance(a, np.ndarray) or a.dtype != np.float64 or a.shape != shape:
+            got = (getattr(a, "dtype", type(a)), getattr(a, "shape", None))
+            raise ValueError(f"invalid argument `out.{name}`: expected a float64 array of "
+                             f"shape {shape}, got {got}")
+        if not (a.flags.c_contiguous and a.flags.writeable):
+            raise ValueError(f"invalid argument `out.{name}`: must be C-contiguous and "
+                             "writeable")
+    return arrays
 
 
 def _poses_n(x: ArrayLike, name: str, n: int) -> NDArray[np.float64]:

@@ -714,11 +714,81 @@ impl TsdfVolume {
 
     /// Predict the model's depth and normals in `cam` seen from `camera_from_object`.
     pub fn raycast(&self, cam: &Pinhole, camera_from_object: &Isometry3<f64>) -> Prediction {
-        let caster = RayCaster::new(self, cam, camera_from_object);
         let n = cam.width * cam.height;
         let mut depth = vec![f64::INFINITY; n];
         let mut points = vec![Vector3::zeros(); n];
         let mut normals = vec![Vector3::zeros(); n];
+        self.cast_window(
+            cam,
+            camera_from_object,
+            &mut depth,
+            &mut points,
+            &mut normals,
+            |p, n| (p, n),
+        );
+        Prediction {
+            depth,
+            points_in_object: points,
+            normals_in_object: normals,
+        }
+    }
+
+    /// [`TsdfVolume::raycast`] into the caller's row-major buffers, with the normals rotated into
+    /// the camera frame: `depth` (`inf` where a ray misses), `points_in_object` and
+    /// `normals_in_camera` (zero where a ray misses), each `width * height` long. Every element
+    /// is written, so the buffers need no initialisation; the points are the same as
+    /// [`TsdfVolume::raycast`]'s to the bit.
+    ///
+    /// Errors name the buffer whose length is not `width * height`.
+    pub fn raycast_into(
+        &self,
+        cam: &Pinhole,
+        camera_from_object: &Isometry3<f64>,
+        depth: &mut [f64],
+        points_in_object: &mut [[f64; 3]],
+        normals_in_camera: &mut [[f64; 3]],
+    ) -> Result<()> {
+        let n = cam.width * cam.height;
+        for (name, len) in [
+            ("depth", depth.len()),
+            ("points_in_object", points_in_object.len()),
+            ("normals_in_camera", normals_in_camera.len()),
+        ] {
+            if len != n {
+                return Err(FusionError::invalid(
+                    name,
+                    format!("{len} pixels for a {}x{} camera", cam.width, cam.height),
+                ));
+            }
+        }
+        // Cleared in parallel (fresh buffers fault their pages in on every thread).
+        depth.par_iter_mut().for_each(|d| *d = f64::INFINITY);
+        points_in_object.par_iter_mut().for_each(|p| *p = [0.0; 3]);
+        normals_in_camera.par_iter_mut().for_each(|p| *p = [0.0; 3]);
+        let rot = camera_from_object.rotation.to_rotation_matrix();
+        self.cast_window(
+            cam,
+            camera_from_object,
+            depth,
+            points_in_object,
+            normals_in_camera,
+            |p, nrm| (p.into(), (rot * nrm).into()),
+        );
+        Ok(())
+    }
+
+    /// Cast the pixels of the window that can hit the model into pre-filled buffers; `put`
+    /// maps a hit's (object-frame point, object-frame normal) to the stored values.
+    fn cast_window<P: Send, N: Send>(
+        &self,
+        cam: &Pinhole,
+        camera_from_object: &Isometry3<f64>,
+        depth: &mut [f64],
+        points: &mut [P],
+        normals: &mut [N],
+        put: impl Fn(Vector3<f64>, Vector3<f64>) -> (P, N) + Sync,
+    ) {
+        let caster = RayCaster::new(self, cam, camera_from_object);
         // Pixels outside the window miss (see `RayCaster::window`): cast only the window.
         let ([u0, u1], [v0, v1]) = caster.window();
         let rows = v0 * cam.width..v1 * cam.width;
@@ -732,16 +802,10 @@ impl TsdfVolume {
                 for u in u0..u1 {
                     if let Some((t, p, nrm)) = caster.cast(u, r) {
                         dr[u] = t;
-                        pr[u] = p;
-                        nr[u] = nrm;
+                        (pr[u], nr[u]) = put(p, nrm);
                     }
                 }
             });
-        Prediction {
-            depth,
-            points_in_object: points,
-            normals_in_object: normals,
-        }
     }
 }
 
@@ -896,6 +960,55 @@ mod tests {
             bad_normal * 50 < n,
             "{bad_normal} of {n} normals off by > 25 degrees"
         );
+    }
+
+    #[test]
+    fn raycast_into_writes_every_pixel_and_rotates_the_normals() {
+        let cam = Pinhole::new(200.0, 200.0, 80.0, 60.0, 160, 120).unwrap();
+        let mut vol = TsdfVolume::new([-0.06; 3], [0.06; 3], VolumeOptions::default()).unwrap();
+        let pose = Isometry3::translation(0.0, 0.0, 0.5);
+        vol.integrate(
+            &sphere_depth(&cam, Vector3::new(0.0, 0.0, 0.5), 0.05),
+            &cam,
+            &pose,
+        )
+        .unwrap();
+        // Seen from a turned camera, into buffers full of garbage.
+        let seen = Isometry3::new(
+            Vector3::new(0.01, -0.005, 0.52),
+            Vector3::new(0.2, -0.3, 0.4),
+        );
+        let pred = vol.raycast(&cam, &seen);
+        let n = cam.width * cam.height;
+        let (mut d, mut p, mut nc) = (vec![7.0; n], vec![[7.0; 3]; n], vec![[7.0; 3]; n]);
+        vol.raycast_into(&cam, &seen, &mut d, &mut p, &mut nc)
+            .unwrap();
+        let mut hits = 0;
+        for i in 0..n {
+            assert_eq!(d[i].to_bits(), pred.depth[i].to_bits(), "depth {i}");
+            assert_eq!(
+                p[i],
+                <[f64; 3]>::from(pred.points_in_object[i]),
+                "point {i}"
+            );
+            // The quaternion's own rotation, not the matrix the cast uses.
+            let want = seen.rotation * pred.normals_in_object[i];
+            let err = (Vector3::from(nc[i]) - want).norm();
+            assert!(err < 1e-12, "normal {i} off by {err}");
+            if d[i].is_finite() {
+                hits += 1;
+                // Outward normals face the camera: negative dot with the ray direction.
+                let ray = cam.ray((i % cam.width) as f64, (i / cam.width) as f64);
+                assert!(Vector3::from(nc[i]).dot(&ray) < 0.0, "pixel {i}");
+            } else {
+                assert_eq!((p[i], nc[i]), ([0.0; 3], [0.0; 3]), "miss {i}");
+            }
+        }
+        assert!(hits > 500, "only {hits} hits");
+        let err = vol
+            .raycast_into(&cam, &seen, &mut d, &mut p[..n - 1], &mut nc)
+            .unwrap_err();
+        assert!(err.to_string().contains("`points_in_object`"), "{err}");
     }
 
     /// Deterministic pseudo-random numbers in [0, 1) (splitmix64).
