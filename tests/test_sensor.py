@@ -198,6 +198,46 @@ def test_scene_depth_matches_tinyrenderer(workcell_scene):
     assert robot.sum() > 10000 and (ours.instance == ws.object).sum() > 1000
 
 
+def test_urdf_visual_shapes_are_pybullets_and_a_workcell_without_them_renders_the_same(
+        workcell_scene):
+    import pybullet as p
+
+    from recon.sim import Workcell
+    from recon.sim.assets import baxter_urdf_path
+    from recon.sim.kinematics import _pose
+    from recon.sim.scene import WorkcellScene, urdf_visual_shapes
+
+    wc, ws = workcell_scene
+    cid, rid = wc.client_id, wc.robot_id
+    index = {p.getBodyInfo(rid, physicsClientId=cid)[0].decode(): -1}
+    for j in range(p.getNumJoints(rid, physicsClientId=cid)):
+        index[p.getJointInfo(rid, j, physicsClientId=cid)[12].decode()] = j
+    ours = urdf_visual_shapes(baxter_urdf_path(), index)
+    theirs = p.getVisualShapeData(rid, physicsClientId=cid)  # PyBullet's own Collada import
+    assert len(ours) == len(theirs) > 30
+    for a, b in zip(ours, theirs, strict=True):
+        assert a[:2] == tuple(b[1:3]) and a[3] == b[4], (a[:4], b[:5])
+        np.testing.assert_array_equal(a[2], b[3])
+        np.testing.assert_array_equal(a[6], b[7])
+        # the same frame to rounding (a quaternion may come out negated)
+        np.testing.assert_allclose(_pose(a[4], a[5]), _pose(b[5], b[6]), rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="`link_index`"):
+        urdf_visual_shapes(baxter_urdf_path(), {})
+    bare = Workcell("003_cracker_box", seed=0, visual_shapes=False)
+    try:
+        with pytest.raises(RuntimeError, match="visual_shapes=False"):
+            bare.capture()
+        cam = Camera.from_intrinsics(wc.camera_intrinsics, stride=4)
+        scene = WorkcellScene(bare, max_faces=None)
+        a = scene.scene.render_depth(cam, bare.world_from_camera, scene.true_poses())
+        b = ws.scene.render_depth(cam, wc.world_from_camera, ws.true_poses())
+        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_array_equal(a.instance, b.instance)
+        scene.close()
+    finally:
+        bare.close()
+
+
 def _removed_fraction(wc, ws, frame, world_from_camera_believed):
     from recon.sim.kinematics import ARM_JOINTS
 

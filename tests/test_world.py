@@ -261,24 +261,34 @@ def test_realistic_colour_frames_come_from_the_scene_renderer_with_the_simulator
     from recon.sim.adapters import SimWorld
     from recon.sim.workcell import object_colour
 
+    from recon.sim import Workcell
+
     with SimWorld("003_cracker_box", 0, WorldSettings(preset="realistic")) as world:
         wc = world.workcell
+        assert not wc.visual_shapes  # never drawn by TinyRenderer: not even loaded
         tiny, calls = p.getCameraImage, []
         monkeypatch.setattr(p, "getCameraImage", lambda *a, **k: calls.append(1) or tiny(*a, **k))
         frame = wc.capture()
         assert calls == []  # no TinyRenderer pass
         intr = wc.camera_intrinsics
+    # TinyRenderer's segmentation of the same state: a workcell of the same seed with the
+    # visual shapes loaded, just built as the world's was
+    ref = Workcell("003_cracker_box", seed=0)
+    try:
         seg = np.asarray(tiny(
-            intr.width, intr.height, viewMatrix=wc._view, projectionMatrix=wc._proj,
-            renderer=p.ER_TINY_RENDERER, shadow=0, physicsClientId=wc.client_id)[4]
+            intr.width, intr.height, viewMatrix=ref._view, projectionMatrix=ref._proj,
+            renderer=p.ER_TINY_RENDERER, shadow=0, physicsClientId=ref.client_id)[4]
         ).reshape(intr.height, intr.width)
+        robot_id, object_id = ref.robot_id, ref.object_id
+    finally:
+        ref.close()
     assert frame.rgb.shape == (intr.height, intr.width, 3) and frame.rgb.dtype == np.uint8
 
     def iou(a: np.ndarray, b: np.ndarray) -> float:
         return float((a & b).sum() / (a | b).sum())
 
-    assert iou(frame.object_mask_true, seg == wc.object_id) > 0.98
-    assert iou(frame.robot_mask, seg == wc.robot_id) > 0.9
+    assert iou(frame.object_mask_true, seg == object_id) > 0.98
+    assert iou(frame.robot_mask, seg == robot_id) > 0.9
     pixels = frame.rgb[frame.object_mask_true].astype(np.float64)
     colour = np.asarray(object_colour("003_cracker_box")) * 255
     # shaded between 35 % and 100 % of the object's colour: the same hue

@@ -282,8 +282,10 @@ class SimWorld:
         physics = GraspPhysics(model=s.value("grasp_model"), finger_friction=s.finger_friction,
                                grip_force=s.grip_force, object_mass=mass,
                                joint_speed=s.joint_speed)
+        # The structured-light world draws with the ray caster only (depth and colour).
         self.workcell = Workcell(object_name=object_name, seed=int(seed), gui=s.gui,
-                                 depth_noise=s.depth_noise, grasp=physics)
+                                 depth_noise=s.depth_noise, grasp=physics,
+                                 visual_shapes=s.value("depth_source") != "sensor")
         self.truth = SimTruth(object_name)
         self.truth.world_from_camera = np.asarray(self.workcell.world_from_camera).copy()
         # the world's errors come from a stream of their own: the ideal world's draws (object

@@ -25,7 +25,7 @@ from recon.sensor import Scene
 from .assets import baxter_urdf_path, cache_dir, silence_stdout
 from .kinematics import _pose
 
-__all__ = ["WorkcellScene", "load_visual_mesh"]
+__all__ = ["WorkcellScene", "load_visual_mesh", "urdf_visual_shapes"]
 
 
 def load_visual_mesh(path: str | Path, max_faces: int | None = None) -> trimesh.Trimesh:
@@ -65,8 +65,8 @@ def load_visual_mesh(path: str | Path, max_faces: int | None = None) -> trimesh.
 
 
 def _shape_mesh(shape: tuple[Any, ...], max_faces: int | None) -> trimesh.Trimesh | None:
-    """The mesh of one ``getVisualShapeData`` row, in its visual frame (None: not drawn)."""
-    geom, dims, filename = shape[2], shape[3], shape[4]
+    """The mesh of one :func:`urdf_visual_shapes` row, in its visual frame (None: not drawn)."""
+    geom, dims, filename = shape[1], shape[2], shape[3]
     if geom == p.GEOM_MESH:
         mesh = load_visual_mesh(filename.decode(), max_faces)
         mesh.apply_scale(np.asarray(dims[:3], dtype=np.float64))
@@ -80,6 +80,69 @@ def _shape_mesh(shape: tuple[Any, ...], max_faces: int | None) -> trimesh.Trimes
     if geom == p.GEOM_CAPSULE:
         return trimesh.creation.capsule(height=dims[0], radius=dims[1])
     return None
+
+
+def urdf_visual_shapes(urdf: str | Path, link_index: Mapping[str, int]) -> list[tuple[Any, ...]]:
+    """The visual shapes of a body loaded from ``urdf``, read from the URDF itself, as the rows
+    ``p.getVisualShapeData`` gives for it when its visual shapes are loaded, without the body
+    id: ``(link, geometry type, dimensions, mesh file name (bytes), position, quaternion
+    (x, y, z, w) in the link frame, rgba)``, by link index, in file order within a link. The
+    frames agree with PyBullet's to rounding (rotation matrices within 1e-16: PyBullet's URDF
+    parser converts ``rpy`` in its own code; a quaternion may come out negated).
+
+    So a body loaded with ``URDF_IGNORE_VISUAL_SHAPES`` (which skips PyBullet's Collada import,
+    ~1.2 s for Baxter) can still be drawn by the ray caster. As PyBullet does, a link without a
+    ``<visual>`` is drawn with its ``<collision>`` geometry.
+
+    Parameters
+    ----------
+    urdf : path of the URDF (mesh file names absolute, as in :func:`baxter_urdf_path`)
+    link_index : mapping of URDF link name -> PyBullet link index (the base link: -1)
+    """
+    import xml.etree.ElementTree as ET
+
+    def floats(text: str | None, default: Sequence[float]) -> tuple[float, ...]:
+        return tuple(float(x) for x in text.split()) if text else tuple(default)
+
+    root = ET.parse(str(urdf)).getroot()
+    named = {m.get("name"): floats(c.get("rgba"), (1, 1, 1, 1))
+             for m in root.findall("material") if (c := m.find("color")) is not None}
+    rows = []
+    for link in root.findall("link"):
+        name = link.get("name", "")
+        if name not in link_index:
+            raise ValueError(f"invalid argument `link_index`: no index for link {name!r}")
+        for elem in link.findall("visual") or link.findall("collision"):
+            geom = elem.find("geometry")
+            shape = None if geom is None else next(iter(geom), None)
+            if shape is None:
+                continue
+            origin = elem.find("origin")
+            xyz = floats(None if origin is None else origin.get("xyz"), (0, 0, 0))
+            rpy = floats(None if origin is None else origin.get("rpy"), (0, 0, 0))
+            material = elem.find("material")
+            rgba: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
+            if material is not None:
+                colour = material.find("color")
+                rgba = (floats(colour.get("rgba"), rgba) if colour is not None
+                        else named.get(material.get("name"), rgba))
+            if shape.tag == "mesh":
+                row = (p.GEOM_MESH, floats(shape.get("scale"), (1, 1, 1)),
+                       shape.get("filename", "").encode())
+            elif shape.tag == "box":
+                row = (p.GEOM_BOX, floats(shape.get("size"), (0, 0, 0)), b"")
+            elif shape.tag == "sphere":
+                row = (p.GEOM_SPHERE, (float(shape.get("radius", 0)), 0.0, 0.0), b"")
+            elif shape.tag in ("cylinder", "capsule"):
+                kind = p.GEOM_CYLINDER if shape.tag == "cylinder" else p.GEOM_CAPSULE
+                row = (kind, (float(shape.get("length", 0)), float(shape.get("radius", 0)), 0.0),
+                       b"")
+            else:
+                continue
+            # PyBullet keeps colours in float32
+            rgba = tuple(float(np.float32(c)) for c in rgba)
+            rows.append((link_index[name], *row, xyz, p.getQuaternionFromEuler(rpy), rgba))
+    return sorted(rows, key=lambda r: r[0])
 
 
 #: TinyRenderer's light direction in the workcell (``Workcell.capture``), unit
@@ -112,16 +175,21 @@ class WorkcellScene:
     def __init__(self, workcell: Any, max_faces: int | None = 5000) -> None:
         cid, robot_id = workcell.client_id, workcell.robot_id
         meshes, names, links, local, colours = [], [], [], [], []
-        for shape in p.getVisualShapeData(robot_id, physicsClientId=cid):
+        # From the URDF, not getVisualShapeData: the workcell may have been loaded without its
+        # visual shapes (the realistic world never draws with TinyRenderer).
+        link_index = {p.getBodyInfo(robot_id, physicsClientId=cid)[0].decode(): -1}
+        for j in range(p.getNumJoints(robot_id, physicsClientId=cid)):
+            link_index[p.getJointInfo(robot_id, j, physicsClientId=cid)[12].decode()] = j
+        for shape in urdf_visual_shapes(baxter_urdf_path(), link_index):
             mesh = _shape_mesh(shape, max_faces)
             if mesh is None or len(mesh.faces) == 0:
                 continue
-            link = int(shape[1])
+            link = int(shape[0])
             # The visual frame is given in the URDF link frame (checked against TinyRenderer).
-            link_from_visual = _pose(shape[5], shape[6])
+            link_from_visual = _pose(shape[4], shape[5])
             meshes.append(mesh)
-            colours.append(shape[7][:3])
-            names.append(f"robot:{link}:{Path(shape[4].decode()).stem or shape[2]}")
+            colours.append(shape[6][:3])
+            names.append(f"robot:{link}:{Path(shape[3].decode()).stem or shape[1]}")
             links.append(link)
             local.append(link_from_visual)
         self.robot = np.arange(len(meshes), dtype=np.int64)

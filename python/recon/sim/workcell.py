@@ -210,6 +210,11 @@ class Workcell:
         ``(width, height)`` of captures; the field of view is Kinect's 58 x 45 degrees.
     settle_steps : int
         Physics steps letting the object settle after placement.
+    visual_shapes : bool
+        Load the robot's visual meshes into PyBullet (~1.2 s of Collada import). Only
+        TinyRenderer draws them: a world whose frames come from a ``depth_renderer`` and a
+        ``colour_renderer`` (the ray caster's scene, which reads the URDF itself) can skip
+        them; its TinyRenderer captures are then refused. Forced on with ``gui``.
     """
 
     def __init__(
@@ -222,8 +227,10 @@ class Workcell:
         image_size: tuple[int, int] = (640, 480),
         settle_steps: int = 60,
         grasp: GraspPhysics | None = None,
+        visual_shapes: bool = True,
     ) -> None:
         mesh = object_mesh(object_name)  # validates the name first
+        self.visual_shapes = bool(visual_shapes) or bool(gui)
         self.grasp_physics = grasp or GraspPhysics()
         self.object_name = object_name
         self.seed = int(seed)
@@ -247,10 +254,13 @@ class Workcell:
         p.setGravity(0, 0, -9.81, physicsClientId=cid)
         p.setTimeStep(_DT, physicsClientId=cid)
         with silence_stdout():  # the URDF importer warns about links without inertia
+            flags = p.URDF_USE_INERTIA_FROM_FILE
+            if not self.visual_shapes:
+                flags |= p.URDF_IGNORE_VISUAL_SHAPES
             self.robot_id = p.loadURDF(
                 str(baxter_urdf_path()),
                 useFixedBase=True,
-                flags=p.URDF_USE_INERTIA_FROM_FILE,
+                flags=flags,
                 physicsClientId=cid,
             )
         index = {}
@@ -577,6 +587,10 @@ class Workcell:
         if colour and self.depth_renderer is not None and self.colour_renderer is not None:
             rgb, robot_mask, object_mask = self.colour_renderer()
         elif colour or self.depth_renderer is None:
+            if not self.visual_shapes:
+                raise RuntimeError(
+                    "this Workcell was built with visual_shapes=False: TinyRenderer would draw "
+                    "the robot's collision shapes; set a depth_renderer and a colour_renderer")
             _, _, rgba, zbuf, seg = p.getCameraImage(
                 intr.width,
                 intr.height,
