@@ -260,6 +260,16 @@ def test_experiment_is_resumable_and_report_rewrites(tmp_path, capsys):
     assert (tmp_path / "results.md").exists()
     md = (tmp_path / "results.md").read_text()
     assert md.index("003_cracker_box") < md.index("055_baseball")
+    # the sweep next to itself: side by side, one code version
+    out = tmp_path / "both"
+    assert main(["report", "--out", str(out), "--compare", f"a={tmp_path}",
+                 f"b={tmp_path}"]) == 0
+    both = (out / "comparison.md").read_text()
+    assert "| planner | a | b |" in both and "All runs from one code version." in both
+    for bad in ([f"{tmp_path}"], [f"a={tmp_path}", f"a={tmp_path}"], [f"a={out}"]):
+        assert main(["report", "--out", str(out), "--compare", *bad]) == 2
+    err = capsys.readouterr().err
+    assert "NAME=FOLDER" in err and "given twice" in err and "no finished runs" in err
 
 
 def test_parser_knows_the_planners():

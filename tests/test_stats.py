@@ -128,3 +128,44 @@ def test_report_writes_the_paired_statistics(tmp_path):
     assert [r["verdict"] for r in table] == ["win", "tie", "loss"]
     text = outputs["summary_md"].read_text()
     assert "1 / 1 / 1" in text and "realistic" in text
+
+
+def test_comparison_puts_the_sweeps_side_by_side(tmp_path):
+    from recon.report import write_comparison
+
+    rng = np.random.default_rng(1)
+
+    def sweep(gain, world, version):
+        rows = []
+        for k, obj in enumerate(("o1", "o2", "o3", "o4")):
+            for seed in range(5):
+                base = 0.8 + 0.01 * rng.normal()
+                # no two objects' mean differences tie: the exact test applies
+                for planner, v in (("recon-aware", base + gain * (1 + 0.1 * k)),
+                                   ("direct", base)):
+                    rows.append({"object": obj, "planner": planner, "seed": seed,
+                                 "success": True, "world": world, "code_version": version,
+                                 "fscore_5mm": v, "aligned_fscore_5mm": v,
+                                 "hausdorff_mean_mm": 2.0 - v})
+        return rows
+
+    path = write_comparison({"realistic": sweep(0.1, "realistic", "v1"),
+                             "ideal": sweep(-0.1, "ideal", "v1")}, tmp_path)
+    text = path.read_text()
+    assert "All runs from one code version." in text
+    assert "world: realistic" in text and "world: ideal" in text
+    fscore = text[text.index("## fscore_5mm"):text.index("## aligned_fscore_5mm")]
+    # wins everywhere in one world, losses everywhere in the other; 4 objects all one way
+    # give the exact two-sided Wilcoxon p = 2 / 2^4
+    assert "| direct | 4 / 0 / 0, p = 0.125 | 0 / 0 / 4, p = 0.125 |" in fscore
+    medians = next(line for line in fscore.splitlines() if line.startswith("| recon-aware |"))
+    real, ideal = (float(x) for x in medians.strip("|").split("|")[1:])
+    assert real == pytest.approx(0.915, abs=0.01) and ideal == pytest.approx(0.685, abs=0.01)
+    # lower is better for the Hausdorff distance: the same runs win there too
+    haus = text[text.index("## hausdorff_mean_mm"):]
+    assert "| direct | 4 / 0 / 0" in haus
+    mixed = write_comparison({"a": sweep(0.1, "realistic", "v1"),
+                              "b": sweep(0.1, "realistic", "v2")}, tmp_path).read_text()
+    assert "**The runs come from 2 code versions.**" in mixed
+    with pytest.raises(ValueError, match="`sweeps`: no runs in b"):
+        write_comparison({"a": sweep(0.1, "realistic", "v1"), "b": []}, tmp_path)

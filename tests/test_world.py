@@ -258,10 +258,9 @@ def test_realistic_colour_frames_come_from_the_scene_renderer_with_the_simulator
     object's colour, and the robot's agree up to the decimated meshes."""
     import pybullet as p
 
+    from recon.sim import Workcell
     from recon.sim.adapters import SimWorld
     from recon.sim.workcell import object_colour
-
-    from recon.sim import Workcell
 
     with SimWorld("003_cracker_box", 0, WorldSettings(preset="realistic")) as world:
         wc = world.workcell

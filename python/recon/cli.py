@@ -210,7 +210,11 @@ def build_parser() -> argparse.ArgumentParser:
                          "results.csv, results.md, statistics.csv, fig_hausdorff.png, "
                          "fig_fscore.png and fig_gallery.png (of a folder of --error-scales "
                          "sweeps: error_scale.md and fig_error_scale.png).")
-    rep.add_argument("--out", required=True, help="sweep folder")
+    rep.add_argument("--out", required=True, help="sweep folder (with --compare: where "
+                     "comparison.md goes)")
+    rep.add_argument("--compare", nargs="+", metavar="NAME=FOLDER", default=None,
+                     help="sweep folders side by side (e.g. realistic=runs/a ideal=runs/b): "
+                     "comparison.md with the medians and win / tie / loss of each")
 
     objs = sub.add_parser("objects", help="list the objects",
                           description="List the paper's objects (or the generalisation set, or all "
@@ -304,6 +308,8 @@ def _report(args: argparse.Namespace) -> int:
     from recon.report import write_report
 
     out = Path(args.out)
+    if args.compare:
+        return _compare(args.compare, out)
     rows = collect_results(out)
     from recon.report import ERROR_SCALE_PREFIX, write_error_scale_report
 
@@ -320,6 +326,30 @@ def _report(args: argparse.Namespace) -> int:
         objects, planners = saved.get("objects"), saved.get("planners")
     for name, path in write_report(rows, _writable(args.out), objects, planners).items():
         print(f"{name:12s} {path}")
+    return 0
+
+
+def _compare(specs: Sequence[str], out: Path) -> int:
+    """``recon report --compare NAME=FOLDER ...``: the sweeps side by side in comparison.md."""
+    from recon.experiment import collect_results
+    from recon.report import write_comparison
+
+    sweeps: dict[str, list[dict[str, Any]]] = {}
+    for spec in specs:
+        name, sep, folder = spec.partition("=")
+        if not sep or not name or not folder:
+            raise CLIError(f"--compare expects NAME=FOLDER, got {spec!r}")
+        if name in sweeps:
+            raise CLIError(f"--compare: the name {name!r} is given twice")
+        rows = collect_results(folder)
+        if not rows:
+            raise CLIError(f"--compare {spec}: no finished runs under "
+                           f"{str(Path(folder) / 'runs')!r}")
+        sweeps[name] = rows
+    # the planners in the first sweep's order (sweep.json), as its own report has them
+    first = Path(specs[0].partition("=")[2]) / "sweep.json"
+    planners = json.loads(first.read_text()).get("planners") if first.exists() else None
+    print(f"comparison   {write_comparison(sweeps, _writable(str(out)), planners)}")
     return 0
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -506,6 +506,78 @@ def write_report(
             title="Shape (bars: mean over the successful seeds; dots: the seeds)")
         outputs["gallery_png"] = plot_gallery(rows, out / "fig_gallery.png", objs, plans)
     return outputs
+
+
+#: Metrics of the side-by-side comparison (:func:`write_comparison`): the headline ones.
+COMPARISON_METRICS: tuple[str, ...] = ("fscore_5mm", "aligned_fscore_5mm", "hausdorff_mean_mm")
+
+
+def _median_of(rows: Sequence[dict[str, Any]], planner: str, metric: str) -> str:
+    from recon.stats import metric_value
+
+    vals = [v for r in rows if r.get("planner") == planner
+            for v in [metric_value(r, metric)] if v is not None]
+    return f"{np.median(vals):.{2 if 'hausdorff' in metric else 3}f}" if vals else "n/a"
+
+
+def write_comparison(sweeps: Mapping[str, Sequence[dict[str, Any]]], out_dir: str | Path,
+                     planners: Sequence[str] | None = None) -> Path:
+    """``comparison.md``: several sweeps side by side (say, the realistic and the ideal world
+    at one commit): per planner the median F@5 mm (true pose and aligned) and Hausdorff mean,
+    and per baseline :data:`REFERENCE_PLANNER`'s win / tie / loss over the objects with the
+    Wilcoxon p (as in :func:`write_report`), one column per sweep.
+
+    Parameters
+    ----------
+    sweeps : mapping of a column name -> the sweep's rows (:func:`recon.records.collect_results`)
+    out_dir : folder to write ``comparison.md`` into
+    planners : order of the planners (default: as first seen)
+    """
+    if not sweeps or not all(sweeps.values()):
+        empty = [name for name, rows in sweeps.items() if not rows] or ["(none given)"]
+        raise ValueError(f"invalid argument `sweeps`: no runs in {', '.join(empty)}")
+    names = list(sweeps)
+    plans = _ordered([r["planner"] for rows in sweeps.values() for r in rows], planners)
+    stats = {}
+    for name, rows in sweeps.items():
+        objs = _ordered([r["object"] for r in rows], None)
+        stats[name] = {(st["metric"], st["baseline"]): st
+                       for st in statistics(rows, objs, plans)}
+    md = ["# Sweeps side by side", ""]
+    for name, rows in sweeps.items():
+        ok = sum(1 for r in rows if r.get("success"))
+        worlds = sorted({str(r.get("world", "unknown")) for r in rows})
+        versions = sorted({str(r.get("code_version")) for r in rows})
+        n_obj = len({r["object"] for r in rows})
+        md.append(f"- **{name}**: {len(rows)} runs, {ok} successful, {n_obj} objects; world: "
+                  f"{', '.join(worlds)}; code: {', '.join(versions)}")
+    versions_all = {str(r.get("code_version")) for rows in sweeps.values() for r in rows}
+    md += ["", "All runs from one code version." if len(versions_all) == 1 else
+           f"**The runs come from {len(versions_all)} code versions.**", ""]
+    for metric in COMPARISON_METRICS:
+        md += [f"## {metric}", "", "Median over the runs (failures as in recon.stats):", "",
+               "| planner | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        md += [f"| {plan} | " + " | ".join(_median_of(sweeps[n], plan, metric) for n in names)
+               + " |" for plan in plans]
+        md += ["", f"{REFERENCE_PLANNER}'s win / tie / loss over the objects, Wilcoxon p:", "",
+               "| vs | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        for base in plans:
+            if base == REFERENCE_PLANNER:
+                continue
+            cells = []
+            for n in names:
+                st = stats[n].get((metric, base))
+                p = None if st is None else st["wilcoxon_p"]
+                cells.append("n/a" if st is None else
+                             f"{st['wins']} / {st['ties']} / {st['losses']}"
+                             + ("" if p is None else f", p = {p:.3g}"))
+            md.append(f"| {base} | " + " | ".join(cells) + " |")
+        md.append("")
+    out = Path(out_dir) / "comparison.md"
+    tmp = out.with_name(".comparison.md.tmp")
+    tmp.write_text("\n".join(md))
+    tmp.replace(out)
+    return out
 
 
 #: Sub-folder prefix of the sweeps of ``recon experiment --error-scales``.
