@@ -215,7 +215,60 @@ impl PyTsdfVolume {
     }
 }
 
+/// `(n, 3)` C-contiguous points as `[f64; 3]`s.
+fn points3<'a>(a: &'a PyReadonlyArray2<'_, f64>, name: &str) -> PyResult<&'a [[f64; 3]]> {
+    let s = a
+        .as_slice()
+        .ok()
+        .filter(|_| a.shape()[1] == 3)
+        .ok_or_else(|| {
+            PyValueError::new_err(format!(
+                "invalid argument `{name}`: expected a C-contiguous (n, 3) array, got {:?}",
+                a.shape()
+            ))
+        })?;
+    Ok(s.as_chunks::<3>().0)
+}
+
+/// Robot registration's inner step (core: `fusion::point_to_plane_normal_equations`):
+/// `(jtj (6, 6), jtr (6,), n, sum_sq)`.
+#[pyfunction]
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn point_to_plane_normal_equations<'py>(
+    py: Python<'py>,
+    depth: PyReadonlyArray2<'_, f64>,
+    intrinsics: Intrinsics,
+    points: PyReadonlyArray2<'_, f64>,
+    normals: PyReadonlyArray2<'_, f64>,
+    rel: PyReadonlyArray2<'_, f64>,
+    gate: f64,
+    huber: f64,
+) -> PyResult<(
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    usize,
+    f64,
+)> {
+    let (d, cam) = depth_image(&depth, intrinsics)?;
+    let (x, n) = (points3(&points, "points")?, points3(&normals, "normals")?);
+    // the matrix as given (rows of [R | t]); the core checks it is finite
+    let m: Option<[f64; 16]> = rel.as_slice().ok().and_then(|s| s.try_into().ok());
+    let m = m.ok_or_else(|| {
+        PyValueError::new_err(format!(
+            "invalid argument `rel`: expected a C-contiguous (4, 4) array, got {:?}",
+            rel.shape()
+        ))
+    })?;
+    let rows: [[f64; 4]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| m[4 * r + c]));
+    let ne = py
+        .detach(|| fusion::point_to_plane_normal_equations(d, &cam, x, n, &rows, gate, huber))
+        .map_err(fusion_err)?;
+    let jtj = PyArray1::from_vec(py, ne.jtj.as_flattened().to_vec()).reshape([6, 6])?;
+    Ok((jtj, PyArray1::from_slice(py, &ne.jtr), ne.n, ne.sum_sq))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyTsdfVolume>()?;
+    m.add_function(wrap_pyfunction!(point_to_plane_normal_equations, m)?)?;
     Ok(())
 }

@@ -313,6 +313,60 @@ def test_register_robot_recovers_the_camera_calibration_error(workcell_scene, mm
     assert removed > removed_believed and removed >= 0.98
 
 
+def _numpy_normal_equations(depth, k, x, nrm, rel, gate, huber):
+    """Reference: projective association and the Huber-weighted point-to-plane sums in numpy
+    (register_robot's inner step before it moved to Rust)."""
+    fx, fy, cx, cy = k
+    h, w = depth.shape
+    x, nrm = x @ rel[:3, :3].T + rel[:3, 3], nrm @ rel[:3, :3].T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u, v = np.rint(x[:, 0] / x[:, 2] * fx + cx), np.rint(x[:, 1] / x[:, 2] * fy + cy)
+        inside = (x[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    x, nrm, u, v = x[inside], nrm[inside], u[inside].astype(int), v[inside].astype(int)
+    z = depth[v, u]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(z) & (z > 0) & (np.abs(z - x[:, 2]) < gate)
+    x, nrm, u, v, z = x[ok], nrm[ok], u[ok], v[ok], z[ok]
+    p = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=1)
+    res = np.einsum("ij,ij->i", nrm, p - x)
+    weight = np.minimum(1.0, huber / np.maximum(np.abs(res), 1e-12))
+    jac = np.hstack([np.cross(x, nrm), nrm])
+    return (jac * weight[:, None]).T @ jac, (jac * (weight * res)[:, None]).sum(axis=0), len(res), \
+        float(np.sum(res ** 2))
+
+
+def test_registration_normal_equations_match_numpy(workcell_scene):
+    """The Rust kernel of register_robot's inner step against the numpy reference, on a
+    structured-light frame of the workcell and the robot rendered 8 mm / 0.4 degree off."""
+    from recon import _core
+    from recon.selffilter import _model_points
+    from recon.sim.kinematics import ARM_JOINTS
+
+    wc, ws = workcell_scene
+    intr = wc.camera_intrinsics
+    k = (intr.fx, intr.fy, intr.cx, intr.cy)
+    frame = SensorModel("kinect-v1", seed=3).capture(
+        ws.scene, Camera.from_intrinsics(intr), wc.world_from_camera, ws.true_poses())
+    poses = ws.robot_poses(dict(zip(ARM_JOINTS, wc.measured_q(), strict=True)))
+    believed = wc.world_from_camera @ _calibration_error(8.0, 0.4, [0.3, 0.9, 0.2])
+    render = ws.scene.subset(ws.robot).render(Camera.from_intrinsics(intr, stride=2), believed,
+                                              poses)
+    x, nrm = _model_points(render, k, 2)
+    rel = _calibration_error(2.0, 0.1, [-0.5, 0.2, 0.8])
+    for gate in (0.04, 0.01):
+        got = _core.point_to_plane_normal_equations(frame.depth, k, x, nrm, rel, gate, 0.004)
+        want = _numpy_normal_equations(frame.depth, k, x, nrm, rel, gate, 0.004)
+        assert got[2] == want[2] > 2000
+        np.testing.assert_allclose(got[0], want[0], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-9, atol=1e-12)
+        assert got[3] == pytest.approx(want[3], rel=1e-9)
+    with pytest.raises(ValueError, match="`points`"):
+        _core.point_to_plane_normal_equations(frame.depth, k, x[:, :2].copy(), nrm, rel,
+                                              0.01, 0.004)
+    with pytest.raises(ValueError, match="`gate`"):
+        _core.point_to_plane_normal_equations(frame.depth, k, x, nrm, rel, -1.0, 0.004)
+
+
 def test_register_robot_without_the_robot_in_view_keeps_the_believed_pose(workcell_scene):
     wc, ws = workcell_scene
     believed = wc.world_from_camera @ _calibration_error(10.0, 0.5, [1, 0, 0])

@@ -225,3 +225,16 @@ class RayScene:
         """Keys: depth (float64), status (uint8), instance (int64), lit (bool), and the
         ``render`` keys prefixed ``ideal_``."""
         ...
+
+
+def point_to_plane_normal_equations(
+    depth: NDArray[np.float64],
+    intrinsics: tuple[float, float, float, float],
+    points: NDArray[np.float64],
+    normals: NDArray[np.float64],
+    rel: NDArray[np.float64],
+    gate: float,
+    huber: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], int, float]:
+    """Robot registration's inner step: (J^T W J (6, 6), J^T W r (6,), matches, sum r^2)."""
+    ...

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from recon import _core
 from recon.spatial import rotation_from_vector, rotation_vector
 
 __all__ = ["RobotRegistration", "register_robot", "self_filter"]
@@ -156,7 +157,7 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
                                   min_distance=min_distance, huber=huber,
                                   prior_translation_sigma=prior_translation_sigma,
                                   prior_rotation_sigma=prior_rotation_sigma)
-    k = tuple(float(getattr(intrinsics, a)) for a in ("fx", "fy", "cx", "cy"))
+    k = (float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy))
     prior = np.diag([(huber / prior_rotation_sigma) ** 2] * 3
                     + [(huber / prior_translation_sigma) ** 2] * 3)
     _check_count("rerender_every", rerender_every)
@@ -166,22 +167,21 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
     at = total.copy()  # the correction the model was rendered at
     n = 0
 
-    def residuals(gate: float) -> tuple[Any, ...]:
-        rel = total @ np.linalg.inv(at)  # current camera frame from the render's
-        x = model[0] @ rel[:3, :3].T + rel[:3, 3]
-        return _associate(d, x, model[1] @ rel[:3, :3].T, k, gate)
+    def equations(gate: float) -> tuple[NDArray[np.float64], NDArray[np.float64], int, float]:
+        """Normal equations of the matches within ``gate`` at the current correction."""
+        jtj, jtr, count, sum_sq = _core.point_to_plane_normal_equations(
+            d, k, model[0], model[1], total @ np.linalg.inv(at), gate, huber)
+        return jtj, jtr, int(count), float(sum_sq)
 
-    start = residuals(min_distance)[3]
-    rms_before = float(np.sqrt(np.mean(start ** 2))) if len(start) else float("nan")
+    rms_before = _rms(*equations(min_distance)[2:])
     for it in range(iterations):
         if it > 0 and it % rerender_every == 0:
             model, at = _model_points(render(w_c), k, stride), total.copy()
         gate = max(min_distance, max_distance * (1.0 - it / max(iterations - 3, 1)))
-        x, p, nrm, res = residuals(gate)
-        n = len(res)
+        jtj, jtr, n, _ = equations(gate)
         if n < min_inliers:
             break
-        step = _gauss_newton_step(x, nrm, res, huber, prior, total)
+        step = _gauss_newton_step(jtj, jtr, prior, total)
         delta = np.eye(4)
         delta[:3, :3], delta[:3, 3] = rotation_from_vector(step[:3]), step[3:]
         total = delta @ total
@@ -191,31 +191,33 @@ def register_robot(depth: ArrayLike, render: Callable[[NDArray[np.float64]], Any
     if n < min_inliers:
         return RobotRegistration(w_c0, False, "too_few_correspondences", n, rms_before,
                                  rms_before, 0.0, 0.0)
-    x, p, nrm, res = residuals(min_distance)
-    rms_after = float(np.sqrt(np.mean(res ** 2))) if len(res) else float("nan")
+    _, _, n_last, sum_sq = equations(min_distance)
+    rms_after = _rms(n_last, sum_sq)
     moved = float(np.linalg.norm(w_c[:3, 3] - w_c0[:3, 3]))
     turned = float(np.linalg.norm(rotation_vector(total[:3, :3])))
     if moved > max_translation or turned > max_rotation:
-        return RobotRegistration(w_c0, False, "correction_too_large", len(res), rms_before,
+        return RobotRegistration(w_c0, False, "correction_too_large", n_last, rms_before,
                                  rms_before, moved, turned)
-    return RobotRegistration(w_c, True, "ok", len(res), rms_before, rms_after, moved, turned)
+    return RobotRegistration(w_c, True, "ok", n_last, rms_before, rms_after, moved, turned)
 
 
-def _gauss_newton_step(x: NDArray[np.float64], nrm: NDArray[np.float64],
-                       res: NDArray[np.float64], huber: float, prior: NDArray[np.float64],
-                       total: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The twist (omega, v) that lowers the Huber-weighted point-to-plane residuals, with the
-    prior pulling the accumulated correction ``total`` towards zero."""
-    weight = np.minimum(1.0, huber / np.maximum(np.abs(res), 1e-12))
-    jac = np.hstack([np.cross(x, nrm), nrm])  # d residual / d (omega, v), negated
+def _rms(count: int, sum_sq: float) -> float:
+    return float(np.sqrt(sum_sq / count)) if count else float("nan")
+
+
+def _gauss_newton_step(jtj: NDArray[np.float64], jtr: NDArray[np.float64],
+                       prior: NDArray[np.float64], total: NDArray[np.float64]
+                       ) -> NDArray[np.float64]:
+    """The twist (omega, v) that lowers the Huber-weighted point-to-plane residuals (normal
+    equations ``jtj``, ``jtr``), with the prior pulling the accumulated correction ``total``
+    towards zero."""
     acc = np.concatenate([rotation_vector(total[:3, :3]), total[:3, 3]])
-    b = (jac * (weight * res)[:, None]).sum(axis=0) - prior @ acc
-    return np.asarray(np.linalg.solve((jac * weight[:, None]).T @ jac + prior, b))
+    return np.asarray(np.linalg.solve(jtj + prior, jtr - prior @ acc))
 
 
 def _check_registration(depth: ArrayLike, world_from_camera: ArrayLike, **positive: float
                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    d = np.asarray(depth, dtype=np.float64)
+    d = np.ascontiguousarray(depth, dtype=np.float64)
     if d.ndim != 2:
         raise ValueError(f"invalid argument `depth`: expected shape (H, W), got {d.shape}")
     w_c0 = np.asarray(world_from_camera, dtype=np.float64)
@@ -242,23 +244,3 @@ def _model_points(r: Any, k: tuple[float, ...], stride: int
     nrm = r.normal[rows, cols]
     good = np.isfinite(nrm).all(axis=1)
     return x[good], nrm[good]
-
-
-def _associate(depth: NDArray[np.float64], x: NDArray[np.float64], nrm: NDArray[np.float64],
-               k: tuple[float, ...], gate: float) -> tuple[NDArray[np.float64], ...]:
-    """Projective association of model points ``x`` (normals ``nrm``, camera frame) with the
-    measured ``depth``: the model points, measured points, model normals and point-to-plane
-    residuals of those whose pixel's measured depth is within ``gate`` of theirs."""
-    fx, fy, cx, cy = k
-    h, w = depth.shape
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u = np.rint(x[:, 0] / x[:, 2] * fx + cx)
-        v = np.rint(x[:, 1] / x[:, 2] * fy + cy)
-        inside = (x[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    x, nrm, u, v = x[inside], nrm[inside], u[inside].astype(np.intp), v[inside].astype(np.intp)
-    z_m = depth[v, u]
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(z_m) & (z_m > 0) & (np.abs(z_m - x[:, 2]) < gate)
-    x, nrm, u, v, z_m = x[ok], nrm[ok], u[ok], v[ok], z_m[ok]
-    p = np.stack([(u - cx) / fx * z_m, (v - cy) / fy * z_m, z_m], axis=1)
-    return x, p, nrm, np.einsum("ij,ij->i", nrm, p - x)
