@@ -352,3 +352,37 @@ def test_depth_smoothing_keeps_a_plane_removes_terraces_and_fills_nothing():
         smooth_depth(plane, 0.0), plane, equal_nan=True)
     with pytest.raises(ValueError, match="sigma_px"):
         smooth_depth(plane, -1.0)
+
+
+def _demo_run(tmp_path, name, *overrides):
+    """The demo's scene (cracker box, recon-aware, seed 0) at the default settings."""
+    from recon.config import load_config
+    from recon.pipeline import run_pipeline
+
+    config = load_config(overrides=list(overrides))
+    metrics = run_pipeline(config, "003_cracker_box", "recon-aware", 0, tmp_path / name)
+    assert metrics["success"], metrics["failure_reason"]
+    return metrics
+
+
+@pytest.mark.slow
+def test_realistic_demo_tracking_beats_kinematics(tmp_path):
+    """Issue 11's acceptance in the realistic world: tracking error mean under 3 mm and max
+    under 6 mm, and a lower Hausdorff mean and higher completeness than the kinematic poses
+    (measured: 1.67 / 2.57 mm; Hausdorff 1.25 against 2.06 mm, completeness 0.906 / 0.881)."""
+    tracked = _demo_run(tmp_path, "tracking", "fusion.pose_source=tracking")
+    kinematic = _demo_run(tmp_path, "kinematics", "fusion.pose_source=kinematics")
+    assert tracked["world"] == "realistic" and tracked["pose_source"] == "tracking"
+    assert tracked["tracking_error_mean_mm"] < 3.0 and tracked["tracking_error_max_mm"] < 6.0
+    assert tracked["hausdorff_mean_mm"] < kinematic["hausdorff_mean_mm"]
+    assert tracked["completeness_5mm"] > kinematic["completeness_5mm"]
+
+
+@pytest.mark.slow
+def test_ideal_demo_tsdf_meshing_is_no_worse_than_poisson(tmp_path):
+    """Issue 11's acceptance in the ideal world: TSDF meshing within 0.3 mm of screened
+    Poisson's Hausdorff mean (measured: 0.32 against 0.57 mm)."""
+    tsdf = _demo_run(tmp_path, "tsdf", "world.preset=ideal", "meshing.method=tsdf")
+    poisson = _demo_run(tmp_path, "poisson", "world.preset=ideal", "meshing.method=poisson")
+    assert tsdf["world"] == "ideal"
+    assert tsdf["hausdorff_mean_mm"] <= poisson["hausdorff_mean_mm"] + 0.3
