@@ -156,6 +156,21 @@ def test_voxel_downsample_matches_independent_grouping():
         np.testing.assert_allclose(a, expected[key][1])
 
 
+@pytest.mark.parametrize("spread", [40, 2**40])  # a combined key, and the fallback's span
+def test_voxel_keys_group_as_numpys_unique_rows(spread):
+    from recon.spatial import _unique_rows
+
+    rng = np.random.default_rng(4)
+    keys = rng.integers(-spread, spread, (5000, 3))
+    keys[100:200] = keys[:100]  # repeated rows
+    rows, inverse, counts = _unique_rows(keys)
+    want_rows, want_inverse, want_counts = np.unique(keys, axis=0, return_inverse=True,
+                                                     return_counts=True)
+    np.testing.assert_array_equal(rows, want_rows)  # sorted the same (lexicographic)
+    np.testing.assert_array_equal(inverse, want_inverse.reshape(-1))
+    np.testing.assert_array_equal(counts, want_counts)
+
+
 def test_statistical_outlier_mask_matches_sklearn():
     rng = np.random.default_rng(2)
     pts = np.vstack([rng.normal(0, 0.01, (500, 3)), rng.uniform(0.2, 0.4, (10, 3))])

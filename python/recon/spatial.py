@@ -139,6 +139,22 @@ def backproject(
     return np.column_stack([(u - cx) * z / fx, (v - cy) * z / fy, z])
 
 
+def _unique_rows(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``np.unique(keys, axis=0, return_inverse=True, return_counts=True)`` of (n, 3) int64
+    keys, the inverse flattened: the same sorted rows, inverse and counts, ~10x faster by
+    sorting one combined int64 key (the rows' lexicographic order) where it cannot overflow."""
+    lo = keys.min(axis=0)
+    span = keys.max(axis=0) - lo + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0**62:
+        flat = ((keys[:, 0] - lo[0]) * span[1] + (keys[:, 1] - lo[1])) * span[2] + (keys[:, 2]
+                                                                                   - lo[2])
+        first, inverse, counts = np.unique(flat, return_index=True, return_inverse=True,
+                                           return_counts=True)[1:]
+        return keys[first], inverse.reshape(-1), counts
+    rows, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    return rows, inverse.reshape(-1), counts
+
+
 def voxel_downsample(
     points: np.ndarray, voxel_size: float, *attributes: np.ndarray
 ) -> tuple[np.ndarray, ...]:
@@ -164,8 +180,7 @@ def voxel_downsample(
     if len(p) == 0:
         return (p, *(np.asarray(a, dtype=np.float64) for a in attributes))
     keys = np.floor(p / voxel_size).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
+    _, inverse, counts = _unique_rows(keys)
     out = []
     for arr in (p, *attributes):
         a = np.asarray(arr, dtype=np.float64)
