@@ -160,6 +160,17 @@ def test_self_filter_keeps_what_is_in_front_of_the_robot():
     np.testing.assert_array_equal(keep[0], [True, False, False, False, False])
 
 
+def test_grown_robot_render_is_the_window_minimum():
+    from recon.selffilter import _grow_nearest
+
+    rng = np.random.default_rng(5)
+    d = np.where(rng.random((30, 41)) < 0.3, rng.uniform(0.5, 2.0, (30, 41)), np.inf)
+    pad = np.pad(d, 2, constant_values=np.inf)
+    brute = np.array([[pad[i:i + 5, j:j + 5].min() for j in range(41)] for i in range(30)])
+    np.testing.assert_array_equal(_grow_nearest(d, 2), brute)
+    assert _grow_nearest(d, 0) is d
+
+
 # ----------------------------------------------------------------------------- the workcell
 @pytest.fixture(scope="module")
 def workcell_scene():

@@ -34,14 +34,10 @@ def _grow_nearest(depth: NDArray[np.float64], radius: int) -> NDArray[np.float64
     """Minimum filter with a square ``(2 radius + 1)^2`` window (inf outside the image)."""
     if radius == 0:
         return depth
-    rows, cols = depth.shape
-    pad = np.full((rows + 2 * radius, cols + 2 * radius), np.inf)
-    pad[radius:radius + rows, radius:radius + cols] = depth
-    out = np.full_like(depth, np.inf)
-    for di in range(2 * radius + 1):
-        for dj in range(2 * radius + 1):
-            np.minimum(out, pad[di:di + rows, dj:dj + cols], out=out)
-    return out
+    from scipy.ndimage import minimum_filter  # separable: rows, then columns (min is exact)
+
+    return np.asarray(minimum_filter(depth, size=2 * radius + 1, mode="constant",
+                                     cval=np.inf))
 
 
 def self_filter(depth: ArrayLike, robot_depth: ArrayLike, margin: float = 0.03,
