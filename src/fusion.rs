@@ -15,18 +15,23 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
 use crate::errors::fusion_err;
+use crate::raycast::{check_cols, slice};
 
 type Intrinsics = (f64, f64, f64, f64);
 
-fn pose(a: &PyReadonlyArray2<'_, f64>, name: &'static str) -> PyResult<Isometry3<f64>> {
+/// The 16 values of a C-contiguous (4, 4) array, row by row.
+fn rows16(a: &PyReadonlyArray2<'_, f64>, name: &str) -> PyResult<[f64; 16]> {
     let rows: Option<[f64; 16]> = a.as_slice().ok().and_then(|s| s.try_into().ok());
-    let rows = rows.ok_or_else(|| {
+    rows.ok_or_else(|| {
         PyValueError::new_err(format!(
             "invalid argument `{name}`: expected a C-contiguous (4, 4) array, got {:?}",
             a.shape()
         ))
-    })?;
-    isometry_from_rows(&rows, name).map_err(fusion_err)
+    })
+}
+
+fn pose(a: &PyReadonlyArray2<'_, f64>, name: &'static str) -> PyResult<Isometry3<f64>> {
+    isometry_from_rows(&rows16(a, name)?, name).map_err(fusion_err)
 }
 
 fn depth_image<'a>(
@@ -217,17 +222,8 @@ impl PyTsdfVolume {
 
 /// `(n, 3)` C-contiguous points as `[f64; 3]`s.
 fn points3<'a>(a: &'a PyReadonlyArray2<'_, f64>, name: &str) -> PyResult<&'a [[f64; 3]]> {
-    let s = a
-        .as_slice()
-        .ok()
-        .filter(|_| a.shape()[1] == 3)
-        .ok_or_else(|| {
-            PyValueError::new_err(format!(
-                "invalid argument `{name}`: expected a C-contiguous (n, 3) array, got {:?}",
-                a.shape()
-            ))
-        })?;
-    Ok(s.as_chunks::<3>().0)
+    check_cols(a.shape(), 3, name)?;
+    Ok(slice(a, name)?.as_chunks::<3>().0)
 }
 
 /// Robot registration's inner step (core: `fusion::point_to_plane_normal_equations`):
@@ -252,13 +248,7 @@ fn point_to_plane_normal_equations<'py>(
     let (d, cam) = depth_image(&depth, intrinsics)?;
     let (x, n) = (points3(&points, "points")?, points3(&normals, "normals")?);
     // the matrix as given (rows of [R | t]); the core checks it is finite
-    let m: Option<[f64; 16]> = rel.as_slice().ok().and_then(|s| s.try_into().ok());
-    let m = m.ok_or_else(|| {
-        PyValueError::new_err(format!(
-            "invalid argument `rel`: expected a C-contiguous (4, 4) array, got {:?}",
-            rel.shape()
-        ))
-    })?;
+    let m = rows16(&rel, "rel")?;
     let rows: [[f64; 4]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| m[4 * r + c]));
     let ne = py
         .detach(|| fusion::point_to_plane_normal_equations(d, &cam, x, n, &rows, gate, huber))

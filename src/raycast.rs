@@ -26,7 +26,7 @@ pub(crate) fn slice<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
     })
 }
 
-fn check_cols(shape: &[usize], cols: usize, name: &str) -> PyResult<()> {
+pub(crate) fn check_cols(shape: &[usize], cols: usize, name: &str) -> PyResult<()> {
     if shape[1] != cols {
         return Err(PyValueError::new_err(format!(
             "invalid argument `{name}`: expected shape (n, {cols}), got {shape:?}"

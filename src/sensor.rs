@@ -79,6 +79,9 @@ fn put_image(d: &Bound<'_, PyDict>, prefix: &str, img: SceneImage) -> PyResult<(
     Ok(())
 }
 
+/// The scene, camera and poses of a render call, checked, ready to move off the GIL.
+type RenderInputs = (Arc<Scene>, Arc<raycast::Camera>, Affine, Vec<Affine>);
+
 /// Instances of meshes with per-frame poses (core: `raycast::Scene`).
 #[pyclass(name = "RayScene", module = "recon._core", frozen)]
 pub struct PyRayScene {
@@ -109,9 +112,8 @@ impl PyRayScene {
         world_from_camera: PyReadonlyArray2<'py, f64>,
         world_from_instance: PyReadonlyArray3<'py, f64>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let wc = pose(&world_from_camera, "world_from_camera")?;
-        let wi = poses(&world_from_instance, "world_from_instance")?;
-        let (scene, cam) = (self.inner.clone(), camera.inner.clone());
+        let (scene, cam, wc, wi) =
+            self.inputs(&camera, &world_from_camera, &world_from_instance)?;
         let img = py
             .detach(|| scene.render(&cam, &wc, &wi))
             .map_err(raycast_err)?;
@@ -128,9 +130,8 @@ impl PyRayScene {
         world_from_camera: PyReadonlyArray2<'py, f64>,
         world_from_instance: PyReadonlyArray3<'py, f64>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let wc = pose(&world_from_camera, "world_from_camera")?;
-        let wi = poses(&world_from_instance, "world_from_instance")?;
-        let (scene, cam) = (self.inner.clone(), camera.inner.clone());
+        let (scene, cam, wc, wi) =
+            self.inputs(&camera, &world_from_camera, &world_from_instance)?;
         let img = py
             .detach(|| scene.render_depth(&cam, &wc, &wi))
             .map_err(raycast_err)?;
@@ -154,10 +155,9 @@ impl PyRayScene {
         params: Params,
         seed: u64,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let wc = pose(&world_from_camera, "world_from_camera")?;
-        let wi = poses(&world_from_instance, "world_from_instance")?;
+        let (scene, cam, wc, wi) =
+            self.inputs(&camera, &world_from_camera, &world_from_instance)?;
         let params = KinectParams::from(params);
-        let (scene, cam) = (self.inner.clone(), camera.inner.clone());
         let f = py
             .detach(|| raycast::kinect_frame(&scene, &cam, &wc, &wi, &params, seed))
             .map_err(raycast_err)?;
@@ -169,6 +169,19 @@ impl PyRayScene {
         d.set_item("lit", image(py, f.lit, r, c)?)?;
         put_image(&d, "ideal_", f.ideal)?;
         Ok(d)
+    }
+}
+
+impl PyRayScene {
+    fn inputs(
+        &self,
+        camera: &PyRayCamera,
+        world_from_camera: &PyReadonlyArray2<'_, f64>,
+        world_from_instance: &PyReadonlyArray3<'_, f64>,
+    ) -> PyResult<RenderInputs> {
+        let wc = pose(world_from_camera, "world_from_camera")?;
+        let wi = poses(world_from_instance, "world_from_instance")?;
+        Ok((self.inner.clone(), camera.inner.clone(), wc, wi))
     }
 }
 

@@ -160,8 +160,11 @@ class Scene:
             raise ValueError(f"invalid argument `indices`: need indices in [0, {len(self)})")
         return Scene([self.meshes[k] for k in idx], [self.names[k] for k in idx])
 
-    def _poses(self, world_from_camera: ArrayLike, world_from_instance: ArrayLike
-               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def _inputs(self, camera: Any, world_from_camera: ArrayLike, world_from_instance: ArrayLike
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The checked poses of a render call (``camera`` must be a :class:`Camera`)."""
+        if not isinstance(camera, Camera):
+            raise ValueError(f"invalid argument `camera`: expected a Camera, got {type(camera)}")
         wc = _pose(world_from_camera, "world_from_camera")
         wi = _finite(_array(world_from_instance, "world_from_instance", np.float64,
                             (None, 4, 4)), "world_from_instance")
@@ -187,9 +190,7 @@ class Scene:
         -------
         SceneRender
         """
-        if not isinstance(camera, Camera):
-            raise ValueError(f"invalid argument `camera`: expected a Camera, got {type(camera)}")
-        wc, wi = self._poses(world_from_camera, world_from_instance)
+        wc, wi = self._inputs(camera, world_from_camera, world_from_instance)
         return SceneRender._from_raw(self._core.render(camera._core, wc, wi))
 
     def render_depth(self, camera: Camera, world_from_camera: ArrayLike,
@@ -197,9 +198,7 @@ class Scene:
         """:meth:`render` without normals, incidence and range: the z-depth, instance and face
         images only (bit-identical to :meth:`render`'s), what a depth frame or a robot
         self-filter needs. Arguments as :meth:`render`."""
-        if not isinstance(camera, Camera):
-            raise ValueError(f"invalid argument `camera`: expected a Camera, got {type(camera)}")
-        wc, wi = self._poses(world_from_camera, world_from_instance)
+        wc, wi = self._inputs(camera, world_from_camera, world_from_instance)
         raw = self._core.render_depth(camera._core, wc, wi)
         return SceneDepth(raw["depth"], raw["instance"], raw["face"])
 
@@ -331,9 +330,7 @@ class SensorModel:
         """
         if not isinstance(scene, Scene):
             raise ValueError(f"invalid argument `scene`: expected a Scene, got {type(scene)}")
-        if not isinstance(camera, Camera):
-            raise ValueError(f"invalid argument `camera`: expected a Camera, got {type(camera)}")
-        wc, wi = scene._poses(world_from_camera, world_from_instance)
+        wc, wi = scene._inputs(camera, world_from_camera, world_from_instance)
         if self.model == "ideal":
             ideal = SceneRender._from_raw(scene._core.render(camera._core, wc, wi))
             ok = (ideal.depth >= self.min_depth) & (ideal.depth <= self.max_depth)

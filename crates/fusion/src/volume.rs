@@ -1346,6 +1346,23 @@ mod tests {
     }
 
     /// A camera pose looking from `eye` (object frame) at `target`.
+    /// A camera `r` from a random target within 3 cm of the origin, in a random direction,
+    /// looking at it.
+    fn random_view(rng: &mut Rng, r: f64) -> Isometry3<f64> {
+        let dir = Vector3::new(
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+            rng.range(-1.0, 1.0),
+        )
+        .normalize();
+        let target = Vector3::new(
+            rng.range(-0.03, 0.03),
+            rng.range(-0.03, 0.03),
+            rng.range(-0.03, 0.03),
+        );
+        look_at(dir * r, target, rng)
+    }
+
     fn look_at(eye: Vector3<f64>, target: Vector3<f64>, rng: &mut Rng) -> Isometry3<f64> {
         let up = Vector3::new(
             rng.range(-1.0, 1.0),
@@ -1390,18 +1407,7 @@ mod tests {
             for _ in 0..6 {
                 // Cameras outside, on the box surface and inside the volume.
                 let r = [0.3, 0.1, 0.02][(rng.next() * 3.0) as usize];
-                let dir = Vector3::new(
-                    rng.range(-1.0, 1.0),
-                    rng.range(-1.0, 1.0),
-                    rng.range(-1.0, 1.0),
-                )
-                .normalize();
-                let target = Vector3::new(
-                    rng.range(-0.03, 0.03),
-                    rng.range(-0.03, 0.03),
-                    rng.range(-0.03, 0.03),
-                );
-                let pose = look_at(dir * r, target, &mut rng);
+                let pose = random_view(&mut rng, r);
                 hits += assert_march_exact(&vol, &cam, &pose);
             }
             assert!(hits > 0 || w * h < 10, "case {case}: no ray hit");
@@ -1475,18 +1481,7 @@ mod tests {
         let (mut culled, mut hits) = (0, 0);
         for case in 0..24 {
             let r = [0.6, 0.25, 0.08, 0.02][case % 4];
-            let dir = Vector3::new(
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
-            )
-            .normalize();
-            let target = Vector3::new(
-                rng.range(-0.03, 0.03),
-                rng.range(-0.03, 0.03),
-                rng.range(-0.03, 0.03),
-            );
-            let pose = look_at(dir * r, target, &mut rng);
+            let pose = random_view(&mut rng, r);
             let caster = RayCaster::new(&vol, &cam, &pose);
             let ([u0, u1], [v0, v1]) = caster.window();
             culled += usize::from((u1 - u0) * (v1 - v0) < cam.width * cam.height);
