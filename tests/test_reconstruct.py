@@ -193,6 +193,18 @@ def test_normals_of_sphere_are_radial_and_oriented_to_camera():
     np.testing.assert_allclose(np.abs(oriented), np.abs(normals))
 
 
+def test_normals_equal_the_smallest_singular_vector_of_scikit_learns_neighbourhoods():
+    """PCA normals against an independent route: scikit-learn's k nearest neighbours and the
+    SVD of each centred neighbourhood (its last right singular vector), up to sign."""
+    rng = np.random.default_rng(7)
+    pts = rng.normal(size=(600, 3)) * [0.05, 0.03, 0.004]
+    k = 12
+    _, idx = NearestNeighbors(n_neighbors=k).fit(pts).kneighbors(pts)
+    ref = np.array([np.linalg.svd(pts[i] - pts[i].mean(axis=0))[2][-1] for i in idx])
+    dots = np.abs(np.einsum("ij,ij->i", estimate_normals(pts, k), ref))
+    assert dots.min() > 1 - 1e-9
+
+
 def test_icp_recovers_a_known_perturbation():
     box = trimesh.creation.box((0.12, 0.08, 0.05))
     target = trimesh.sample.sample_surface(box, 6000, seed=4)[0]
