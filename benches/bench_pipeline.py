@@ -97,6 +97,9 @@ def _versions_table(args: argparse.Namespace) -> None:
 
 
 def _print_quality(name: str, m: dict) -> None:
+    if not m.get("success"):
+        print(f"{name}: failed: {m.get('failure_reason')}")
+        return
     print(f"{name}: Hausdorff mean {m.get('hausdorff_mean_mm'):.4f} mm, "
           f"F@5 {m.get('fscore_5mm'):.4f}, success {m.get('success')}")
 
@@ -356,8 +359,9 @@ def _fusion_peer(run: Any, log: PeerLog) -> None:
     same = bool(np.array_equal(volume.tsdf, run.data["volume"].tsdf))
     note = f"volume {tuple(volume.tsdf.shape)}, same as the run's: {same}"
     peer_s, name = _open3d_child(depths, intrinsics, cfo, t, log.threads, volume.tsdf.shape)
+    poses = "tracked" if "tracking" in run.data else "kinematic"
     log.peers.append(Peer("fusion", f"fusion: TSDF integration of {len(depths)} frames "
-                          "(empty volume, tracked poses)", ours, name, peer_s, note))
+                          f"(empty volume, {poses} poses)", ours, name, peer_s, note))
 
 
 def _open3d_child(depths: list, intrinsics: list, cfo: list, t: Any, threads: int,
@@ -412,8 +416,11 @@ def open3d_child(path: str) -> None:
 
 def _meshing_peer(run: Any, log: PeerLog) -> None:
     """The TSDF mesher's marching cubes of the run's volume (``meshing.method = "tsdf"``)."""
-    if "volume" not in run.data or run.config.meshing.method != "poisson":
-        log.notes.append("meshing: no TSDF volume or not Poisson: no meshing peer")
+    if run.config.meshing.method != "poisson":
+        log.notes.append("meshing: the stage is the TSDF mesher; its Poisson peer is not timed")
+        return
+    if "volume" not in run.data:
+        log.notes.append("meshing: no TSDF volume (fusion.pose_source is not tracking): no peer")
         return
     t0 = time.perf_counter()
     mesh = run.data["volume"].extract_mesh(run.config.tracking.min_weight)
