@@ -35,3 +35,11 @@ pub fn fusion_err(e: fusion::FusionError) -> PyErr {
         }
     }
 }
+
+/// Convert a `plan_core` error into a Python exception (all are caller mistakes).
+pub fn plan_err(e: plan_core::PlanError) -> PyErr {
+    use plan_core::PlanError as E;
+    match e {
+        E::InvalidArgument { .. } => PyValueError::new_err(e.to_string()),
+    }
+}

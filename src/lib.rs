@@ -8,6 +8,7 @@ use pyo3::prelude::*;
 mod errors;
 mod fusion;
 mod gpis;
+mod planning;
 mod raycast;
 mod sensor;
 
@@ -16,6 +17,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     fusion::register(m)?;
     gpis::register(m)?;
+    planning::register(m)?;
     raycast::register(m)?;
     sensor::register(m)?;
     Ok(())

@@ -299,6 +299,53 @@ def test_transition_gradients_match_finite_differences(problem):
         np.testing.assert_allclose((a["eq"] - b["eq"]) / (2 * h), je[:, i], atol=1e-5)
 
 
+def test_rust_transition_kernel_equals_the_numpy_reference(problem):
+    """The Rust kernel (recon._core.TransitionKernel) computes what the numpy code computes:
+    every output of the SQP evaluation, with and without the rotation terms and for random
+    active sets, the constraint values and the batched violations, to rounding."""
+    fast = TransitionModel(problem, TransitionSettings())
+    ref = TransitionModel(problem, TransitionSettings(), use_kernel=False)
+    assert fast.kernel is not None and ref.kernel is None
+    rng = np.random.default_rng(11)
+    trajs = []
+    for _ in range(6):
+        rot = Rotation.from_rotvec(rng.normal(size=3)).as_matrix() @ fast.start_pose[:3, :3]
+        x = fast.initial_guess(rot).ravel() + rng.normal(scale=0.05, size=9 * 7)
+        trajs.append(x.reshape(9, 7))
+        vals = ref.constraint_values(x)
+        np.testing.assert_allclose(fast.constraint_values(x), vals, rtol=1e-10, atol=1e-9)
+        active = rng.random(vals.shape) < 0.5
+        for goal_rot, guides in ((rot, fast.guide_rotations(rot)), (None, None)):
+            fast._last_key = ref._last_key = None
+            a = fast._evaluate(x, goal_rot, guides, active)
+            b = ref._evaluate(x, goal_rot, guides, active)
+            assert a.keys() == b.keys()
+            for key in b:
+                np.testing.assert_allclose(a[key], b[key], rtol=1e-10, atol=1e-9, err_msg=key)
+    trajs_arr = np.stack(trajs) + rng.normal(scale=0.2, size=(6, 9, 7))
+    for inside in (False, True):
+        a, b = fast.violations_batch(trajs_arr, inside), ref.violations_batch(trajs_arr, inside)
+        for key in b:
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-10, atol=1e-12, err_msg=key)
+    np.testing.assert_array_equal(fast.feasible_batch(trajs_arr), ref.feasible_batch(trajs_arr))
+
+
+def test_rust_transition_kernel_rejects_bad_input_by_name(problem):
+    kernel = TransitionModel(problem, TransitionSettings()).kernel
+    c = kernel.n_columns
+    good_x, active = np.zeros(63), np.ones((9, c), dtype=bool)
+    for x, active_, name in ((np.zeros(62), active, "x"), (np.full(63, np.nan), active, "x"),
+                             (good_x, np.ones((9, c - 1), dtype=bool), "active")):
+        with pytest.raises(ValueError, match=f"`{name}`"):
+            kernel.evaluate(x, None, active_)
+    with pytest.raises(ValueError, match="`rot_targets`"):
+        kernel.evaluate(good_x, np.zeros((8, 9)), active)
+    with pytest.raises(ValueError, match="`trajectories`"):
+        kernel.violations(np.zeros((2, 62)), 3)
+    with pytest.raises(ValueError, match="`x`"):
+        kernel.constraint_values(np.zeros(64))
+
+
 # ------------------------------------------------------------------------------------------
 # Algorithms 2-4
 # ------------------------------------------------------------------------------------------

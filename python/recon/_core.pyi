@@ -238,3 +238,38 @@ def point_to_plane_normal_equations(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], int, float]:
     """Robot registration's inner step: (J^T W J (6, 6), J^T W r (6,), matches, sum r^2)."""
     ...
+
+class TransitionKernel:
+    """The transition SQP's evaluation in Rust (``plan_core``); built by
+    ``recon.planning.transition.TransitionModel``."""
+
+    def __init__(
+        self,
+        chain: tuple[list[float], list[float], list[float], list[float], list[float], list[int]],
+        cone: tuple[list[float], list[float], float, float, float],
+        table: tuple[list[float], list[float]],
+        weights: tuple[float, float, float, float, float],
+        n_waypoints: int,
+        q_start: list[float],
+        limits: tuple[list[float], list[float]],
+        points: tuple[list[float], list[float], list[float]],
+        spheres: tuple[list[int], list[float], list[float]],
+        corners: tuple[list[float], list[float]],
+    ) -> None: ...
+    @property
+    def n_columns(self) -> int: ...
+    def evaluate(
+        self, x: NDArray[np.float64], rot_targets: NDArray[np.float64] | None,
+        active: NDArray[np.bool_],
+    ) -> tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+               NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+               NDArray[np.float64]]:
+        """(cost, grad, ineq, ineq_jac, eq, eq_jac, all_ineq, hdiag)."""
+        ...
+    def constraint_values(self, x: NDArray[np.float64]) -> NDArray[np.float64]: ...
+    def violations(
+        self, trajectories: NDArray[np.float64], substeps: int
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+               NDArray[np.float64]]:
+        """(limits, cone, table, goal), each (B,)."""
+        ...

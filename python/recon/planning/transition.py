@@ -138,9 +138,13 @@ class TransitionModel:
     ----------
     problem : TransitionProblem
     settings : TransitionSettings
+    use_kernel : bool
+        Evaluate with the Rust :class:`recon._core.TransitionKernel` where it applies (see
+        :meth:`_make_kernel`); False keeps the numpy reference everywhere.
     """
 
-    def __init__(self, problem: TransitionProblem, settings: TransitionSettings) -> None:
+    def __init__(self, problem: TransitionProblem, settings: TransitionSettings,
+                 use_kernel: bool = True) -> None:
         if settings.n_waypoints < 1:
             raise ValueError("n_waypoints must be >= 1")
         self.problem = problem
@@ -170,6 +174,39 @@ class TransitionModel:
         self.corner_threshold = np.minimum(settings.table_margin, corner_clear - 0.002)
         self._last_key: bytes | None = None
         self._last: dict[str, Any] = {}
+        self.kernel = self._make_kernel() if use_kernel else None
+
+    def _make_kernel(self) -> Any:
+        """``recon._core.TransitionKernel``: :meth:`_evaluate`, :meth:`constraint_values` and
+        :meth:`violations_batch` in Rust (one call instead of a few hundred numpy operations),
+        when the arm is the identified product-of-exponentials model and the cone and table are
+        :mod:`recon.sim.geometry`'s; otherwise None (numpy, the reference)."""
+        from recon.sim.geometry import TableBox, ViewCone
+
+        model, cone, table = self.kin.model, self.problem.cone, self.problem.table
+        if model is None or type(cone) is not ViewCone or type(table) is not TableBox:
+            return None
+        from recon import _core
+
+        def flat(a: Any) -> list[float]:
+            return np.asarray(a, dtype=np.float64).ravel().tolist()
+
+        s, mask = self.settings, self.sphere_mask
+        wfc = np.asarray(cone.world_from_camera, dtype=np.float64)
+        return _core.TransitionKernel(
+            (flat(model.q_ref), flat(model.axes), flat(model.points), flat(model.gripper_ref),
+             flat(model.sphere_ref), [int(k) for k in model.sphere_count]),
+            (flat(wfc), flat(np.linalg.inv(wfc)), float(cone.half_angle), float(cone.near),
+             float(cone.far)),
+            (flat(table.centre), flat(table.half_extents)),
+            (s.p_t, s.w_smooth, s.w_path_rotation, s.w_goal_rotation, s.cone_margin),
+            s.n_waypoints, flat(self.problem.q_start), (flat(self.kin.lower), flat(self.kin.upper)),
+            (flat(self.start_centroid), flat(self.problem.goal_position_in_world),
+             flat(self.centroid_in_gripper)),
+            ([int(i) for i in np.nonzero(mask)[0]], flat(model.sphere_radii[mask]),
+             flat(self.sphere_threshold[mask])),
+            (flat(self.corners_in_gripper), flat(self.corner_threshold)),
+        )
 
     # ---------------------------------------------------------------- geometry
     def _object_corners(self) -> np.ndarray:
@@ -242,7 +279,11 @@ class TransitionModel:
         the table are checked at the waypoints and, with ``inside_segments``, inside the
         segments (:meth:`densify`)."""
         trajs = self._trajectories(trajectories)
-        b, _, n = trajs.shape
+        b, m, n = trajs.shape
+        if self.kernel is not None and m == self.settings.n_waypoints:
+            k = int(self.settings.check_substeps) if inside_segments else 0
+            lim, cone, table, goal = self.kernel.violations(trajs.reshape(b, m * n), k)
+            return {"limits": lim, "cone": cone, "table": table, "goal": goal}
         lim = np.maximum(np.max(self.kin.lower - trajs, axis=(1, 2)),
                          np.max(trajs - self.kin.upper, axis=(1, 2)))
         dense = self.densify(trajs) if inside_segments else trajs
@@ -397,11 +438,38 @@ class TransitionModel:
         return (np.concatenate(vals, axis=1) / POSITION_SCALE,
                 np.concatenate(grads, axis=1) / POSITION_SCALE)
 
+    def constraint_values(self, x: np.ndarray) -> np.ndarray:
+        """All inequality values (M, c), centimetres, midpoints included (the active-set
+        pruning's view of a trajectory)."""
+        if self.kernel is not None:
+            return self.kernel.constraint_values(np.ascontiguousarray(x, dtype=np.float64))
+        m, n = self.settings.n_waypoints, self.n
+        return self._constraint_values(self._kinematics(np.reshape(x, (m, n))))[0]
+
     def _evaluate(self, x: np.ndarray, goal_rotation: np.ndarray | None,
-                  guide_rotations: np.ndarray | None, active: np.ndarray) -> dict[str, Any]:
+                  guide_rotations: np.ndarray | None, active: np.ndarray,
+                  rot_targets: np.ndarray | None = None) -> dict[str, Any]:
+        """Cost, gradient, constraints and their Jacobians at x (memoised for the last x).
+        ``rot_targets`` (M, 9): the guides then the goal rotation, if already stacked."""
         key = x.tobytes()
         if key == self._last_key:
             return self._last
+        if self.kernel is None:
+            self._last = self._evaluate_numpy(x, goal_rotation, guide_rotations, active)
+        else:
+            if rot_targets is None and goal_rotation is not None and guide_rotations is not None:
+                rot_targets = np.concatenate([guide_rotations, goal_rotation[None]]).reshape(-1, 9)
+            out = self.kernel.evaluate(np.ascontiguousarray(x, dtype=np.float64), rot_targets,
+                                       np.ascontiguousarray(active, dtype=bool))
+            self._last = dict(zip(("cost", "grad", "ineq", "ineq_jac", "eq", "eq_jac",
+                                   "all_ineq", "hdiag"), out, strict=True))
+        self._last_key = key
+        return self._last
+
+    def _evaluate_numpy(self, x: np.ndarray, goal_rotation: np.ndarray | None,
+                        guide_rotations: np.ndarray | None, active: np.ndarray
+                        ) -> dict[str, Any]:
+        """:meth:`_evaluate` in numpy (the reference of the Rust kernel)."""
         s = self.settings
         m, n = s.n_waypoints, self.n
         traj = x.reshape(m, n)
@@ -443,8 +511,7 @@ class TransitionModel:
         ineq_jac[mid, wj[mid] - 1] = grads[wj[mid], 1]
         eq_jac = np.zeros((3, m, n))
         eq_jac[:, -1, :] = cjacs[-1] / POSITION_SCALE
-        self._last_key = key
-        self._last = {
+        return {
             "cost": cost,
             "grad": grad.ravel(),
             "ineq": vals[wj, cj],
@@ -454,7 +521,6 @@ class TransitionModel:
             "all_ineq": vals,
             "hdiag": hdiag.ravel(),
         }
-        return self._last
 
     def guide_rotations(self, goal_rotation: np.ndarray) -> np.ndarray:
         """(M-1, 3, 3) slerp from the start gripper orientation towards ``goal_rotation``."""
@@ -496,6 +562,8 @@ class TransitionModel:
         s = self.settings
         m, n = s.n_waypoints, self.n
         guides = None if goal_rotation is None else self.guide_rotations(goal_rotation)
+        rts = (None if guides is None or goal_rotation is None
+               else np.concatenate([guides, goal_rotation[None]]).reshape(m, 9))
         x0 = (self.initial_guess(goal_rotation) if initial is None
               else np.asarray(initial, dtype=np.float64)).reshape(m * n)
         x0 = np.clip(x0, np.tile(self.kin.lower, m), np.tile(self.kin.upper, m))
@@ -507,7 +575,7 @@ class TransitionModel:
         # waypoints is always in; at the segment midpoints it is handled like the table (in
         # from the start where it comes close, else added once a solve violates it).
         thr = s.activation_distance / POSITION_SCALE
-        vals0, _ = self._constraint_values(self._kinematics(x0.reshape(m, n)))
+        vals0 = self.constraint_values(x0)
         active = np.broadcast_to((vals0 < thr).any(axis=0), vals0.shape).copy()
         active[:, 0] = True
         x = x0
@@ -518,12 +586,12 @@ class TransitionModel:
 
             def ev(y: np.ndarray, active: np.ndarray = active) -> dict[str, Any]:
                 return self._evaluate(np.asarray(y, dtype=np.float64), goal_rotation, guides,
-                                      active)
+                                      active, rts)
 
             x, res = solve_slsqp(ev, x, np.tile(self.kin.lower, m), np.tile(self.kin.upper, m),
                                  s.maxiter, s.ftol)
             nit += int(res.get("nit", 0))
-            vals, _ = self._constraint_values(self._kinematics(x.reshape(m, n)))
+            vals = self.constraint_values(x)
             violated = (vals < -1e-3 / POSITION_SCALE).any(axis=0) & ~active[0]
             if not violated.any():
                 break

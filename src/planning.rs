@@ -1,0 +1,184 @@
+//! Bindings for `plan_core`: the transition SQP's evaluation and the trajectories' violations.
+//!
+//! `python/recon/planning/transition.py` builds the kernel from a `TransitionModel` (its
+//! identified `PoeModel`, `ViewCone` and `TableBox`) and normalises every array it passes.
+
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
+use plan_core::{Chain, TableBox, TransitionKernel, TransitionSpec, ViewCone};
+use pyo3::prelude::*;
+
+use crate::errors::plan_err;
+use crate::raycast::slice;
+
+fn v3(v: &[f64], name: &str) -> PyResult<[f64; 3]> {
+    v.try_into().map_err(|_| {
+        pyo3::exceptions::PyValueError::new_err(format!(
+            "invalid argument `{name}`: expected 3 values, got {}",
+            v.len()
+        ))
+    })
+}
+
+fn mat<'py>(py: Python<'py>, v: Vec<f64>, cols: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let n = v.len().checked_div(cols).unwrap_or(0);
+    PyArray1::from_vec(py, v).reshape([n, cols])
+}
+
+type EvalOut<'py> = (
+    f64,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<f64>>,
+);
+
+/// The transition SQP's cost and constraints (core: `plan_core::TransitionKernel`).
+#[pyclass(name = "TransitionKernel", module = "recon._core", frozen)]
+pub struct PyTransitionKernel {
+    inner: TransitionKernel,
+}
+
+#[pymethods]
+impl PyTransitionKernel {
+    /// `chain = (q_ref, axes, points, gripper_ref, sphere_ref, sphere_count)`,
+    /// `cone = (world_from_camera, camera_from_world, half_angle, near, far)`,
+    /// `table = (centre, half_extents)`, `weights = (p_t, w_smooth, w_path_rotation,
+    /// w_goal_rotation, cone_margin)`; arrays flattened row-major.
+    #[new]
+    #[allow(clippy::too_many_arguments, clippy::type_complexity)]
+    fn new(
+        chain: (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>, Vec<usize>),
+        cone: (Vec<f64>, Vec<f64>, f64, f64, f64),
+        table: (Vec<f64>, Vec<f64>),
+        weights: (f64, f64, f64, f64, f64),
+        n_waypoints: usize,
+        q_start: Vec<f64>,
+        limits: (Vec<f64>, Vec<f64>),
+        points: (Vec<f64>, Vec<f64>, Vec<f64>),
+        spheres: (Vec<usize>, Vec<f64>, Vec<f64>),
+        corners: (Vec<f64>, Vec<f64>),
+    ) -> PyResult<Self> {
+        let (q_ref, axes, pts, grip, sph_ref, sph_count) = chain;
+        let chain =
+            Chain::new(&q_ref, &axes, &pts, &grip, &sph_ref, &sph_count).map_err(plan_err)?;
+        let cone = ViewCone::new(&cone.0, &cone.1, cone.2, cone.3, cone.4).map_err(plan_err)?;
+        let table = TableBox::new(&table.0, &table.1).map_err(plan_err)?;
+        if !corners.0.len().is_multiple_of(3) {
+            return Err(plan_err(plan_core::PlanError::InvalidArgument {
+                name: "corners",
+                reason: "expected (k, 3) values".into(),
+            }));
+        }
+        let spec = TransitionSpec {
+            chain,
+            cone,
+            table,
+            m: n_waypoints,
+            p_t: weights.0,
+            w_smooth: weights.1,
+            w_path_rotation: weights.2,
+            w_goal_rotation: weights.3,
+            cone_margin: weights.4,
+            q_start,
+            lower: limits.0,
+            upper: limits.1,
+            start_centroid: v3(&points.0, "start_centroid")?,
+            goal: v3(&points.1, "goal")?,
+            centroid_in_gripper: v3(&points.2, "centroid_in_gripper")?,
+            spheres: spheres.0,
+            sphere_radius: spheres.1,
+            sphere_threshold: spheres.2,
+            corners: corners
+                .0
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect(),
+            corner_threshold: corners.1,
+        };
+        let inner = TransitionKernel::new(spec).map_err(plan_err)?;
+        Ok(PyTransitionKernel { inner })
+    }
+
+    /// Constraint columns per waypoint.
+    #[getter]
+    fn n_columns(&self) -> usize {
+        self.inner.n_columns()
+    }
+
+    /// `(cost, grad, ineq, ineq_jac, eq, eq_jac, all_ineq, hdiag)` at `x (M n)` with
+    /// `rot_targets (M, 9)` or None and `active (M, c)` bool.
+    fn evaluate<'py>(
+        &self,
+        py: Python<'py>,
+        x: PyReadonlyArray1<'py, f64>,
+        rot_targets: Option<PyReadonlyArray2<'py, f64>>,
+        active: PyReadonlyArray2<'py, bool>,
+    ) -> PyResult<EvalOut<'py>> {
+        let xs = slice(&x, "x")?;
+        let rt = rot_targets
+            .as_ref()
+            .map(|r| slice(r, "rot_targets"))
+            .transpose()?;
+        let act = slice(&active, "active")?;
+        let e = py
+            .detach(|| self.inner.evaluate(xs, rt, act))
+            .map_err(plan_err)?;
+        let (mn, c) = (xs.len(), self.inner.n_columns());
+        Ok((
+            e.cost,
+            e.grad.into_pyarray(py),
+            e.ineq.into_pyarray(py),
+            mat(py, e.ineq_jac, mn)?,
+            e.eq.to_vec().into_pyarray(py),
+            mat(py, e.eq_jac, mn)?,
+            mat(py, e.all_ineq, c)?,
+            e.hdiag.into_pyarray(py),
+        ))
+    }
+
+    /// All constraint values `(M, c)` (midpoints included) at `x (M n)`, centimetres.
+    fn constraint_values<'py>(
+        &self,
+        py: Python<'py>,
+        x: PyReadonlyArray1<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let xs = slice(&x, "x")?;
+        let v = py
+            .detach(|| self.inner.constraint_values(xs))
+            .map_err(plan_err)?;
+        mat(py, v, self.inner.n_columns())
+    }
+
+    /// `(limits, cone, table, goal)`, each `(B,)`, of trajectories `(B, M n)`.
+    #[allow(clippy::type_complexity)]
+    fn violations<'py>(
+        &self,
+        py: Python<'py>,
+        trajectories: PyReadonlyArray2<'py, f64>,
+        substeps: usize,
+    ) -> PyResult<(
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+        Bound<'py, PyArray1<f64>>,
+    )> {
+        let t = slice(&trajectories, "trajectories")?;
+        let v = py
+            .detach(|| self.inner.violations(t, substeps))
+            .map_err(plan_err)?;
+        Ok((
+            v.limits.into_pyarray(py),
+            v.cone.into_pyarray(py),
+            v.table.into_pyarray(py),
+            v.goal.into_pyarray(py),
+        ))
+    }
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyTransitionKernel>()?;
+    Ok(())
+}
