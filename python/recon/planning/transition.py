@@ -350,21 +350,30 @@ class TransitionModel:
         qs, err = self.project_goal_batch(np.asarray(q, dtype=np.float64)[None], iterations)
         return qs[0], float(err[0])
 
-    def project_goal_batch(self, qs: np.ndarray, iterations: int = 8
+    def project_goal_batch(self, qs: np.ndarray, iterations: int = 8, independent: bool = False
                            ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`project_goal` for B configurations (B, n); returns (B, n) and errors (B,)."""
+        """:meth:`project_goal` for B configurations (B, n); returns (B, n) and errors (B,).
+
+        The batch stops when every configuration is within a fifth of the goal tolerance; with
+        ``independent`` each configuration stops on its own, as :meth:`project_goal` one at a
+        time would (the same numbers, in one batched pass)."""
         qs = np.clip(np.array(qs, dtype=np.float64), self.kin.lower, self.kin.upper)
         goal = self.problem.goal_position_in_world
         eye = np.eye(3)[None]
+        rows = np.arange(len(qs))
         for _ in range(iterations):
-            poses, jacs = self.kin.frames_batch(qs)
+            poses, jacs = self.kin.frames_batch(qs[rows])
             p = np.einsum("bij,j->bi", poses[:, :3, :3], self.centroid_in_gripper) + poses[:, :3, 3]
             e = goal[None] - p
-            if np.all(np.linalg.norm(e, axis=1) < 0.2 * self.settings.goal_tolerance):
+            near = np.linalg.norm(e, axis=1) < 0.2 * self.settings.goal_tolerance
+            if np.all(near):
                 break
+            if independent:
+                rows, poses, jacs, p, e = (a[~near] for a in (rows, poses, jacs, p, e))
             jp = _points_jacobian(jacs, poses[:, :3, 3], p[:, None])[:, 0]     # (B, 3, n)
             x = np.linalg.solve(jp @ jp.transpose(0, 2, 1) + 1e-4 * eye, e[..., None])[..., 0]
-            qs = np.clip(qs + np.einsum("bkn,bk->bn", jp, x), self.kin.lower, self.kin.upper)
+            qs[rows] = np.clip(qs[rows] + np.einsum("bkn,bk->bn", jp, x), self.kin.lower,
+                               self.kin.upper)
         poses = self.kin.poses_batch(qs)
         p = np.einsum("bij,j->bi", poses[:, :3, :3], self.centroid_in_gripper) + poses[:, :3, 3]
         return qs, np.linalg.norm(goal[None] - p, axis=1)
@@ -541,11 +550,9 @@ class TransitionModel:
                 else np.asarray(goal_rotations, dtype=np.float64).reshape(-1, 3, 3))
         targets = np.stack([self.goal_pose_for(r) for r in rots])
         qs, _ = self.kin.ik_batch(targets, self.problem.q_start)
-        out = []
-        for q in qs:
-            q, _ = self.project_goal(q)
-            out.append(interpolate_joints(self.problem.q_start, q, self.settings.n_waypoints))
-        return np.stack(out)
+        qs, _ = self.project_goal_batch(qs, independent=True)
+        return np.stack([interpolate_joints(self.problem.q_start, q, self.settings.n_waypoints)
+                         for q in qs])
 
     def solve(self, goal_rotation: np.ndarray | None = None,
               initial: np.ndarray | None = None) -> TransitionSolution:
