@@ -11,7 +11,9 @@ use numpy::{
 };
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
-use raycast::{Affine, Camera, KdTree, Occluder, Target, TriMesh, VisibilityOptions};
+use raycast::{
+    Affine, Camera, FaceCandidates, KdTree, Occluder, Target, TriMesh, VisibilityOptions,
+};
 
 use crate::errors::raycast_err;
 
@@ -163,6 +165,40 @@ impl PyRayMesh {
     }
 }
 
+/// Nearest points of a set to hits on one mesh, by face (core: `raycast::FaceCandidates`).
+#[pyclass(name = "RayTargets", module = "recon._core", frozen)]
+pub struct PyRayTargets {
+    mesh: Arc<TriMesh>,
+    inner: Arc<FaceCandidates>,
+}
+
+#[pymethods]
+impl PyRayTargets {
+    #[new]
+    fn new(
+        py: Python<'_>,
+        mesh: PyRef<'_, PyRayMesh>,
+        points: PyReadonlyArray2<'_, f64>,
+    ) -> PyResult<Self> {
+        check_cols(points.shape(), 3, "points")?;
+        let p = slice(&points, "points")?;
+        let m = mesh.inner.clone();
+        let fc = py
+            .detach(|| FaceCandidates::new(&m, p))
+            .map_err(raycast_err)?;
+        Ok(PyRayTargets {
+            mesh: m,
+            inner: Arc::new(fc),
+        })
+    }
+
+    /// Mean number of candidate points per face.
+    #[getter]
+    fn mean_shortlist(&self) -> f64 {
+        self.inner.mean_shortlist()
+    }
+}
+
 /// A camera beam (core: `raycast::Camera`).
 #[pyclass(name = "RayCamera", module = "recon._core", frozen)]
 pub struct PyRayCamera {
@@ -278,8 +314,10 @@ fn ray_visible<'py>(
     occluder_meshes: Vec<PyRef<'py, PyRayMesh>>,
     occluder_poses: Vec<PyReadonlyArray3<'py, f64>>,
     points: Option<PyReadonlyArray2<'py, f64>>,
+    targets: Option<PyRef<'py, PyRayTargets>>,
     footprint: bool,
     keep_points: bool,
+    face_vertices: bool,
 ) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
     let obj_poses = poses(&camera_from_object, "camera_from_object")?;
     if occluder_meshes.len() != occluder_poses.len() {
@@ -299,15 +337,28 @@ fn ray_visible<'py>(
         }
         None => None,
     };
+    if let Some(t) = &targets {
+        if !Arc::ptr_eq(&t.mesh, &mesh.inner) {
+            return Err(PyValueError::new_err(
+                "invalid argument `targets`: built for another mesh",
+            ));
+        }
+    }
+    let fc = targets.as_ref().map(|t| t.inner.clone());
     let (m, cam) = (mesh.inner.clone(), camera.inner.clone());
     let opts = VisibilityOptions {
         footprint,
         keep_points,
+        face_vertices,
     };
     let c = py
         .detach(|| {
             let kd = pts.map(KdTree::new).transpose()?;
-            let target = kd.as_ref().map_or(Target::FaceVertex, Target::NearestPoint);
+            let target = match (&fc, &kd) {
+                (Some(f), _) => Target::FaceCandidates(f),
+                (None, Some(k)) => Target::NearestPoint(k),
+                (None, None) => Target::FaceVertex,
+            };
             let occ: Vec<Occluder> = occ_meshes
                 .iter()
                 .zip(&occ_poses)
@@ -329,6 +380,13 @@ fn ray_visible<'py>(
     d.set_item("points", mat(py, c.points, 3)?)?;
     d.set_item("union_offsets", c.union_offsets.into_pyarray(py))?;
     d.set_item("unions", c.unions.into_pyarray(py))?;
+    d.set_item("vertex_offsets", c.vertex_offsets.into_pyarray(py))?;
+    d.set_item("vertices", c.vertices.into_pyarray(py))?;
+    d.set_item(
+        "vertex_union_offsets",
+        c.vertex_union_offsets.into_pyarray(py),
+    )?;
+    d.set_item("vertex_unions", c.vertex_unions.into_pyarray(py))?;
     d.set_item("rays", c.rays.into_pyarray(py))?;
     d.set_item("hits", c.hits.into_pyarray(py))?;
     d.set_item("occluded", c.occluded.into_pyarray(py))?;
@@ -338,6 +396,7 @@ fn ray_visible<'py>(
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyRayMesh>()?;
     m.add_class::<PyRayCamera>()?;
+    m.add_class::<PyRayTargets>()?;
     m.add_function(wrap_pyfunction!(ray_render, m)?)?;
     m.add_function(wrap_pyfunction!(ray_visible, m)?)?;
     Ok(())

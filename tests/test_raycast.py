@@ -450,6 +450,32 @@ def test_visible_indices_into_a_given_point_set(cracker, cracker_mesh, planner_c
         np.testing.assert_array_equal(vis.indices(t), np.unique(np.concatenate(per)))
 
 
+def test_points_and_vertices_in_one_call_equal_the_separate_calls(cracker, cracker_mesh,
+                                                                   planner_camera):
+    """``vertices=True`` adds the seen mesh vertices to a point-set visibility in the same pass:
+    exactly what a second call without ``points`` gives; the per-face candidate lists are
+    rebuilt when the point set changes (scipy's KD-tree as the reference)."""
+    poses = orbit(2, 3, cracker.bounds.mean(axis=0), 0.7)
+    gripper = Mesh.from_trimesh(trimesh.creation.box(extents=(0.05, 0.02, 0.1)))
+    occluders = [(gripper, poses @ pose(t=(0.0, 0.0, -0.12)))]
+    rng = np.random.default_rng(2)
+    for pts in (cracker.sample(256, seed=1), rng.uniform(-0.1, 0.1, size=(64, 3))):
+        fused = cracker_mesh.visible(planner_camera, poses, occluders=occluders, points=pts,
+                                     vertices=True)
+        points = cracker_mesh.visible(planner_camera, poses, occluders=occluders, points=pts)
+        verts = cracker_mesh.visible(planner_camera, poses, occluders=occluders)
+        tree = cKDTree(pts)
+        for t in range(2):
+            np.testing.assert_array_equal(fused.indices(t), points.indices(t))
+            np.testing.assert_array_equal(fused.vertex_indices(t), verts.indices(t))
+            assert len(points.vertex_indices(t)) == 0
+            for m in range(3):
+                np.testing.assert_array_equal(fused.vertex_indices(t, m), verts.indices(t, m))
+                np.testing.assert_array_equal(
+                    fused.indices(t, m), np.unique(tree.query(verts.points(t, m))[1]))
+        assert fused.occluded.sum() > 0
+
+
 def test_visible_with_angular_grid_matches_full_beam(cracker, cracker_mesh):
     cam = Camera.angular_grid(near=0.1, far=3.0)
     poses = orbit(2, 3, cracker.bounds.mean(axis=0), 0.6)

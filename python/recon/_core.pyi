@@ -128,9 +128,18 @@ def ray_visible(
     occluder_meshes: list[RayMesh],
     occluder_poses: list[NDArray[np.float64]],
     points: NDArray[np.float64] | None,
+    targets: RayTargets | None,
     footprint: bool,
     keep_points: bool,
+    face_vertices: bool,
 ) -> dict[str, Any]: ...
+
+class RayTargets:
+    """Per face of a mesh, the points of a set that can be nearest to a hit on it."""
+
+    def __init__(self, mesh: RayMesh, points: NDArray[np.float64]) -> None: ...
+    @property
+    def mean_shortlist(self) -> float: ...
 
 # ---- fusion (crates/fusion): dense TSDF volume, model ray casting, point-to-plane ICP ----
 

@@ -319,6 +319,14 @@ class Visibility:
             return self._slice("unions", "union_offsets", int(t))
         return self._slice("indices", "index_offsets", self._w(t, m))
 
+    def vertex_indices(self, t: int, m: int | None = None) -> NDArray[np.int64]:
+        """Sorted unique mesh-vertex indices (nearest vertex of the hit face) seen along
+        trajectory ``t``, or at its waypoint ``m``; empty unless cast with ``vertices=True``."""
+        if m is None:
+            self._w(t, 0)
+            return self._slice("vertex_unions", "vertex_union_offsets", int(t))
+        return self._slice("vertices", "vertex_offsets", self._w(t, m))
+
     def faces(self, t: int, m: int) -> NDArray[np.int64]:
         """Sorted unique indices of the faces seen at waypoint ``m`` of trajectory ``t``."""
         return self._slice("faces", "face_offsets", self._w(t, m))
@@ -365,6 +373,16 @@ class Mesh:
         self.vertices: NDArray[np.float64] = v
         self.faces: NDArray[np.int64] = f
         self._core = _core.RayMesh(v, f)
+        self._targets: tuple[bytes, Any] | None = None
+
+    def _targets_for(self, points: NDArray[np.float64]) -> Any:
+        """``_core.RayTargets`` of ``points`` (per face, the points that can be nearest to a hit
+        on it), built once and kept for the last point set (the planner asks with the same 256
+        candidates every time)."""
+        key = points.tobytes()
+        if self._targets is None or self._targets[0] != key:
+            self._targets = (key, _core.RayTargets(self._core, points))
+        return self._targets[1]
 
     @classmethod
     def from_trimesh(cls, mesh: Any) -> Mesh:
@@ -477,7 +495,7 @@ class Mesh:
     def visible(self, camera: Camera, camera_from_object: ArrayLike,
                 occluders: Sequence[tuple[Mesh, ArrayLike]] | None = None,
                 points: ArrayLike | None = None, footprint: bool = True,
-                keep_points: bool = True) -> Visibility:
+                keep_points: bool = True, vertices: bool = False) -> Visibility:
         """Which parts of this surface (object frame) the camera sees along trajectories.
 
         For each waypoint, every ray of the camera beam is cast in the object frame; it sees the
@@ -503,6 +521,10 @@ class Mesh:
             The result is identical; False casts every ray (for testing).
         keep_points : bool
             Keep the observed points of every waypoint (:meth:`Visibility.points`).
+        vertices : bool
+            Also map every visible hit to the nearest vertex of its face, in the same pass
+            (:meth:`Visibility.vertex_indices`; with ``points`` the indices are into ``points``,
+            the vertex indices into this mesh's vertices either way).
 
         Returns
         -------
@@ -536,8 +558,10 @@ class Mesh:
         per_ray = 32.0 if keep_points else 8.0  # worst case: every ray sees the surface
         _check_batch(per_ray * n_t * n_m * camera.n_rays, f"visibility of {n_t} x {n_m} "
                      f"waypoints x {camera.n_rays} rays", "camera_from_object")
+        targets = None if pts is None else self._targets_for(pts)
         raw = _core.ray_visible(self._core, camera._core, poses, n_t, occ_meshes, occ_poses,
-                                pts, bool(footprint), bool(keep_points))
+                                None, targets, bool(footprint), bool(keep_points),
+                                bool(vertices))
         return Visibility(raw, n_t, n_m)
 
     def __repr__(self) -> str:

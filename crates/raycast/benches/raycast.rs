@@ -135,6 +135,7 @@ fn benches(c: &mut Criterion) {
     let opts = VisibilityOptions {
         footprint: true,
         keep_points: false,
+        face_vertices: false,
     };
     let mut g = c.benchmark_group("visible_50x10_stride2");
     g.sample_size(10).throughput(Throughput::Elements(

@@ -29,6 +29,7 @@ mod raster;
 mod render;
 mod scene;
 mod sensor;
+mod targets;
 mod visibility;
 
 pub use camera::{BeamKind, Camera, Footprint};
@@ -39,6 +40,7 @@ pub use mesh::{Hit, RayHits, TriMesh};
 pub use render::{render, DepthImage};
 pub use scene::{Scene, SceneDepth, SceneImage};
 pub use sensor::{kinect_frame, status, KinectFrame, KinectParams};
+pub use targets::FaceCandidates;
 pub use visibility::{
     visible, Occluder, Target, Visibility, VisibilityCsr, VisibilityOptions, WaypointVisibility,
 };

@@ -15,6 +15,7 @@ use crate::geom::{add, dot, scale, sub, Affine, Vec3};
 use crate::kdtree::KdTree;
 use crate::mesh::{inclusive, TriMesh};
 use crate::render::Placed;
+use crate::targets::FaceCandidates;
 
 /// What a visible hit maps to.
 #[derive(Clone, Copy, Debug)]
@@ -23,6 +24,9 @@ pub enum Target<'a> {
     FaceVertex,
     /// The nearest point of a given set (index into that set).
     NearestPoint(&'a KdTree),
+    /// The same nearest point, from the hit face's shortlist ([`FaceCandidates`], built for
+    /// this mesh): identical indices, a few distances per hit instead of a tree search.
+    FaceCandidates(&'a FaceCandidates),
 }
 
 /// An occluding mesh with one `camera_from_occluder` pose per waypoint (same layout as the
@@ -42,6 +46,10 @@ pub struct VisibilityOptions {
     pub footprint: bool,
     /// Keep the observed hit points (object frame) of every waypoint.
     pub keep_points: bool,
+    /// Also map every visible hit to the nearest vertex of its face
+    /// ([`WaypointVisibility::vertices`], [`Visibility::vertex_unions`]) whatever the target:
+    /// the candidate points and the seen vertices from one casting pass.
+    pub face_vertices: bool,
 }
 
 impl Default for VisibilityOptions {
@@ -49,6 +57,7 @@ impl Default for VisibilityOptions {
         VisibilityOptions {
             footprint: true,
             keep_points: true,
+            face_vertices: false,
         }
     }
 }
@@ -60,6 +69,9 @@ pub struct WaypointVisibility {
     pub faces: Vec<u32>,
     /// Sorted unique target indices (vertices or given points) seen.
     pub indices: Vec<u32>,
+    /// With [`VisibilityOptions::face_vertices`]: sorted unique nearest face vertices of the
+    /// visible hits (else empty).
+    pub vertices: Vec<u32>,
     /// Observed surface points in the object frame, one per unoccluded hit ray (beam order).
     pub points: Vec<Vec3>,
     /// Rays cast against the object.
@@ -81,6 +93,9 @@ pub struct Visibility {
     pub waypoints: Vec<WaypointVisibility>,
     /// Per trajectory, the sorted unique union of the waypoints' `indices` (S_c).
     pub unions: Vec<Vec<u32>>,
+    /// Per trajectory, the union of the waypoints' `vertices` (empty without
+    /// [`VisibilityOptions::face_vertices`]).
+    pub vertex_unions: Vec<Vec<u32>>,
 }
 
 impl Visibility {
@@ -116,6 +131,14 @@ pub struct VisibilityCsr {
     pub union_offsets: Vec<i64>,
     /// [`Visibility::unions`] concatenated.
     pub unions: Vec<i64>,
+    /// `T * M + 1` offsets into `vertices`.
+    pub vertex_offsets: Vec<i64>,
+    /// [`WaypointVisibility::vertices`] of every waypoint, concatenated.
+    pub vertices: Vec<i64>,
+    /// `T + 1` offsets into `vertex_unions`.
+    pub vertex_union_offsets: Vec<i64>,
+    /// [`Visibility::vertex_unions`] concatenated.
+    pub vertex_unions: Vec<i64>,
     /// [`WaypointVisibility::rays`] per waypoint, `(T * M,)`.
     pub rays: Vec<i64>,
     /// [`WaypointVisibility::hits`] per waypoint, `(T * M,)`.
@@ -148,9 +171,12 @@ impl Visibility {
         c.index_offsets.push(0);
         c.point_offsets.push(0);
         c.union_offsets.push(0);
+        c.vertex_offsets.push(0);
+        c.vertex_union_offsets.push(0);
         for w in &self.waypoints {
             push_row(&mut c.faces, &mut c.face_offsets, &w.faces);
             push_row(&mut c.indices, &mut c.index_offsets, &w.indices);
+            push_row(&mut c.vertices, &mut c.vertex_offsets, &w.vertices);
             c.points.extend(w.points.iter().flatten());
             c.point_offsets.push((c.points.len() / 3) as i64);
         }
@@ -159,6 +185,9 @@ impl Visibility {
         c.occluded = self.waypoints.iter().map(|w| w.occluded as i64).collect();
         for u in &self.unions {
             push_row(&mut c.unions, &mut c.union_offsets, u);
+        }
+        for u in &self.vertex_unions {
+            push_row(&mut c.vertex_unions, &mut c.vertex_union_offsets, u);
         }
         c
     }
@@ -215,6 +244,18 @@ pub fn visible(
             });
         }
     }
+    if let Target::FaceCandidates(fc) = target {
+        if fc.n_faces() != mesh.faces().len() {
+            return Err(RaycastError::invalid(
+                "points",
+                format!(
+                    "face candidates were built for {} faces, the mesh has {}",
+                    fc.n_faces(),
+                    mesh.faces().len()
+                ),
+            ));
+        }
+    }
     let n_waypoints = n / n_trajectories;
     let waypoints: Vec<WaypointVisibility> = (0..n)
         .into_par_iter()
@@ -230,25 +271,39 @@ pub fn visible(
             )
         })
         .collect();
-    let unions: Vec<Vec<u32>> = (0..n_trajectories)
-        .into_par_iter()
-        .map(|t| {
-            let wps = &waypoints[t * n_waypoints..(t + 1) * n_waypoints];
-            let mut u: Vec<u32> = Vec::with_capacity(wps.iter().map(|w| w.indices.len()).sum());
-            for w in wps {
-                u.extend_from_slice(&w.indices);
-            }
-            u.sort_unstable();
-            u.dedup();
-            u
-        })
-        .collect();
+    let unions = union_per_trajectory(&waypoints, n_waypoints, |w| &w.indices);
+    let vertex_unions = if opts.face_vertices {
+        union_per_trajectory(&waypoints, n_waypoints, |w| &w.vertices)
+    } else {
+        vec![Vec::new(); n_trajectories]
+    };
     Ok(Visibility {
         n_trajectories,
         n_waypoints,
         waypoints,
         unions,
+        vertex_unions,
     })
+}
+
+/// Per trajectory, the sorted unique union of `list(w)` over its waypoints.
+fn union_per_trajectory(
+    waypoints: &[WaypointVisibility],
+    n_waypoints: usize,
+    list: impl Fn(&WaypointVisibility) -> &Vec<u32> + Sync,
+) -> Vec<Vec<u32>> {
+    waypoints
+        .par_chunks(n_waypoints)
+        .map(|wps| {
+            let mut u: Vec<u32> = Vec::with_capacity(wps.iter().map(|w| list(w).len()).sum());
+            for w in wps {
+                u.extend_from_slice(list(w));
+            }
+            u.sort_unstable();
+            u.dedup();
+            u
+        })
+        .collect()
 }
 
 fn waypoint(
@@ -315,12 +370,18 @@ fn waypoint(
             out.indices.push(match target {
                 Target::FaceVertex => nearest_face_vertex(mesh, h.face, p),
                 Target::NearestPoint(kd) => kd.nearest(p),
+                Target::FaceCandidates(fc) => fc.nearest(h.face, p),
             });
+            if opts.face_vertices {
+                out.vertices.push(nearest_face_vertex(mesh, h.face, p));
+            }
         }
     }
     out.faces.sort_unstable();
     out.faces.dedup();
     out.indices.sort_unstable();
     out.indices.dedup();
+    out.vertices.sort_unstable();
+    out.vertices.dedup();
     out
 }

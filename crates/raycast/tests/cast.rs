@@ -4,7 +4,8 @@
 #![allow(clippy::needless_range_loop)]
 
 use raycast::{
-    render, visible, Affine, Camera, KdTree, Occluder, Target, TriMesh, VisibilityOptions,
+    render, visible, Affine, Camera, FaceCandidates, KdTree, Occluder, Target, TriMesh,
+    VisibilityOptions,
 };
 
 struct Rng(u64);
@@ -450,9 +451,131 @@ fn angular_grid_footprint_is_exact() {
         VisibilityOptions {
             footprint: false,
             keep_points: true,
+            face_vertices: false,
         },
     )
     .unwrap();
     assert_eq!(a.unions, b.unions);
     assert!(a.unions.iter().all(|u| !u.is_empty()));
+}
+
+#[test]
+fn face_candidates_give_the_kd_trees_nearest_point() {
+    // points on and off the faces of a sphere mesh, against a set of 97 scattered points and,
+    // for exact ties, against a set with duplicated points
+    let (v, f) = sphere_mesh(0.1, 12, 24);
+    let mesh = TriMesh::new(&v, &f).unwrap();
+    let mut rng = Rng(7);
+    let mut pts: Vec<f64> = (0..97 * 3).map(|_| rng.range(-0.12, 0.12)).collect();
+    pts.extend_from_within(..30); // 10 exact duplicates: ties go to the lower index
+    let (kd, fc) = (
+        KdTree::new(&pts).unwrap(),
+        FaceCandidates::new(&mesh, &pts).unwrap(),
+    );
+    assert!(fc.mean_shortlist() < 20.0, "{}", fc.mean_shortlist());
+    let verts = mesh.vertices();
+    for (fi, face) in mesh.faces().iter().enumerate() {
+        let [a, b, c] = face.map(|k| verts[k as usize]);
+        for _ in 0..20 {
+            let (mut u, mut w) = (rng.next(), rng.next());
+            if u + w > 1.0 {
+                (u, w) = (1.0 - u, 1.0 - w);
+            }
+            let p: [f64; 3] = std::array::from_fn(|k| a[k] + u * (b[k] - a[k]) + w * (c[k] - a[k]));
+            assert_eq!(fc.nearest(fi as u32, p), kd.nearest(p), "face {fi}");
+        }
+    }
+    // the visibility with either target is the same, and a list for another mesh is refused
+    let cam = Camera::pinhole(150.0, 150.0, 50.0, 40.0, 100, 80, 2, 0.1, 3.0).unwrap();
+    let poses = trajectory_poses(3, 4);
+    let opts = VisibilityOptions::default();
+    let a = visible(&mesh, &cam, &poses, 3, &[], Target::NearestPoint(&kd), opts).unwrap();
+    let b = visible(
+        &mesh,
+        &cam,
+        &poses,
+        3,
+        &[],
+        Target::FaceCandidates(&fc),
+        opts,
+    )
+    .unwrap();
+    assert_eq!(a, b);
+    let (bv, bf) = box_mesh([0.1, 0.1, 0.1]);
+    let other = FaceCandidates::new(&TriMesh::new(&bv, &bf).unwrap(), &pts).unwrap();
+    let e = visible(
+        &mesh,
+        &cam,
+        &poses,
+        3,
+        &[],
+        Target::FaceCandidates(&other),
+        opts,
+    );
+    assert!(e.unwrap_err().to_string().contains("`points`"));
+    for bad in [vec![], vec![0.0; 4], vec![0.0, f64::NAN, 0.0]] {
+        let e = FaceCandidates::new(&mesh, &bad).unwrap_err();
+        assert!(e.to_string().contains("`points`"));
+    }
+}
+
+#[test]
+fn face_vertices_in_the_same_pass_equal_a_separate_face_vertex_call() {
+    let (v, f) = sphere_mesh(0.1, 20, 40);
+    let mesh = TriMesh::new(&v, &f).unwrap();
+    let (pv, pf) = box_mesh([0.03, 0.03, 0.002]);
+    let plate = TriMesh::new(&pv, &pf).unwrap();
+    let cam = Camera::pinhole(150.0, 150.0, 50.0, 40.0, 100, 80, 2, 0.1, 3.0).unwrap();
+    let poses = trajectory_poses(3, 4);
+    let occ_poses: Vec<Affine> = (0..12)
+        .map(|_| pose(rot_y(0.0), [0.01, 0.0, 0.6]))
+        .collect();
+    let occ = [Occluder {
+        mesh: &plate,
+        camera_from_occluder: &occ_poses,
+    }];
+    let mut rng = Rng(3);
+    let pts: Vec<f64> = (0..64 * 3).map(|_| rng.range(-0.1, 0.1)).collect();
+    let fc = FaceCandidates::new(&mesh, &pts).unwrap();
+    let opts = VisibilityOptions {
+        keep_points: false,
+        ..Default::default()
+    };
+    let both = VisibilityOptions {
+        face_vertices: true,
+        ..opts
+    };
+    let fused = visible(
+        &mesh,
+        &cam,
+        &poses,
+        3,
+        &occ,
+        Target::FaceCandidates(&fc),
+        both,
+    )
+    .unwrap();
+    let pts_only = visible(
+        &mesh,
+        &cam,
+        &poses,
+        3,
+        &occ,
+        Target::FaceCandidates(&fc),
+        opts,
+    )
+    .unwrap();
+    let verts = visible(&mesh, &cam, &poses, 3, &occ, Target::FaceVertex, opts).unwrap();
+    assert_eq!(fused.unions, pts_only.unions);
+    assert_eq!(fused.vertex_unions, verts.unions);
+    assert!(pts_only.vertex_unions.iter().all(|u| u.is_empty()));
+    for (w, (a, b)) in fused.waypoints.iter().zip(&verts.waypoints).enumerate() {
+        assert_eq!(a.vertices, b.indices, "waypoint {w}");
+        assert_eq!(
+            (a.faces.clone(), a.hits, a.occluded),
+            (b.faces.clone(), b.hits, b.occluded)
+        );
+    }
+    assert!(fused.vertex_unions.iter().any(|u| !u.is_empty()));
+    assert!(fused.waypoints.iter().any(|w| w.occluded > 0));
 }

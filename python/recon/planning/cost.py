@@ -198,7 +198,8 @@ class ReconstructionScorer:
         start = int(np.argmax(variance)) if variance is not None and len(variance) == len(
             self.vertices) else 0
         self.candidates = farthest_points(self.vertices, max_points, start=start)
-        self.context = problem.gpis.entropy_context(self.vertices[self.candidates])
+        self.candidate_points = np.ascontiguousarray(self.vertices[self.candidates])
+        self.context = problem.gpis.entropy_context(self.candidate_points)
         self.camera_from_world = np.linalg.inv(problem.world_from_camera)
         self.gripper_from_object = problem.gripper_from_object
 
@@ -225,12 +226,16 @@ class ReconstructionScorer:
         cam_from_object = cam_from_gripper @ self.gripper_from_object
         return cam_from_object, cam_from_gripper
 
-    def _visible(self, trajectories: np.ndarray, points: np.ndarray | None) -> list[np.ndarray]:
+    def _cast(self, trajectories: np.ndarray, points: np.ndarray | None,
+              vertices: bool = False) -> Any:
         cam_from_object, cam_from_gripper = self.camera_poses(trajectories)
         occluders = None if self.occluder is None else [(self.occluder, cam_from_gripper)]
-        vis = self.mesh.visible(self.problem.camera, cam_from_object, occluders=occluders,
-                                points=points, keep_points=False)
-        return [np.asarray(vis.indices(i), dtype=np.int64) for i in range(len(cam_from_object))]
+        return self.mesh.visible(self.problem.camera, cam_from_object, occluders=occluders,
+                                 points=points, keep_points=False, vertices=vertices)
+
+    def _visible(self, trajectories: np.ndarray, points: np.ndarray | None) -> list[np.ndarray]:
+        vis = self._cast(trajectories, points)
+        return [np.asarray(vis.indices(i), dtype=np.int64) for i in range(vis.n_trajectories)]
 
     def visible_vertices(self, trajectories: np.ndarray) -> list[np.ndarray]:
         """Seen surface-vertex indices per trajectory (one batched ray-casting call)."""
@@ -240,10 +245,13 @@ class ReconstructionScorer:
         """Entropy and cost of T trajectories (T, M, n) or one (M, n).
 
         Every visible ray hit is assigned to its nearest candidate point (S_c); with
-        ``with_vertices`` the seen mesh vertices are computed too (a second casting call).
+        ``with_vertices`` the seen mesh vertices come from the same casting pass.
         """
-        cand_sets = self._visible(trajectories, self.vertices[self.candidates])
-        vertex_sets = self.visible_vertices(trajectories) if with_vertices else []
+        vis = self._cast(trajectories, self.candidate_points, vertices=with_vertices)
+        t = range(vis.n_trajectories)
+        cand_sets = [np.asarray(vis.indices(i), dtype=np.int64) for i in t]
+        vertex_sets = ([np.asarray(vis.vertex_indices(i), dtype=np.int64) for i in t]
+                       if with_vertices else [])
         entropy = np.zeros(len(cand_sets))
         nonempty = [i for i, c in enumerate(cand_sets) if len(c) > 0]
         if nonempty:
