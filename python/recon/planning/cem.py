@@ -365,9 +365,10 @@ class ReconAwarePlanner(Planner):
         goal_rots = np.einsum("bij,jk->bik", rots, start_rot)
         goal_rots[0] = start_rot
         inits = model.initial_guesses(goal_rots)
+        guides = model.guide_rotations_batch(goal_rots)
         seeds, reasons = [], []
         for i in range(s.n_orientations):
-            sol = model.solve(goal_rotation=goal_rots[i], initial=inits[i])
+            sol = model.solve(goal_rotation=goal_rots[i], initial=inits[i], guides=guides[i])
             if sol.success:
                 seeds.append(sol.trajectory)
             else:

@@ -25,11 +25,21 @@ import numpy as np
 __all__ = ["PoeModel", "rodrigues"]
 
 
-def rodrigues(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """(B, 3, 3) rotations by ``angles`` (B,) about the unit ``axis`` (3,)."""
+def _skew_and_square(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return k, k @ k
+
+
+def rodrigues(axis: np.ndarray, angles: np.ndarray,
+              skew: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(B, 3, 3) rotations by ``angles`` (B,) about the unit ``axis`` (3,); ``skew`` = the
+    axis's ``([K], [K]^2)`` if already computed."""
+    k, kk = _skew_and_square(axis) if skew is None else skew
     s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
-    return np.eye(3)[None] + s * k[None] + (1.0 - c) * (k @ k)[None]
+    return _EYE3 + s * k[None] + (1.0 - c) * kk[None]
+
+
+_EYE3 = np.eye(3)[None]
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -65,6 +75,7 @@ class PoeModel:
         if not np.allclose(np.linalg.norm(w, axis=1), 1.0, atol=1e-6):
             raise ValueError("kin.jacobian's angular columns are not unit axes (not revolute)")
         self.axes = w
+        self._skews = [_skew_and_square(a) for a in w]
         self.points = pose[:3, 3][None] - _cross(jac[:3].T, w)
         self.gripper_ref = pose
         tips = np.asarray(kin.jaw_tips(self.q_ref), dtype=np.float64) if hasattr(
@@ -97,7 +108,7 @@ class PoeModel:
         tr[:, 0] = 0.0
         dq = qs - self.q_ref[None]
         for i in range(self.n):
-            ri = rodrigues(self.axes[i], dq[:, i])                 # (B, 3, 3)
+            ri = rodrigues(self.axes[i], dq[:, i], self._skews[i])  # (B, 3, 3)
             ti = self.points[i][None] - ri @ self.points[i]        # (B, 3)
             rot[:, i + 1] = rot[:, i] @ ri
             tr[:, i + 1] = np.einsum("bij,bj->bi", rot[:, i], ti) + tr[:, i]

@@ -538,6 +538,19 @@ class TransitionModel:
         times = np.arange(1, m, dtype=np.float64) / m
         return Slerp([0.0, 1.0], key)(times).as_matrix().reshape(-1, 3, 3)
 
+    def guide_rotations_batch(self, goal_rotations: np.ndarray) -> np.ndarray:
+        """(B, M-1, 3, 3) :meth:`guide_rotations` of B goal orientations (B, 3, 3) at once:
+        scipy's Slerp arithmetic (``r0 * exp(t log(r0^-1 r1))``) on the whole batch."""
+        m = self.settings.n_waypoints
+        goals = np.asarray(goal_rotations, dtype=np.float64).reshape(-1, 3, 3)
+        b = len(goals)
+        keys = Rotation.from_matrix(np.concatenate([self.start_pose[:3, :3][None], goals]))
+        start, ends = keys[0], keys[1:]
+        rotvecs = (start.inv() * ends).as_rotvec()                       # (B, 3)
+        times = np.arange(1, m, dtype=np.float64) / m
+        steps = Rotation.from_rotvec((rotvecs[:, None, :] * times[None, :, None]).reshape(-1, 3))
+        return (start * steps).as_matrix().reshape(b, m - 1, 3, 3)
+
     def initial_guess(self, goal_rotation: np.ndarray | None) -> np.ndarray:
         """(M, n) joint interpolation from q_start to an IK solution of the goal pose."""
         return self.initial_guesses(None if goal_rotation is None else goal_rotation[None])[0]
@@ -555,7 +568,8 @@ class TransitionModel:
                          for q in qs])
 
     def solve(self, goal_rotation: np.ndarray | None = None,
-              initial: np.ndarray | None = None) -> TransitionSolution:
+              initial: np.ndarray | None = None,
+              guides: np.ndarray | None = None) -> TransitionSolution:
         """Solve Eq. 13-16 by SLSQP.
 
         Parameters
@@ -565,10 +579,14 @@ class TransitionModel:
             no orientation terms (goal-directed baseline).
         initial : (M, n) float64 or None
             Initial trajectory; default :meth:`initial_guess`.
+        guides : (M-1, 3, 3) float64 or None
+            :meth:`guide_rotations` of ``goal_rotation`` if already computed (the seeds get
+            them in one batch).
         """
         s = self.settings
         m, n = s.n_waypoints, self.n
-        guides = None if goal_rotation is None else self.guide_rotations(goal_rotation)
+        if guides is None and goal_rotation is not None:
+            guides = self.guide_rotations(goal_rotation)
         rts = (None if guides is None or goal_rotation is None
                else np.concatenate([guides, goal_rotation[None]]).reshape(m, 9))
         x0 = (self.initial_guess(goal_rotation) if initial is None
