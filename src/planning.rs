@@ -178,7 +178,27 @@ impl PyTransitionKernel {
     }
 }
 
+/// Farthest-point sample of `points (n, 3)`: `min(k, n)` ascending indices, from `start`.
+#[pyfunction]
+fn farthest_points<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    k: usize,
+    start: usize,
+) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    let p = slice(&points, "points")?;
+    let idx = py
+        .detach(|| plan_core::farthest_points(p, k, start))
+        .map_err(plan_err)?;
+    Ok(idx
+        .into_iter()
+        .map(|i| i as i64)
+        .collect::<Vec<_>>()
+        .into_pyarray(py))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyTransitionKernel>()?;
+    m.add_function(wrap_pyfunction!(farthest_points, m)?)?;
     Ok(())
 }

@@ -30,7 +30,7 @@ from recon.planning.cem import (
     fit_gmm,
     sample_gmm_constrained,
 )
-from recon.planning.cost import ReconstructionScorer, farthest_points
+from recon.planning.cost import ReconstructionScorer, farthest_points, farthest_points_numpy
 from recon.planning.transition import TransitionModel, TransitionSettings
 from recon.spatial import voxel_downsample
 
@@ -515,6 +515,16 @@ def test_farthest_points_cover_the_set():
     d_rand = cKDTree(pts[np.random.default_rng(1).choice(2000, 64, replace=False)]).query(
         pts)[0].max()
     assert d_fps < d_rand  # farthest-point covering radius beats a random subset's
+    # the Rust sample is the numpy reference's, on random points and on a grid full of ties
+    grid = np.stack(np.meshgrid(*[np.arange(6.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    for p, k, start in ((pts, 64, 0), (pts, 300, 17), (grid, 40, 5), (grid[:10], 40, 3)):
+        np.testing.assert_array_equal(farthest_points(p, k, start),
+                                      farthest_points_numpy(p, k, start))
+    for bad, name in ((np.zeros((5, 2)), "points"), (np.full((5, 3), np.nan), "points")):
+        with pytest.raises(ValueError, match=f"`{name}`"):
+            farthest_points(bad, 2)
+    with pytest.raises(ValueError, match="`start`"):
+        farthest_points(pts, 3, start=5000)
 
 
 def test_tall_object_grasp_from_the_perception_cloud_lifts_it():

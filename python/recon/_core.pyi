@@ -282,3 +282,7 @@ class TransitionKernel:
                NDArray[np.float64]]:
         """(limits, cone, table, goal), each (B,)."""
         ...
+
+def farthest_points(points: NDArray[np.float64], k: int, start: int) -> NDArray[np.int64]:
+    """Farthest-point sample (ascending indices), as recon.planning.cost.farthest_points."""
+    ...

@@ -112,3 +112,46 @@ pub(crate) fn v3(s: &[f64]) -> V3 {
 pub(crate) fn m3(s: &[f64]) -> M3 {
     [[s[0], s[1], s[2]], [s[3], s[4], s[5]], [s[6], s[7], s[8]]]
 }
+
+/// Indices (ascending) of a farthest-point sample of `points` `(n, 3)` row-major: `start`,
+/// then repeatedly the point farthest from those chosen (the first of equals), `min(k, n)` in
+/// all. The arithmetic of `recon.planning.cost.farthest_points` (squared distances summed
+/// x, y, z), so the same sample. Errors name `points` or `start`.
+pub fn farthest_points(points: &[f64], k: usize, start: usize) -> Result<Vec<usize>> {
+    if !points.len().is_multiple_of(3) {
+        return Err(PlanError::invalid("points", "expected an (n, 3) array"));
+    }
+    check(points, points.len(), "points")?;
+    let pts: Vec<V3> = points.chunks_exact(3).map(v3).collect();
+    let n = pts.len();
+    if n <= k {
+        return Ok((0..n).collect());
+    }
+    if start >= n {
+        return Err(PlanError::invalid(
+            "start",
+            format!("{start} not in [0, {n})"),
+        ));
+    }
+    let d2 = |a: V3, b: V3| {
+        let d = sub(a, b);
+        d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    };
+    let mut dist: Vec<f64> = pts.iter().map(|&p| d2(p, pts[start])).collect();
+    let mut chosen = vec![start];
+    for _ in 1..k {
+        let mut nxt = 0;
+        for (i, &d) in dist.iter().enumerate() {
+            if d > dist[nxt] {
+                nxt = i;
+            }
+        }
+        chosen.push(nxt);
+        let q = pts[nxt];
+        for (d, &p) in dist.iter_mut().zip(&pts) {
+            *d = d.min(d2(p, q));
+        }
+    }
+    chosen.sort_unstable();
+    Ok(chosen)
+}

@@ -37,6 +37,7 @@ __all__ = [
     "TrajectoryScores",
     "beam_stride",
     "farthest_points",
+    "farthest_points_numpy",
 ]
 
 
@@ -111,7 +112,18 @@ class EmptySurfaceError(ValueError):
 
 
 def farthest_points(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
-    """Indices (min(k, n),) of a farthest-point sample of ``points`` (n, 3), deterministic."""
+    """Indices (min(k, n),) of a farthest-point sample of ``points`` (n, 3), deterministic
+    (Rust; :func:`farthest_points_numpy` is the reference it equals)."""
+    from recon import _core
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise invalid("points", f"expected shape (n, 3), got {pts.shape}")
+    return np.asarray(_core.farthest_points(pts, int(k), int(start)), dtype=np.int64)
+
+
+def farthest_points_numpy(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
+    """:func:`farthest_points` in numpy."""
     pts = np.asarray(points, dtype=np.float64)
     n = len(pts)
     if n <= k:
