@@ -15,6 +15,14 @@ Targets on the 2-core machine: one trajectory's entropy <= 5 ms, the whole plan 
 
 Run: ``python benches/bench_planning.py`` (needs the compiled core: ``maturin develop``).
 
+``python benches/bench_planning.py plan [--against PATH] [--runs 3] [--repeats 5] [--objects
+...]`` times the whole recon-aware plan (issue 14): each run is a fresh process that builds the
+scene, imports scikit-learn (timed apart: a one-time cost of the process), then plans
+``--repeats`` times (wall and CPU time, best and median) and times one trajectory's J(tau)
+(best of 30) and 50 batched (best of 5). With ``--against PATH`` (another checkout's
+``python/`` folder with its compiled core) the two versions alternate run by run, and the table
+says whether they planned the same trajectory (max |difference|) and the same entropy.
+
 ``python benches/bench_planning.py grasp [object:seed ...]`` times only Algorithm 1 (issue 12)
 on the pipeline's grasp scenes (``examples/grasp_sweep.py``): the principal axes alone
 (``n_antipodal=0``, the paper's candidates) side by side with the default candidates
@@ -249,10 +257,108 @@ def bench_grasp(scenes: list[str]) -> None:
     kin.close()
 
 
+def _plan_worker(object_name: str, repeats: int, out: str) -> None:
+    """One process of ``plan``: scene, scikit-learn import, ``repeats`` plans, J(tau) timings;
+    results to the JSON file ``out`` and the last plan's trajectory beside it (``.npy``)."""
+    import json
+
+    sc = build_scene(object_name, verbose=False)
+    t = time.perf_counter()
+    import sklearn.mixture  # noqa: F401 - the one-time import the CEM's GMM needs
+
+    t_import = time.perf_counter() - t
+    from recon.planning import get_planner
+    from recon.planning.cost import ReconstructionScorer
+
+    problem = sc["problem"]
+    walls, cpus, stages = [], [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        res = get_planner("recon-aware").plan(problem, seed=0)
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+        stages.append(res.timings)
+    scorer = ReconstructionScorer(problem)
+    traj = res.trajectory
+    scorer.score(traj[None])
+    batch = np.repeat(traj[None], 50, axis=0)
+    np.save(out + ".npy", traj)
+    with open(out, "w") as f:
+        json.dump({"wall": walls, "cpu": cpus, "stages": stages, "sklearn_import": t_import,
+                   "entropy": res.entropy, "iterations": len(res.history) - 1,
+                   "n_seeds": res.extras.get("n_seeds"),
+                   "j_one": _best_of(lambda: scorer.score(traj[None]), 30),
+                   "j_50": _best_of(lambda: scorer.score(batch), 5) / 50}, f)
+    sc["wc"].close()
+
+
+def bench_plan(argv: list[str]) -> None:
+    """The whole recon-aware plan, this checkout against another one, in fresh processes."""
+    import argparse
+    import json
+    import statistics
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    ap = argparse.ArgumentParser(prog="bench_planning.py plan")
+    ap.add_argument("--against", default=None, help="PYTHONPATH of another recon")
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--objects", nargs="+", default=["003_cracker_box"])
+    args = ap.parse_args(argv)
+    here = Path(__file__).resolve()
+    versions = {"this": str(here.parents[1] / "python")}
+    if args.against:
+        versions["against"] = str(Path(args.against).resolve())
+    print(f"load before: {os.getloadavg()}", flush=True)
+    res: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for obj in args.objects:
+            for i in range(args.runs):
+                for name, path in versions.items():
+                    out = f"{tmp}/{obj}-{name}-{i}.json"
+                    env = dict(os.environ, PYTHONPATH=path)
+                    subprocess.run([sys.executable, str(here), "_plan_worker", obj,
+                                    str(args.repeats), out], env=env, check=True,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                    r = json.loads(Path(out).read_text())
+                    r["traj"] = np.load(out + ".npy")
+                    r["load"] = os.getloadavg()[0]
+                    res.setdefault((obj, name), []).append(r)
+    print("| object | version | plan wall best / median (s) | plan CPU best (s) | seeding / "
+          "scoring / sampling (s, best run) | J(tau) 1 traj (ms) | J(tau) per traj of 50 (ms) "
+          "| H (nats) | sklearn import (s) | load |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for (obj, name), runs in res.items():
+        walls = [w for r in runs for w in r["wall"]]
+        cpus = [c for r in runs for c in r["cpu"]]
+        best = min((st for r in runs for st in r["stages"]), key=lambda st: st["total"])
+        print(f"| {obj} | {name} | {min(walls):.3f} / {statistics.median(walls):.3f} | "
+              f"{min(cpus):.3f} | {best['seeding']:.3f} / {best['scoring']:.3f} / "
+              f"{best['sampling']:.3f} | {1e3 * min(r['j_one'] for r in runs):.3f} | "
+              f"{1e3 * min(r['j_50'] for r in runs):.3f} | {runs[0]['entropy']:.6f} | "
+              f"{statistics.median(r['sklearn_import'] for r in runs):.2f} | "
+              f"{min(r['load'] for r in runs):.1f}-{max(r['load'] for r in runs):.1f} |")
+    for obj in args.objects:
+        if (obj, "against") in res:
+            a, b = res[(obj, "this")][0], res[(obj, "against")][0]
+            print(f"{obj}: same plan: max |traj this - against| = "
+                  f"{np.abs(a['traj'] - b['traj']).max():.3g} rad, H {a['entropy']!r} vs "
+                  f"{b['entropy']!r}, CEM iterations {a['iterations']} vs {b['iterations']}, "
+                  f"seeds {a['n_seeds']} vs {b['n_seeds']}")
+    print(f"load after: {os.getloadavg()}")
+
+
 if __name__ == "__main__":
     import sys
 
-    if sys.argv[1:2] == ["grasp"]:
+    if sys.argv[1:2] == ["_plan_worker"]:
+        _plan_worker(sys.argv[2], int(sys.argv[3]), sys.argv[4])
+    elif sys.argv[1:2] == ["plan"]:
+        bench_plan(sys.argv[2:])
+    elif sys.argv[1:2] == ["grasp"]:
         bench_grasp(sys.argv[2:] or ["055_baseball:0", "010_potted_meat_can:0",
                                      "003_cracker_box:0", "035_power_drill:0"])
     else:

@@ -330,6 +330,24 @@ def test_rust_transition_kernel_equals_the_numpy_reference(problem):
     np.testing.assert_array_equal(fast.feasible_batch(trajs_arr), ref.feasible_batch(trajs_arr))
 
 
+def test_batched_seed_preparation_equals_the_one_at_a_time_code(problem):
+    """The seeds' goal projection and slerp guides, batched, are bit-equal to the per-seed
+    calls they replace (same numbers, so the same SQP seeds)."""
+    from recon.planning.cem import random_rotations
+
+    model = TransitionModel(problem, TransitionSettings())
+    rots = np.einsum("bij,jk->bik", random_rotations(12, np.pi, np.random.default_rng(4)),
+                     model.start_pose[:3, :3])
+    np.testing.assert_array_equal(model.guide_rotations_batch(rots),
+                                  np.stack([model.guide_rotations(r) for r in rots]))
+    qs, _ = model.kin.ik_batch(np.stack([model.goal_pose_for(r) for r in rots]),
+                               problem.q_start)
+    batch, err = model.project_goal_batch(qs, independent=True)
+    one = [model.project_goal(q) for q in qs]
+    np.testing.assert_array_equal(batch, np.stack([q for q, _ in one]))
+    np.testing.assert_array_equal(err, [e for _, e in one])
+
+
 def test_rust_transition_kernel_rejects_bad_input_by_name(problem):
     kernel = TransitionModel(problem, TransitionSettings()).kernel
     c = kernel.n_columns
