@@ -2,9 +2,10 @@
 
 Stages, each side by side with a peer in the same run:
 
-* SQP seeding — one transition SQP (Eq. 13-16, M = 9) with the batched product-of-exponentials
-  kinematics vs the same SQP calling the BaxterKinematics interface per configuration;
-  N_o = 50 seeds with the batched kinematics.
+* SQP seeding — one transition SQP (Eq. 13-16, M = 9) with the Rust evaluation
+  (``plan_core``) vs the numpy evaluation with the batched product-of-exponentials kinematics
+  and vs the numpy evaluation calling the BaxterKinematics interface per configuration;
+  N_o = 50 seeds.
 * one trajectory's entropy incl. ray casting — J(tau) of Alg. 4 + Eq. 17 (Rust BVH, footprint
   culling, gripper occluder, precomputed entropy context) vs a peer: Embree first hits
   (trimesh/embreex) of the same rays, KD-tree to the candidate points, and
@@ -171,15 +172,19 @@ def main() -> None:
     print("== SQP seeding")
     settings = TransitionSettings()
     fast = TransitionModel(problem, settings)
-    slow = TransitionModel(problem, settings)
+    numpy_eval = TransitionModel(problem, settings, use_kernel=False)
+    slow = TransitionModel(problem, settings, use_kernel=False)
     slow.kin = KinCache(problem.kin, use_model=False)
     from scipy.spatial.transform import Rotation
 
     rot = Rotation.from_rotvec([0.4, -0.6, 0.9]).as_matrix() @ fast.start_pose[:3, :3]
     init = fast.initial_guess(rot)
     t_fast = _best_of(lambda: fast.solve(rot, initial=init), 3)
+    t_numpy = _best_of(lambda: numpy_eval.solve(rot, initial=init), 3)
     t_slow = _best_of(lambda: slow.solve(rot, initial=init), 1)
-    rows.append(("one transition SQP (M=9)", t_fast, "per-call interface", t_slow))
+    rows.append(("one transition SQP (M=9), Rust evaluation", t_fast,
+                 "numpy evaluation, batched PoE kinematics", t_numpy))
+    rows.append(("", t_fast, "numpy evaluation, per-call interface", t_slow))
     planner = get_planner("recon-aware", PlanningSettings(search=SearchSettings(max_iterations=0)))
     t = time.perf_counter()
     seeded = planner.plan(problem, seed=0)
@@ -320,9 +325,12 @@ def bench_plan(argv: list[str]) -> None:
                 for name, path in versions.items():
                     out = f"{tmp}/{obj}-{name}-{i}.json"
                     env = dict(os.environ, PYTHONPATH=path)
-                    subprocess.run([sys.executable, str(here), "_plan_worker", obj,
-                                    str(args.repeats), out], env=env, check=True,
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                    done = subprocess.run([sys.executable, str(here), "_plan_worker", obj,
+                                           str(args.repeats), out], env=env,
+                                          capture_output=True, text=True)
+                    if done.returncode != 0:  # e.g. the grasp failed on this object
+                        print(f"{obj} ({name}): failed: {done.stderr.strip().splitlines()[-1]}")
+                        continue
                     r = json.loads(Path(out).read_text())
                     r["traj"] = np.load(out + ".npy")
                     r["load"] = os.getloadavg()[0]

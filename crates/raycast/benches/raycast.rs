@@ -8,7 +8,10 @@ use std::hint::black_box;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use parry3d_f64::na::{Point3, Vector3};
 use parry3d_f64::query::{Ray, RayCast};
-use raycast::{render, visible, Affine, Camera, Occluder, Target, TriMesh, VisibilityOptions};
+use raycast::{
+    render, visible, Affine, Camera, FaceCandidates, KdTree, Occluder, Target, TriMesh,
+    VisibilityOptions,
+};
 
 /// UV sphere of radius `r` with `2 * n_lon * (n_lat - 1)` faces.
 fn sphere(r: f64, n_lat: usize, n_lon: usize) -> (Vec<f64>, Vec<i64>) {
@@ -146,6 +149,25 @@ fn benches(c: &mut Criterion) {
             black_box(visible(&mesh, &cam2, &poses, t, &occ, Target::FaceVertex, opts).unwrap())
         })
     });
+    // The planner's target: the nearest of 256 candidate points (every 8th vertex here), by a
+    // k-d tree search per hit against the hit face's precomputed shortlist (same indices).
+    let cand: Vec<f64> = mesh
+        .vertices()
+        .iter()
+        .step_by((mesh.vertices().len() / 256).max(1))
+        .flatten()
+        .copied()
+        .collect();
+    let kd = KdTree::new(&cand).unwrap();
+    let fc = FaceCandidates::new(&mesh, &cand).unwrap();
+    for (name, target) in [
+        ("nearest of 256, k-d tree", Target::NearestPoint(&kd)),
+        ("nearest of 256, face lists", Target::FaceCandidates(&fc)),
+    ] {
+        g.bench_function(name, |b| {
+            b.iter(|| black_box(visible(&mesh, &cam2, &poses, t, &occ, target, opts).unwrap()))
+        });
+    }
     g.finish();
 }
 
