@@ -208,6 +208,11 @@ def main() -> None:
     rows.append(("J(tau) for 50 trajectories, batched", t_batch, "", None))
 
     print("== whole plans")
+    t = time.perf_counter()
+    import sklearn.mixture  # noqa: F401 - the CEM's GMM; a one-time cost of the process
+
+    rows.append(("scikit-learn import (once per process, not in the plans)",
+                 time.perf_counter() - t, "", None))
     for name in ("recon-aware", "rotate-180", "direct"):
         t = time.perf_counter()
         res = get_planner(name).plan(problem, seed=0)
