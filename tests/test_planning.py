@@ -30,7 +30,7 @@ from recon.planning.cem import (
     fit_gmm,
     sample_gmm_constrained,
 )
-from recon.planning.cost import ReconstructionScorer, farthest_points
+from recon.planning.cost import ReconstructionScorer, farthest_points, farthest_points_numpy
 from recon.planning.transition import TransitionModel, TransitionSettings
 from recon.spatial import voxel_downsample
 
@@ -299,6 +299,71 @@ def test_transition_gradients_match_finite_differences(problem):
         np.testing.assert_allclose((a["eq"] - b["eq"]) / (2 * h), je[:, i], atol=1e-5)
 
 
+def test_rust_transition_kernel_equals_the_numpy_reference(problem):
+    """The Rust kernel (recon._core.TransitionKernel) computes what the numpy code computes:
+    every output of the SQP evaluation, with and without the rotation terms and for random
+    active sets, the constraint values and the batched violations, to rounding."""
+    fast = TransitionModel(problem, TransitionSettings())
+    ref = TransitionModel(problem, TransitionSettings(), use_kernel=False)
+    assert fast.kernel is not None and ref.kernel is None
+    rng = np.random.default_rng(11)
+    trajs = []
+    for _ in range(6):
+        rot = Rotation.from_rotvec(rng.normal(size=3)).as_matrix() @ fast.start_pose[:3, :3]
+        x = fast.initial_guess(rot).ravel() + rng.normal(scale=0.05, size=9 * 7)
+        trajs.append(x.reshape(9, 7))
+        vals = ref.constraint_values(x)
+        np.testing.assert_allclose(fast.constraint_values(x), vals, rtol=1e-10, atol=1e-9)
+        active = rng.random(vals.shape) < 0.5
+        for goal_rot, guides in ((rot, fast.guide_rotations(rot)), (None, None)):
+            fast._last_key = ref._last_key = None
+            a = fast._evaluate(x, goal_rot, guides, active)
+            b = ref._evaluate(x, goal_rot, guides, active)
+            assert a.keys() == b.keys()
+            for key in b:
+                np.testing.assert_allclose(a[key], b[key], rtol=1e-10, atol=1e-9, err_msg=key)
+    trajs_arr = np.stack(trajs) + rng.normal(scale=0.2, size=(6, 9, 7))
+    for inside in (False, True):
+        a, b = fast.violations_batch(trajs_arr, inside), ref.violations_batch(trajs_arr, inside)
+        for key in b:
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-10, atol=1e-12, err_msg=key)
+    np.testing.assert_array_equal(fast.feasible_batch(trajs_arr), ref.feasible_batch(trajs_arr))
+
+
+def test_batched_seed_preparation_equals_the_one_at_a_time_code(problem):
+    """The seeds' goal projection and slerp guides, batched, are bit-equal to the per-seed
+    calls they replace (same numbers, so the same SQP seeds)."""
+    from recon.planning.cem import random_rotations
+
+    model = TransitionModel(problem, TransitionSettings())
+    rots = np.einsum("bij,jk->bik", random_rotations(12, np.pi, np.random.default_rng(4)),
+                     model.start_pose[:3, :3])
+    np.testing.assert_array_equal(model.guide_rotations_batch(rots),
+                                  np.stack([model.guide_rotations(r) for r in rots]))
+    qs, _ = model.kin.ik_batch(np.stack([model.goal_pose_for(r) for r in rots]),
+                               problem.q_start)
+    batch, err = model.project_goal_batch(qs, independent=True)
+    one = [model.project_goal(q) for q in qs]
+    np.testing.assert_array_equal(batch, np.stack([q for q, _ in one]))
+    np.testing.assert_array_equal(err, [e for _, e in one])
+
+
+def test_rust_transition_kernel_rejects_bad_input_by_name(problem):
+    kernel = TransitionModel(problem, TransitionSettings()).kernel
+    c = kernel.n_columns
+    good_x, active = np.zeros(63), np.ones((9, c), dtype=bool)
+    for x, active_, name in ((np.zeros(62), active, "x"), (np.full(63, np.nan), active, "x"),
+                             (good_x, np.ones((9, c - 1), dtype=bool), "active")):
+        with pytest.raises(ValueError, match=f"`{name}`"):
+            kernel.evaluate(x, None, active_)
+    with pytest.raises(ValueError, match="`rot_targets`"):
+        kernel.evaluate(good_x, np.zeros((8, 9)), active)
+    with pytest.raises(ValueError, match="`trajectories`"):
+        kernel.violations(np.zeros((2, 62)), 3)
+    with pytest.raises(ValueError, match="`x`"):
+        kernel.constraint_values(np.zeros(64))
+
+
 # ------------------------------------------------------------------------------------------
 # Algorithms 2-4
 # ------------------------------------------------------------------------------------------
@@ -468,6 +533,16 @@ def test_farthest_points_cover_the_set():
     d_rand = cKDTree(pts[np.random.default_rng(1).choice(2000, 64, replace=False)]).query(
         pts)[0].max()
     assert d_fps < d_rand  # farthest-point covering radius beats a random subset's
+    # the Rust sample is the numpy reference's, on random points and on a grid full of ties
+    grid = np.stack(np.meshgrid(*[np.arange(6.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    for p, k, start in ((pts, 64, 0), (pts, 300, 17), (grid, 40, 5), (grid[:10], 40, 3)):
+        np.testing.assert_array_equal(farthest_points(p, k, start),
+                                      farthest_points_numpy(p, k, start))
+    for bad, name in ((np.zeros((5, 2)), "points"), (np.full((5, 3), np.nan), "points")):
+        with pytest.raises(ValueError, match=f"`{name}`"):
+            farthest_points(bad, 2)
+    with pytest.raises(ValueError, match="`start`"):
+        farthest_points(pts, 3, start=5000)
 
 
 def test_tall_object_grasp_from_the_perception_cloud_lifts_it():

@@ -138,9 +138,13 @@ class TransitionModel:
     ----------
     problem : TransitionProblem
     settings : TransitionSettings
+    use_kernel : bool
+        Evaluate with the Rust :class:`recon._core.TransitionKernel` where it applies (see
+        :meth:`_make_kernel`); False keeps the numpy reference everywhere.
     """
 
-    def __init__(self, problem: TransitionProblem, settings: TransitionSettings) -> None:
+    def __init__(self, problem: TransitionProblem, settings: TransitionSettings,
+                 use_kernel: bool = True) -> None:
         if settings.n_waypoints < 1:
             raise ValueError("n_waypoints must be >= 1")
         self.problem = problem
@@ -170,6 +174,39 @@ class TransitionModel:
         self.corner_threshold = np.minimum(settings.table_margin, corner_clear - 0.002)
         self._last_key: bytes | None = None
         self._last: dict[str, Any] = {}
+        self.kernel = self._make_kernel() if use_kernel else None
+
+    def _make_kernel(self) -> Any:
+        """``recon._core.TransitionKernel``: :meth:`_evaluate`, :meth:`constraint_values` and
+        :meth:`violations_batch` in Rust (one call instead of a few hundred numpy operations),
+        when the arm is the identified product-of-exponentials model and the cone and table are
+        :mod:`recon.sim.geometry`'s; otherwise None (numpy, the reference)."""
+        from recon.sim.geometry import TableBox, ViewCone
+
+        model, cone, table = self.kin.model, self.problem.cone, self.problem.table
+        if model is None or type(cone) is not ViewCone or type(table) is not TableBox:
+            return None
+        from recon import _core
+
+        def flat(a: Any) -> list[float]:
+            return np.asarray(a, dtype=np.float64).ravel().tolist()
+
+        s, mask = self.settings, self.sphere_mask
+        wfc = np.asarray(cone.world_from_camera, dtype=np.float64)
+        return _core.TransitionKernel(
+            (flat(model.q_ref), flat(model.axes), flat(model.points), flat(model.gripper_ref),
+             flat(model.sphere_ref), [int(k) for k in model.sphere_count]),
+            (flat(wfc), flat(np.linalg.inv(wfc)), float(cone.half_angle), float(cone.near),
+             float(cone.far)),
+            (flat(table.centre), flat(table.half_extents)),
+            (s.p_t, s.w_smooth, s.w_path_rotation, s.w_goal_rotation, s.cone_margin),
+            s.n_waypoints, flat(self.problem.q_start), (flat(self.kin.lower), flat(self.kin.upper)),
+            (flat(self.start_centroid), flat(self.problem.goal_position_in_world),
+             flat(self.centroid_in_gripper)),
+            ([int(i) for i in np.nonzero(mask)[0]], flat(model.sphere_radii[mask]),
+             flat(self.sphere_threshold[mask])),
+            (flat(self.corners_in_gripper), flat(self.corner_threshold)),
+        )
 
     # ---------------------------------------------------------------- geometry
     def _object_corners(self) -> np.ndarray:
@@ -242,7 +279,11 @@ class TransitionModel:
         the table are checked at the waypoints and, with ``inside_segments``, inside the
         segments (:meth:`densify`)."""
         trajs = self._trajectories(trajectories)
-        b, _, n = trajs.shape
+        b, m, n = trajs.shape
+        if self.kernel is not None and m == self.settings.n_waypoints:
+            k = int(self.settings.check_substeps) if inside_segments else 0
+            lim, cone, table, goal = self.kernel.violations(trajs.reshape(b, m * n), k)
+            return {"limits": lim, "cone": cone, "table": table, "goal": goal}
         lim = np.maximum(np.max(self.kin.lower - trajs, axis=(1, 2)),
                          np.max(trajs - self.kin.upper, axis=(1, 2)))
         dense = self.densify(trajs) if inside_segments else trajs
@@ -309,21 +350,30 @@ class TransitionModel:
         qs, err = self.project_goal_batch(np.asarray(q, dtype=np.float64)[None], iterations)
         return qs[0], float(err[0])
 
-    def project_goal_batch(self, qs: np.ndarray, iterations: int = 8
+    def project_goal_batch(self, qs: np.ndarray, iterations: int = 8, independent: bool = False
                            ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`project_goal` for B configurations (B, n); returns (B, n) and errors (B,)."""
+        """:meth:`project_goal` for B configurations (B, n); returns (B, n) and errors (B,).
+
+        The batch stops when every configuration is within a fifth of the goal tolerance; with
+        ``independent`` each configuration stops on its own, as :meth:`project_goal` one at a
+        time would (the same numbers, in one batched pass)."""
         qs = np.clip(np.array(qs, dtype=np.float64), self.kin.lower, self.kin.upper)
         goal = self.problem.goal_position_in_world
         eye = np.eye(3)[None]
+        rows = np.arange(len(qs))
         for _ in range(iterations):
-            poses, jacs = self.kin.frames_batch(qs)
+            poses, jacs = self.kin.frames_batch(qs[rows])
             p = np.einsum("bij,j->bi", poses[:, :3, :3], self.centroid_in_gripper) + poses[:, :3, 3]
             e = goal[None] - p
-            if np.all(np.linalg.norm(e, axis=1) < 0.2 * self.settings.goal_tolerance):
+            near = np.linalg.norm(e, axis=1) < 0.2 * self.settings.goal_tolerance
+            if np.all(near):
                 break
+            if independent:
+                rows, poses, jacs, p, e = (a[~near] for a in (rows, poses, jacs, p, e))
             jp = _points_jacobian(jacs, poses[:, :3, 3], p[:, None])[:, 0]     # (B, 3, n)
             x = np.linalg.solve(jp @ jp.transpose(0, 2, 1) + 1e-4 * eye, e[..., None])[..., 0]
-            qs = np.clip(qs + np.einsum("bkn,bk->bn", jp, x), self.kin.lower, self.kin.upper)
+            qs[rows] = np.clip(qs[rows] + np.einsum("bkn,bk->bn", jp, x), self.kin.lower,
+                               self.kin.upper)
         poses = self.kin.poses_batch(qs)
         p = np.einsum("bij,j->bi", poses[:, :3, :3], self.centroid_in_gripper) + poses[:, :3, 3]
         return qs, np.linalg.norm(goal[None] - p, axis=1)
@@ -397,11 +447,38 @@ class TransitionModel:
         return (np.concatenate(vals, axis=1) / POSITION_SCALE,
                 np.concatenate(grads, axis=1) / POSITION_SCALE)
 
+    def constraint_values(self, x: np.ndarray) -> np.ndarray:
+        """All inequality values (M, c), centimetres, midpoints included (the active-set
+        pruning's view of a trajectory)."""
+        if self.kernel is not None:
+            return self.kernel.constraint_values(np.ascontiguousarray(x, dtype=np.float64))
+        m, n = self.settings.n_waypoints, self.n
+        return self._constraint_values(self._kinematics(np.reshape(x, (m, n))))[0]
+
     def _evaluate(self, x: np.ndarray, goal_rotation: np.ndarray | None,
-                  guide_rotations: np.ndarray | None, active: np.ndarray) -> dict[str, Any]:
+                  guide_rotations: np.ndarray | None, active: np.ndarray,
+                  rot_targets: np.ndarray | None = None) -> dict[str, Any]:
+        """Cost, gradient, constraints and their Jacobians at x (memoised for the last x).
+        ``rot_targets`` (M, 9): the guides then the goal rotation, if already stacked."""
         key = x.tobytes()
         if key == self._last_key:
             return self._last
+        if self.kernel is None:
+            self._last = self._evaluate_numpy(x, goal_rotation, guide_rotations, active)
+        else:
+            if rot_targets is None and goal_rotation is not None and guide_rotations is not None:
+                rot_targets = np.concatenate([guide_rotations, goal_rotation[None]]).reshape(-1, 9)
+            out = self.kernel.evaluate(np.ascontiguousarray(x, dtype=np.float64), rot_targets,
+                                       np.ascontiguousarray(active, dtype=bool))
+            self._last = dict(zip(("cost", "grad", "ineq", "ineq_jac", "eq", "eq_jac",
+                                   "all_ineq", "hdiag"), out, strict=True))
+        self._last_key = key
+        return self._last
+
+    def _evaluate_numpy(self, x: np.ndarray, goal_rotation: np.ndarray | None,
+                        guide_rotations: np.ndarray | None, active: np.ndarray
+                        ) -> dict[str, Any]:
+        """:meth:`_evaluate` in numpy (the reference of the Rust kernel)."""
         s = self.settings
         m, n = s.n_waypoints, self.n
         traj = x.reshape(m, n)
@@ -443,8 +520,7 @@ class TransitionModel:
         ineq_jac[mid, wj[mid] - 1] = grads[wj[mid], 1]
         eq_jac = np.zeros((3, m, n))
         eq_jac[:, -1, :] = cjacs[-1] / POSITION_SCALE
-        self._last_key = key
-        self._last = {
+        return {
             "cost": cost,
             "grad": grad.ravel(),
             "ineq": vals[wj, cj],
@@ -454,7 +530,6 @@ class TransitionModel:
             "all_ineq": vals,
             "hdiag": hdiag.ravel(),
         }
-        return self._last
 
     def guide_rotations(self, goal_rotation: np.ndarray) -> np.ndarray:
         """(M-1, 3, 3) slerp from the start gripper orientation towards ``goal_rotation``."""
@@ -462,6 +537,19 @@ class TransitionModel:
         key = Rotation.from_matrix(np.stack([self.start_pose[:3, :3], goal_rotation]))
         times = np.arange(1, m, dtype=np.float64) / m
         return Slerp([0.0, 1.0], key)(times).as_matrix().reshape(-1, 3, 3)
+
+    def guide_rotations_batch(self, goal_rotations: np.ndarray) -> np.ndarray:
+        """(B, M-1, 3, 3) :meth:`guide_rotations` of B goal orientations (B, 3, 3) at once:
+        scipy's Slerp arithmetic (``r0 * exp(t log(r0^-1 r1))``) on the whole batch."""
+        m = self.settings.n_waypoints
+        goals = np.asarray(goal_rotations, dtype=np.float64).reshape(-1, 3, 3)
+        b = len(goals)
+        keys = Rotation.from_matrix(np.concatenate([self.start_pose[:3, :3][None], goals]))
+        start, ends = keys[0], keys[1:]
+        rotvecs = (start.inv() * ends).as_rotvec()                       # (B, 3)
+        times = np.arange(1, m, dtype=np.float64) / m
+        steps = Rotation.from_rotvec((rotvecs[:, None, :] * times[None, :, None]).reshape(-1, 3))
+        return (start * steps).as_matrix().reshape(b, m - 1, 3, 3)
 
     def initial_guess(self, goal_rotation: np.ndarray | None) -> np.ndarray:
         """(M, n) joint interpolation from q_start to an IK solution of the goal pose."""
@@ -475,14 +563,13 @@ class TransitionModel:
                 else np.asarray(goal_rotations, dtype=np.float64).reshape(-1, 3, 3))
         targets = np.stack([self.goal_pose_for(r) for r in rots])
         qs, _ = self.kin.ik_batch(targets, self.problem.q_start)
-        out = []
-        for q in qs:
-            q, _ = self.project_goal(q)
-            out.append(interpolate_joints(self.problem.q_start, q, self.settings.n_waypoints))
-        return np.stack(out)
+        qs, _ = self.project_goal_batch(qs, independent=True)
+        return np.stack([interpolate_joints(self.problem.q_start, q, self.settings.n_waypoints)
+                         for q in qs])
 
     def solve(self, goal_rotation: np.ndarray | None = None,
-              initial: np.ndarray | None = None) -> TransitionSolution:
+              initial: np.ndarray | None = None,
+              guides: np.ndarray | None = None) -> TransitionSolution:
         """Solve Eq. 13-16 by SLSQP.
 
         Parameters
@@ -492,10 +579,16 @@ class TransitionModel:
             no orientation terms (goal-directed baseline).
         initial : (M, n) float64 or None
             Initial trajectory; default :meth:`initial_guess`.
+        guides : (M-1, 3, 3) float64 or None
+            :meth:`guide_rotations` of ``goal_rotation`` if already computed (the seeds get
+            them in one batch).
         """
         s = self.settings
         m, n = s.n_waypoints, self.n
-        guides = None if goal_rotation is None else self.guide_rotations(goal_rotation)
+        if guides is None and goal_rotation is not None:
+            guides = self.guide_rotations(goal_rotation)
+        rts = (None if guides is None or goal_rotation is None
+               else np.concatenate([guides, goal_rotation[None]]).reshape(m, 9))
         x0 = (self.initial_guess(goal_rotation) if initial is None
               else np.asarray(initial, dtype=np.float64)).reshape(m * n)
         x0 = np.clip(x0, np.tile(self.kin.lower, m), np.tile(self.kin.upper, m))
@@ -507,7 +600,7 @@ class TransitionModel:
         # waypoints is always in; at the segment midpoints it is handled like the table (in
         # from the start where it comes close, else added once a solve violates it).
         thr = s.activation_distance / POSITION_SCALE
-        vals0, _ = self._constraint_values(self._kinematics(x0.reshape(m, n)))
+        vals0 = self.constraint_values(x0)
         active = np.broadcast_to((vals0 < thr).any(axis=0), vals0.shape).copy()
         active[:, 0] = True
         x = x0
@@ -518,12 +611,12 @@ class TransitionModel:
 
             def ev(y: np.ndarray, active: np.ndarray = active) -> dict[str, Any]:
                 return self._evaluate(np.asarray(y, dtype=np.float64), goal_rotation, guides,
-                                      active)
+                                      active, rts)
 
             x, res = solve_slsqp(ev, x, np.tile(self.kin.lower, m), np.tile(self.kin.upper, m),
                                  s.maxiter, s.ftol)
             nit += int(res.get("nit", 0))
-            vals, _ = self._constraint_values(self._kinematics(x.reshape(m, n)))
+            vals = self.constraint_values(x)
             violated = (vals < -1e-3 / POSITION_SCALE).any(axis=0) & ~active[0]
             if not violated.any():
                 break
