@@ -34,30 +34,49 @@ def test_completeness_threshold():
     assert m["completeness"] == 1.0
 
 
+def _trimesh_distances_mm(sampled: trimesh.Trimesh, target: trimesh.Trimesh,
+                          n: int) -> np.ndarray:
+    """The reference: trimesh's closest points from the very samples the evaluation draws
+    (area-uniform, its fixed seed) to ``target``, mm."""
+    from recon.evaluate import _SAMPLE_SEED
+
+    points = trimesh.sample.sample_surface(sampled, n, seed=_SAMPLE_SEED)[0]
+    return trimesh.proximity.closest_point(target, points)[1] * 1e3
+
+
 def test_agrees_with_trimesh_proximity_on_box_vs_sphere():
+    """On the very samples, every distance is trimesh's closest point's or shorter (trimesh
+    searches candidate triangles near the nearest vertices, so for ~3 % of the samples it
+    returns a farther one; ours equal a brute force, see below), both directions; the
+    metrics are the statistics of those distances (5000 samples: trimesh is the slow part)."""
     rec = trimesh.creation.box((0.12, 0.07, 0.05))
     gt = sphere(0.05)
-    m = evaluate_reconstruction(rec, gt, EvaluationSettings(n_samples=20000))
-    samples_r = trimesh.sample.sample_surface(rec, 20000, seed=0)[0]
-    samples_g = trimesh.sample.sample_surface(gt, 20000, seed=1)[0]
-    d_fwd = trimesh.proximity.closest_point(gt, samples_r)[1] * 1e3
-    d_bwd = trimesh.proximity.closest_point(rec, samples_g)[1] * 1e3
-    assert m["hausdorff_mean_mm"] == pytest.approx(d_fwd.mean(), rel=0.03)
-    assert m["hausdorff_std_mm"] == pytest.approx(d_fwd.std(), rel=0.05)
-    assert m["hausdorff_max_mm"] == pytest.approx(d_fwd.max(), rel=0.05)
-    assert m["reverse_hausdorff_mean_mm"] == pytest.approx(d_bwd.mean(), rel=0.03)
-    assert m["chamfer_mm"] == pytest.approx(0.5 * (d_fwd.mean() + d_bwd.mean()), rel=0.03)
-    assert m["completeness_5mm"] == pytest.approx(np.mean(d_bwd <= 5.0), abs=0.02)
+    n = 5000
+    m = evaluate_reconstruction(rec, gt, EvaluationSettings(n_samples=n))
+    ref_fwd, ref_bwd = _trimesh_distances_mm(rec, gt, n), _trimesh_distances_mm(gt, rec, n)
+    d_fwd = directional_distances(rec, gt, n) * 1e3
+    d_bwd = directional_distances(gt, rec, n) * 1e3
+    for ours, ref in ((d_fwd, ref_fwd), (d_bwd, ref_bwd)):
+        assert np.all(ours <= ref + 1e-9)
+        assert np.mean(np.isclose(ours, ref, rtol=0, atol=1e-9)) > 0.95
+        assert ours.mean() == pytest.approx(ref.mean(), rel=2e-3)
+    assert m["hausdorff_mean_mm"] == pytest.approx(d_fwd.mean(), rel=1e-12)
+    assert m["hausdorff_std_mm"] == pytest.approx(d_fwd.std(), rel=1e-12)
+    assert m["hausdorff_max_mm"] == pytest.approx(d_fwd.max(), rel=1e-12)
+    assert m["reverse_hausdorff_mean_mm"] == pytest.approx(d_bwd.mean(), rel=1e-12)
+    assert m["chamfer_mm"] == pytest.approx(0.5 * (d_fwd.mean() + d_bwd.mean()), rel=1e-12)
+    assert m["completeness_5mm"] == pytest.approx(np.mean(ref_bwd <= 5.0), abs=0.005)
+    assert d_fwd.max() > 10.0 and 0.0 < m["completeness_5mm"] < 1.0  # a case with spread
 
 
 def test_half_reconstruction_completeness_matches_reference():
     gt = sphere(0.05)
     half = gt.submesh([np.nonzero(gt.triangles_center[:, 2] > 0)[0]], append=True)
-    m = evaluate_reconstruction(half, gt, EvaluationSettings(n_samples=20000))
+    n = 5000
+    m = evaluate_reconstruction(half, gt, EvaluationSettings(n_samples=n))
     assert m["hausdorff_mean_mm"] < 0.05  # every reconstructed point lies on the GT
-    samples = trimesh.sample.sample_surface(gt, 20000, seed=2)[0]
-    d = trimesh.proximity.closest_point(half, samples)[1] * 1e3
-    assert m["completeness_5mm"] == pytest.approx(np.mean(d <= 5.0), abs=0.02)
+    d = _trimesh_distances_mm(gt, half, n)
+    assert m["completeness_5mm"] == pytest.approx(np.mean(d <= 5.0), abs=0.005)
     assert 0.5 < m["completeness_5mm"] < 0.6
 
 
