@@ -19,6 +19,25 @@ use crate::prior::PriorMean;
 /// Query points processed per block by the blocked (GEMM/TRSM-shaped) evaluations.
 pub const BLOCK: usize = 256;
 
+/// Target width of the right-hand-side blocks of the variance's triangular solve (see
+/// [`variance_block_width`]).
+pub const VARIANCE_BLOCK: usize = 512;
+
+/// Width of the right-hand-side blocks into which [`Gp::predict`] splits `m` query points for
+/// the variance: about [`VARIANCE_BLOCK`] columns, the block count rounded up to a multiple of 4
+/// so that 2 or 4 threads get equal shares, and no block narrower than 64 columns. Measured on
+/// the 2-core AVX-512 VM (n = 2027, m = 5524, CPU time per core): faer's sequential solve runs
+/// at ~54 GFLOP/s with 256 columns and ~57 with 384-768, its DGEMM at ~58. Depends on `m` only,
+/// never on the thread count, so every column's result is the same for any number of threads.
+pub fn variance_block_width(m: usize) -> usize {
+    let blocks = m
+        .div_ceil(VARIANCE_BLOCK)
+        .next_multiple_of(4)
+        .min(m.div_ceil(64))
+        .max(1);
+    m.div_ceil(blocks).max(1)
+}
+
 /// `ln(2 pi e)`.
 pub const LN_2PI_E: f64 = 2.837_877_066_409_345_3;
 
@@ -157,7 +176,10 @@ impl Gp {
     }
 
     /// Predictive mean (and, if `with_variance`, the latent variance, clamped at 0 like
-    /// scikit-learn) at the query points. Blocked and parallel over blocks of [`BLOCK`] points.
+    /// scikit-learn) at the query points. Blocked and parallel over blocks of points: [`BLOCK`]
+    /// for the mean alone, [`variance_block_width`] for the variance, whose `n^2 m` flops are
+    /// one sequential triangular solve with the block's kernel columns as right-hand sides per
+    /// block, reduced at once to squared column norms (memory: one `n x width` buffer a thread).
     pub fn predict(&self, q: &[[f64; 3]], with_variance: bool) -> Result<(Vec<f64>, Vec<f64>)> {
         check_points("query", q)?;
         let m = q.len();
@@ -184,11 +206,12 @@ impl Gp {
             return Ok((mean, var));
         }
         let kdiag = self.kernel.diag();
-        mean.par_chunks_mut(BLOCK)
-            .zip(var.par_chunks_mut(BLOCK))
-            .zip(q.par_chunks(BLOCK))
+        let width = variance_block_width(m);
+        mean.par_chunks_mut(width)
+            .zip(var.par_chunks_mut(width))
+            .zip(q.par_chunks(width))
             .for_each_init(
-                || Mat::<f64>::zeros(n, BLOCK),
+                || Mat::<f64>::zeros(n, width),
                 |kt, ((mo, vo), qb)| {
                     let b = qb.len();
                     self.cross_block(qb, kt);
@@ -564,6 +587,37 @@ mod tests {
                 assert!((cov[(i, i)] - var[i]).abs() < 1e-10);
             }
         }
+    }
+
+    #[test]
+    fn variance_is_bitwise_identical_for_any_thread_count() {
+        let (x, y) = data();
+        let gp = Gp::fit(kernels()[0], 0.01, PriorMean::Zero, x, y).unwrap();
+        let q: Vec<[f64; 3]> = (0..1500)
+            .map(|i| {
+                let t = i as f64 * 0.37;
+                [0.1 * t.sin(), 0.08 * (1.3 * t).cos(), 0.1 * (0.7 * t).sin()]
+            })
+            .collect();
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| gp.predict(&q, true).unwrap())
+        };
+        let (m1, v1) = run(1);
+        for threads in [2, 3] {
+            let (m, v) = run(threads);
+            assert!(m.iter().zip(&m1).all(|(a, b)| a.to_bits() == b.to_bits()));
+            assert!(v.iter().zip(&v1).all(|(a, b)| a.to_bits() == b.to_bits()));
+        }
+        // block widths: at most VARIANCE_BLOCK, and 5524 vertices split into 12 equal shares
+        for m in [0, 1, 9, 63, 64, 100, 1000, 5524, 64000] {
+            let w = variance_block_width(m);
+            assert!((1..=VARIANCE_BLOCK).contains(&w), "m {m}: width {w}");
+        }
+        assert_eq!(5524usize.div_ceil(variance_block_width(5524)), 12);
     }
 
     #[test]
