@@ -9,6 +9,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
 use gpis_core::faer;
+use gpis_core::faer::prelude::ReborrowMut;
 use gpis_core::{EntropyContext, Gp, Kernel, KernelKind, PriorMean};
 
 use crate::errors::gpis_err;
@@ -253,11 +254,29 @@ fn cholesky<'py>(
         )));
     }
     let n = v.nrows();
-    let m = faer::Mat::from_fn(n, n, |i, j| v[(i, j)]);
-    let (l, jitter) = py
-        .detach(|| gpis_core::linalg::cholesky_jitter(m.as_ref(), gpis_core::linalg::par_big()))
+    // Factorised in a C-order buffer that becomes the returned array: viewed column-major it is
+    // A^T, so its transpose is A (row-major); faer factorises any strides at the same speed, and
+    // the row-wise copies in and out avoid two strided n^2 copies (at n = 4000 they cost as much
+    // as the factorisation itself).
+    let mut buf = vec![0.0; n * n];
+    let fill = |mut d: faer::MatMut<'_, f64>| {
+        for (i, row) in v.rows().into_iter().enumerate() {
+            let dst = d.rb_mut().row_mut(i).try_as_row_major_mut();
+            let dst = dst.expect("row-major view").as_slice_mut();
+            match row.as_slice() {
+                Some(src) => dst.copy_from_slice(src),
+                None => dst.iter_mut().zip(row.iter()).for_each(|(d, s)| *d = *s),
+            }
+        }
+    };
+    let jitter = py
+        .detach(|| {
+            let l = faer::MatMut::from_column_major_slice_mut(&mut buf, n, n).transpose_mut();
+            gpis_core::linalg::cholesky_jitter_in_place(l, fill, gpis_core::linalg::par_big())
+        })
         .map_err(gpis_err)?;
-    Ok((mat_to_py(py, &l), jitter))
+    let l = Array2::from_shape_vec((n, n), buf).expect("n * n entries");
+    Ok((l.into_pyarray(py), jitter))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

@@ -338,6 +338,32 @@ def test_non_positive_definite_escalates_jitter_then_raises_arithmetic_error():
     assert np.allclose(mean, x[:, 0], atol=1e-4)
 
 
+def test_core_cholesky_matches_numpy_for_any_layout_and_rejects_bad_input():
+    from recon import _core
+
+    rng = np.random.default_rng(3)
+    n = 300  # several of faer's 128-column blocks
+    b = rng.standard_normal((n, n))
+    spd = b @ b.T / n + np.eye(n)
+    ref = np.linalg.cholesky(spd)
+    for a in (spd, np.asfortranarray(spd), np.pad(spd, ((0, 0), (0, 5)))[:, :n]):
+        lc, jitter = _core.cholesky(a)
+        assert jitter == 0.0 and lc.shape == (n, n)
+        assert np.max(np.abs(lc - ref)) < 1e-12 * np.max(np.abs(ref))
+        assert not np.triu(lc, 1).any()
+    # only the lower triangle is read, like numpy
+    garbage = np.tril(spd) + np.triu(np.full((n, n), np.nan), 1)
+    assert np.allclose(_core.cholesky(garbage)[0], ref, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="square"):
+        _core.cholesky(np.zeros((3, 4)))
+    nan = spd.copy()
+    nan[5, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        _core.cholesky(nan)
+    with pytest.raises(ArithmeticError, match="jitter"):
+        _core.cholesky(np.array([[1.0, 2.0], [2.0, 1.0]]))
+
+
 def test_unfitted_model_raises():
     with pytest.raises(RuntimeError, match="not fitted"):
         GPIS().predict(np.zeros((1, 3)))

@@ -8,12 +8,14 @@
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::matmul::triangular::{matmul as tri_matmul, BlockStructure};
 use faer::prelude::{Reborrow, ReborrowMut};
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 use crate::error::{GpisError, Result};
 use crate::kernel::{dist2, Kernel};
-use crate::linalg::{cholesky_jitter, logdet_from_chol, par_big, solve_lower_in_place};
+use crate::linalg::{
+    cholesky_jitter, cholesky_jitter_in_place, logdet_from_chol, par_big, solve_lower_in_place,
+};
 use crate::prior::PriorMean;
 
 /// Query points processed per block by the blocked (GEMM/TRSM-shaped) evaluations.
@@ -107,9 +109,14 @@ impl Gp {
         }
         let n = x.len();
         let resid: Vec<f64> = x.iter().zip(&y).map(|(p, v)| v - prior.value(p)).collect();
-        let kmat = kernel_matrix(&kernel, &x, noise);
-        let (chol, jitter) = cholesky_jitter(kmat.as_ref(), par_big())?;
-        drop(kmat);
+        // Factorised where it is built: the kernel matrix is refilled for a jittered retry
+        // instead of being kept as a copy (n^2 doubles less, no copy).
+        let mut chol = Mat::<f64>::zeros(n, n);
+        let jitter = cholesky_jitter_in_place(
+            chol.as_mut(),
+            |dst| fill_kernel_matrix(&kernel, &x, noise, dst),
+            par_big(),
+        )?;
         let mut a = Mat::from_fn(n, 1, |i, _| resid[i]);
         crate::linalg::solve_lower_in_place(chol.as_ref(), a.as_mut(), Par::Seq);
         crate::linalg::solve_lower_transpose_in_place(chol.as_ref(), a.as_mut(), Par::Seq);
@@ -469,7 +476,13 @@ impl Gp {
 pub fn kernel_matrix(kernel: &Kernel, x: &[[f64; 3]], noise: f64) -> Mat<f64> {
     let n = x.len();
     let mut k = Mat::<f64>::zeros(n, n);
-    k.par_col_iter_mut().enumerate().for_each(|(j, col)| {
+    fill_kernel_matrix(kernel, x, noise, k.as_mut());
+    k
+}
+
+/// Write `K(X, X) + noise I` into `dst` (n x n, column-major), in parallel over columns.
+pub fn fill_kernel_matrix(kernel: &Kernel, x: &[[f64; 3]], noise: f64, dst: MatMut<'_, f64>) {
+    dst.par_col_iter_mut().enumerate().for_each(|(j, col)| {
         let col = col
             .try_as_col_major_mut()
             .expect("column-major")
@@ -477,7 +490,6 @@ pub fn kernel_matrix(kernel: &Kernel, x: &[[f64; 3]], noise: f64) -> Mat<f64> {
         kernel.column(x, &x[j], col);
         col[j] += noise;
     });
-    k
 }
 
 #[cfg(test)]
