@@ -272,7 +272,7 @@ fn cholesky<'py>(
     let jitter = py
         .detach(|| {
             let l = faer::MatMut::from_column_major_slice_mut(&mut buf, n, n).transpose_mut();
-            gpis_core::linalg::cholesky_jitter_in_place(l, fill, gpis_core::linalg::par_big())
+            gpis_core::linalg::cholesky_jitter_in_place(l, fill, gpis_core::linalg::par_cholesky(n))
         })
         .map_err(gpis_err)?;
     let l = Array2::from_shape_vec((n, n), buf).expect("n * n entries");

@@ -14,7 +14,8 @@ use rayon::prelude::*;
 use crate::error::{GpisError, Result};
 use crate::kernel::{dist2, Kernel};
 use crate::linalg::{
-    cholesky_jitter, cholesky_jitter_in_place, logdet_from_chol, par_big, solve_lower_in_place,
+    cholesky_jitter, cholesky_jitter_in_place, logdet_from_chol, par_big, par_cholesky,
+    solve_lower_in_place,
 };
 use crate::prior::PriorMean;
 
@@ -115,7 +116,7 @@ impl Gp {
         let jitter = cholesky_jitter_in_place(
             chol.as_mut(),
             |dst| fill_kernel_matrix(&kernel, &x, noise, dst),
-            par_big(),
+            par_cholesky(n),
         )?;
         let mut a = Mat::from_fn(n, 1, |i, _| resid[i]);
         crate::linalg::solve_lower_in_place(chol.as_ref(), a.as_mut(), Par::Seq);
@@ -377,7 +378,7 @@ impl Gp {
             return Ok(0.0);
         }
         let cov = self.posterior_covariance(points_c, true, par_big())?;
-        let (l, _) = cholesky_jitter(cov.as_ref(), par_big())?;
+        let (l, _) = cholesky_jitter(cov.as_ref(), par_cholesky(k))?;
         Ok(0.5 * (k as f64 * LN_2PI_E + logdet_from_chol(l.as_ref())))
     }
 

@@ -53,6 +53,22 @@ fn zero_upper(mut a: MatMut<'_, f64>) {
     }
 }
 
+/// Below this size a Cholesky factorisation runs on one thread ([`par_cholesky`]).
+pub const CHOLESKY_PAR_MIN: usize = 1500;
+
+/// Parallelism for a Cholesky factorisation of size `n`: sequential below [`CHOLESKY_PAR_MIN`],
+/// else [`par_big`]. faer's blocked factorisation synchronises its threads at every 128-column
+/// step; at n = 1000 on the shared 2-core VM one thread beat two in every run (27.5 against
+/// 11-19 GFLOP/s at load 2.5-5, and 12.9 against 5.3 on 2026-12-13), while at n = 4000 two
+/// threads win when the second core is free.
+pub fn par_cholesky(n: usize) -> Par {
+    if n < CHOLESKY_PAR_MIN {
+        Par::Seq
+    } else {
+        par_big()
+    }
+}
+
 /// In-place lower Cholesky factorisation of `a` (only its lower triangle is read; any strides).
 /// The strictly upper triangle is zeroed on success. Returns `false` if a pivot is not positive.
 fn try_cholesky(mut a: MatMut<'_, f64>, par: Par) -> bool {
