@@ -8,16 +8,38 @@
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::matmul::triangular::{matmul as tri_matmul, BlockStructure};
 use faer::prelude::{Reborrow, ReborrowMut};
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 use crate::error::{GpisError, Result};
 use crate::kernel::{dist2, Kernel};
-use crate::linalg::{cholesky_jitter, logdet_from_chol, par_big, solve_lower_in_place};
+use crate::linalg::{
+    cholesky_jitter, cholesky_jitter_in_place, logdet_from_chol, par_big, par_cholesky,
+    solve_lower_in_place,
+};
 use crate::prior::PriorMean;
 
 /// Query points processed per block by the blocked (GEMM/TRSM-shaped) evaluations.
 pub const BLOCK: usize = 256;
+
+/// Target width of the right-hand-side blocks of the variance's triangular solve (see
+/// [`variance_block_width`]).
+pub const VARIANCE_BLOCK: usize = 512;
+
+/// Width of the right-hand-side blocks into which [`Gp::predict`] splits `m` query points for
+/// the variance: about [`VARIANCE_BLOCK`] columns, the block count rounded up to a multiple of 4
+/// so that 2 or 4 threads get equal shares, and no block narrower than 64 columns. Measured on
+/// the 2-core AVX-512 VM (n = 2027, m = 5524, CPU time per core): faer's sequential solve runs
+/// at ~54 GFLOP/s with 256 columns and ~57 with 384-768, its DGEMM at ~58. Depends on `m` only,
+/// never on the thread count, so every column's result is the same for any number of threads.
+pub fn variance_block_width(m: usize) -> usize {
+    let blocks = m
+        .div_ceil(VARIANCE_BLOCK)
+        .next_multiple_of(4)
+        .min(m.div_ceil(64))
+        .max(1);
+    m.div_ceil(blocks).max(1)
+}
 
 /// `ln(2 pi e)`.
 pub const LN_2PI_E: f64 = 2.837_877_066_409_345_3;
@@ -88,9 +110,14 @@ impl Gp {
         }
         let n = x.len();
         let resid: Vec<f64> = x.iter().zip(&y).map(|(p, v)| v - prior.value(p)).collect();
-        let kmat = kernel_matrix(&kernel, &x, noise);
-        let (chol, jitter) = cholesky_jitter(kmat.as_ref(), par_big())?;
-        drop(kmat);
+        // Factorised where it is built: the kernel matrix is refilled for a jittered retry
+        // instead of being kept as a copy (n^2 doubles less, no copy).
+        let mut chol = Mat::<f64>::zeros(n, n);
+        let jitter = cholesky_jitter_in_place(
+            chol.as_mut(),
+            |dst| fill_kernel_matrix(&kernel, &x, noise, dst),
+            par_cholesky(n),
+        )?;
         let mut a = Mat::from_fn(n, 1, |i, _| resid[i]);
         crate::linalg::solve_lower_in_place(chol.as_ref(), a.as_mut(), Par::Seq);
         crate::linalg::solve_lower_transpose_in_place(chol.as_ref(), a.as_mut(), Par::Seq);
@@ -157,7 +184,10 @@ impl Gp {
     }
 
     /// Predictive mean (and, if `with_variance`, the latent variance, clamped at 0 like
-    /// scikit-learn) at the query points. Blocked and parallel over blocks of [`BLOCK`] points.
+    /// scikit-learn) at the query points. Blocked and parallel over blocks of points: [`BLOCK`]
+    /// for the mean alone, [`variance_block_width`] for the variance, whose `n^2 m` flops are
+    /// one sequential triangular solve with the block's kernel columns as right-hand sides per
+    /// block, reduced at once to squared column norms (memory: one `n x width` buffer a thread).
     pub fn predict(&self, q: &[[f64; 3]], with_variance: bool) -> Result<(Vec<f64>, Vec<f64>)> {
         check_points("query", q)?;
         let m = q.len();
@@ -184,11 +214,12 @@ impl Gp {
             return Ok((mean, var));
         }
         let kdiag = self.kernel.diag();
-        mean.par_chunks_mut(BLOCK)
-            .zip(var.par_chunks_mut(BLOCK))
-            .zip(q.par_chunks(BLOCK))
+        let width = variance_block_width(m);
+        mean.par_chunks_mut(width)
+            .zip(var.par_chunks_mut(width))
+            .zip(q.par_chunks(width))
             .for_each_init(
-                || Mat::<f64>::zeros(n, BLOCK),
+                || Mat::<f64>::zeros(n, width),
                 |kt, ((mo, vo), qb)| {
                     let b = qb.len();
                     self.cross_block(qb, kt);
@@ -347,7 +378,7 @@ impl Gp {
             return Ok(0.0);
         }
         let cov = self.posterior_covariance(points_c, true, par_big())?;
-        let (l, _) = cholesky_jitter(cov.as_ref(), par_big())?;
+        let (l, _) = cholesky_jitter(cov.as_ref(), par_cholesky(k))?;
         Ok(0.5 * (k as f64 * LN_2PI_E + logdet_from_chol(l.as_ref())))
     }
 
@@ -446,7 +477,13 @@ impl Gp {
 pub fn kernel_matrix(kernel: &Kernel, x: &[[f64; 3]], noise: f64) -> Mat<f64> {
     let n = x.len();
     let mut k = Mat::<f64>::zeros(n, n);
-    k.par_col_iter_mut().enumerate().for_each(|(j, col)| {
+    fill_kernel_matrix(kernel, x, noise, k.as_mut());
+    k
+}
+
+/// Write `K(X, X) + noise I` into `dst` (n x n, column-major), in parallel over columns.
+pub fn fill_kernel_matrix(kernel: &Kernel, x: &[[f64; 3]], noise: f64, dst: MatMut<'_, f64>) {
+    dst.par_col_iter_mut().enumerate().for_each(|(j, col)| {
         let col = col
             .try_as_col_major_mut()
             .expect("column-major")
@@ -454,7 +491,6 @@ pub fn kernel_matrix(kernel: &Kernel, x: &[[f64; 3]], noise: f64) -> Mat<f64> {
         kernel.column(x, &x[j], col);
         col[j] += noise;
     });
-    k
 }
 
 #[cfg(test)]
@@ -564,6 +600,37 @@ mod tests {
                 assert!((cov[(i, i)] - var[i]).abs() < 1e-10);
             }
         }
+    }
+
+    #[test]
+    fn variance_is_bitwise_identical_for_any_thread_count() {
+        let (x, y) = data();
+        let gp = Gp::fit(kernels()[0], 0.01, PriorMean::Zero, x, y).unwrap();
+        let q: Vec<[f64; 3]> = (0..1500)
+            .map(|i| {
+                let t = i as f64 * 0.37;
+                [0.1 * t.sin(), 0.08 * (1.3 * t).cos(), 0.1 * (0.7 * t).sin()]
+            })
+            .collect();
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| gp.predict(&q, true).unwrap())
+        };
+        let (m1, v1) = run(1);
+        for threads in [2, 3] {
+            let (m, v) = run(threads);
+            assert!(m.iter().zip(&m1).all(|(a, b)| a.to_bits() == b.to_bits()));
+            assert!(v.iter().zip(&v1).all(|(a, b)| a.to_bits() == b.to_bits()));
+        }
+        // block widths: at most VARIANCE_BLOCK, and 5524 vertices split into 12 equal shares
+        for m in [0, 1, 9, 63, 64, 100, 1000, 5524, 64000] {
+            let w = variance_block_width(m);
+            assert!((1..=VARIANCE_BLOCK).contains(&w), "m {m}: width {w}");
+        }
+        assert_eq!(5524usize.div_ceil(variance_block_width(5524)), 12);
     }
 
     #[test]
