@@ -60,6 +60,8 @@ def test_agrees_with_trimesh_proximity_on_box_vs_sphere():
         assert np.all(ours <= ref + 1e-9)
         assert np.mean(np.isclose(ours, ref, rtol=0, atol=1e-9)) > 0.95
         assert ours.mean() == pytest.approx(ref.mean(), rel=2e-3)
+    # the metrics are the documented statistics of the per-sample distances (checked against
+    # trimesh just above): mean, std, max, chamfer (the aggregation, not the distances again)
     assert m["hausdorff_mean_mm"] == pytest.approx(d_fwd.mean(), rel=1e-12)
     assert m["hausdorff_std_mm"] == pytest.approx(d_fwd.std(), rel=1e-12)
     assert m["hausdorff_max_mm"] == pytest.approx(d_fwd.max(), rel=1e-12)

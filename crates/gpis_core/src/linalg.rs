@@ -59,8 +59,10 @@ pub const CHOLESKY_PAR_MIN: usize = 1500;
 /// Parallelism for a Cholesky factorisation of size `n`: sequential below [`CHOLESKY_PAR_MIN`],
 /// else [`par_big`]. faer's blocked factorisation synchronises its threads at every 128-column
 /// step; at n = 1000 on the shared 2-core VM one thread beat two in every run (27.5 against
-/// 11-19 GFLOP/s at load 2.5-5, and 12.9 against 5.3 on 2026-12-13), while at n = 4000 two
-/// threads win when the second core is free.
+/// 11-19 GFLOP/s at load 2.5-5, and 12.9 against 5.3 on 2026-12-13). Above it two threads win
+/// only when the second core is free: on the quiet VM (2026-12-17 09:41) 61.8 GFLOP/s at
+/// n = 4000 on two threads against numpy's 38.3, but under load one thread did better (see
+/// benches/README.md, "GPIS").
 pub fn par_cholesky(n: usize) -> Par {
     if n < CHOLESKY_PAR_MIN {
         Par::Seq
@@ -102,11 +104,12 @@ pub fn cholesky_jitter_in_place(
     par: Par,
 ) -> Result<f64> {
     let n = a.nrows();
-    assert_eq!(
-        n,
-        a.ncols(),
-        "cholesky_jitter_in_place: square matrix expected"
-    );
+    if n != a.ncols() {
+        return Err(GpisError::InvalidArgument {
+            name: "matrix",
+            reason: format!("must be square, got {} x {}", n, a.ncols()),
+        });
+    }
     if n == 0 {
         return Ok(0.0);
     }
@@ -178,6 +181,16 @@ mod tests {
         assert_eq!(jitter, 0.0);
         let ld = logdet_from_chol(l.as_ref());
         assert!((ld - 8f64.ln()).abs() < 1e-14);
+    }
+
+    #[test]
+    fn a_non_square_matrix_is_an_argument_error_not_a_panic() {
+        let mut a = Mat::<f64>::zeros(3, 2);
+        let err = cholesky_jitter_in_place(a.as_mut(), |_| {}, Par::Seq).unwrap_err();
+        assert!(
+            matches!(err, GpisError::InvalidArgument { name: "matrix", .. }),
+            "{err:?}"
+        );
     }
 
     #[test]
