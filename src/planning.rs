@@ -3,12 +3,14 @@
 //! `python/recon/planning/transition.py` builds the kernel from a `TransitionModel` (its
 //! identified `PoeModel`, `ViewCone` and `TableBox`) and normalises every array it passes.
 
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods,
+};
 use plan_core::{Chain, TableBox, TransitionKernel, TransitionSpec, ViewCone};
 use pyo3::prelude::*;
 
+use crate::arrays::{check_cols, check_shape, mat, slice};
 use crate::errors::plan_err;
-use crate::raycast::slice;
 
 fn v3(v: &[f64], name: &str) -> PyResult<[f64; 3]> {
     v.try_into().map_err(|_| {
@@ -17,11 +19,6 @@ fn v3(v: &[f64], name: &str) -> PyResult<[f64; 3]> {
             v.len()
         ))
     })
-}
-
-fn mat<'py>(py: Python<'py>, v: Vec<f64>, cols: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    let n = v.len().checked_div(cols).unwrap_or(0);
-    PyArray1::from_vec(py, v).reshape([n, cols])
 }
 
 type EvalOut<'py> = (
@@ -117,6 +114,11 @@ impl PyTransitionKernel {
         rot_targets: Option<PyReadonlyArray2<'py, f64>>,
         active: PyReadonlyArray2<'py, bool>,
     ) -> PyResult<EvalOut<'py>> {
+        let (m, c) = (self.inner.n_waypoints(), self.inner.n_columns());
+        if let Some(r) = &rot_targets {
+            check_shape(r.shape(), &[m, 9], "rot_targets")?;
+        }
+        check_shape(active.shape(), &[m, c], "active")?;
         let xs = slice(&x, "x")?;
         let rt = rot_targets
             .as_ref()
@@ -126,7 +128,7 @@ impl PyTransitionKernel {
         let e = py
             .detach(|| self.inner.evaluate(xs, rt, act))
             .map_err(plan_err)?;
-        let (mn, c) = (xs.len(), self.inner.n_columns());
+        let mn = xs.len();
         Ok((
             e.cost,
             e.grad.into_pyarray(py),
@@ -165,6 +167,8 @@ impl PyTransitionKernel {
         Bound<'py, PyArray1<f64>>,
         Bound<'py, PyArray1<f64>>,
     )> {
+        let per = self.inner.n_waypoints() * self.inner.n();
+        check_cols(trajectories.shape(), per, "trajectories")?;
         let t = slice(&trajectories, "trajectories")?;
         let v = py
             .detach(|| self.inner.violations(t, substeps))
@@ -186,6 +190,7 @@ fn farthest_points<'py>(
     k: usize,
     start: usize,
 ) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    check_cols(points.shape(), 3, "points")?;
     let p = slice(&points, "points")?;
     let idx = py
         .detach(|| plan_core::farthest_points(p, k, start))

@@ -15,27 +15,10 @@ use raycast::{
     Affine, Camera, FaceCandidates, KdTree, Occluder, Target, TriMesh, VisibilityOptions,
 };
 
+// `slice` and `check_cols` are re-exported for the other bindings that import them from here.
+use crate::arrays::mat;
+pub(crate) use crate::arrays::{check_cols, slice};
 use crate::errors::raycast_err;
-
-pub(crate) fn slice<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
-    a: &'a numpy::PyReadonlyArray<'_, T, D>,
-    name: &str,
-) -> PyResult<&'a [T]> {
-    a.as_slice().map_err(|_| {
-        PyValueError::new_err(format!(
-            "invalid argument `{name}`: array must be C-contiguous"
-        ))
-    })
-}
-
-pub(crate) fn check_cols(shape: &[usize], cols: usize, name: &str) -> PyResult<()> {
-    if shape[1] != cols {
-        return Err(PyValueError::new_err(format!(
-            "invalid argument `{name}`: expected shape (n, {cols}), got {shape:?}"
-        )));
-    }
-    Ok(())
-}
 
 pub(crate) fn poses(a: &PyReadonlyArray3<'_, f64>, name: &'static str) -> PyResult<Vec<Affine>> {
     let shape = a.shape();
@@ -50,11 +33,6 @@ pub(crate) fn poses(a: &PyReadonlyArray3<'_, f64>, name: &'static str) -> PyResu
             Affine::from_matrix4(c.try_into().expect("chunk of 16"), name).map_err(raycast_err)
         })
         .collect()
-}
-
-fn mat<'py>(py: Python<'py>, v: Vec<f64>, cols: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
-    let n = v.len() / cols;
-    PyArray1::from_vec(py, v).reshape([n, cols])
 }
 
 /// A triangle mesh with its BVH (core: `raycast::TriMesh`).

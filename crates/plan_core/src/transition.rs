@@ -113,7 +113,15 @@ impl TransitionKernel {
         }
         let weights = [s.p_t, s.w_smooth, s.w_path_rotation, s.w_goal_rotation];
         check(&weights, 4, "weights")?;
+        check(&[s.cone_margin], 1, "cone_margin")?;
+        let corners = s.corners.as_flattened();
+        check(corners, corners.len(), "corners")?;
         Ok(TransitionKernel { s })
+    }
+
+    /// Waypoints M.
+    pub fn n_waypoints(&self) -> usize {
+        self.s.m
     }
 
     /// Joints n.
@@ -399,10 +407,11 @@ impl TransitionKernel {
     }
 
     /// `TransitionModel.violations_batch` of B trajectories `(B, M, n)` (in parallel over the
-    /// trajectories; each result depends on its own trajectory only).
+    /// trajectories; each result depends on its own trajectory only). No trajectories give
+    /// empty results.
     pub fn violations(&self, trajs: &[f64], substeps: usize) -> Result<Violations> {
         let per = self.s.m * self.n();
-        if trajs.is_empty() || !trajs.len().is_multiple_of(per) {
+        if !trajs.len().is_multiple_of(per) {
             return Err(PlanError::invalid(
                 "trajectories",
                 format!(
