@@ -115,7 +115,7 @@ pub(crate) fn m3(s: &[f64]) -> M3 {
 
 /// Indices (ascending) of a farthest-point sample of `points` `(n, 3)` row-major: `start`,
 /// then repeatedly the point farthest from those chosen (the first of equals), `min(k, n)` in
-/// all. The arithmetic of `recon.planning.cost.farthest_points` (squared distances summed
+/// all (none for `k = 0`). The arithmetic of `recon.planning.cost.farthest_points` (squared distances summed
 /// x, y, z), so the same sample. Errors name `points` or `start`.
 pub fn farthest_points(points: &[f64], k: usize, start: usize) -> Result<Vec<usize>> {
     if !points.len().is_multiple_of(3) {
@@ -124,6 +124,9 @@ pub fn farthest_points(points: &[f64], k: usize, start: usize) -> Result<Vec<usi
     check(points, points.len(), "points")?;
     let pts: Vec<V3> = points.chunks_exact(3).map(v3).collect();
     let n = pts.len();
+    if k == 0 {
+        return Ok(Vec::new());
+    }
     if n <= k {
         return Ok((0..n).collect());
     }

@@ -113,19 +113,29 @@ class EmptySurfaceError(ValueError):
 
 def farthest_points(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
     """Indices (min(k, n),) of a farthest-point sample of ``points`` (n, 3), deterministic
-    (Rust; :func:`farthest_points_numpy` is the reference it equals)."""
+    (Rust; :func:`farthest_points_numpy` is the reference it equals). ``k = 0`` gives none;
+    ``k < 0`` is a ValueError naming ``k``."""
     from recon import _core
 
     pts = np.ascontiguousarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise invalid("points", f"expected shape (n, 3), got {pts.shape}")
-    return np.asarray(_core.farthest_points(pts, int(k), int(start)), dtype=np.int64)
+    return np.asarray(_core.farthest_points(pts, _sample_size(k), int(start)), dtype=np.int64)
+
+
+def _sample_size(k: int) -> int:
+    """``k`` as an int >= 0, else a ValueError naming ``k``."""
+    if int(k) < 0:
+        raise invalid("k", f"must be >= 0, got {k}")
+    return int(k)
 
 
 def farthest_points_numpy(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
     """:func:`farthest_points` in numpy."""
     pts = np.asarray(points, dtype=np.float64)
-    n = len(pts)
+    n, k = len(pts), _sample_size(k)
+    if k == 0:
+        return np.zeros(0, dtype=np.int64)
     if n <= k:
         return np.arange(n, dtype=np.int64)
     chosen = np.empty(k, dtype=np.int64)
