@@ -172,7 +172,7 @@ class TransitionModel:
         else:
             corner_clear = np.zeros(0)
         self.corner_threshold = np.minimum(settings.table_margin, corner_clear - 0.002)
-        self._last_key: bytes | None = None
+        self._last_key: tuple[Any, ...] | None = None
         self._last: dict[str, Any] = {}
         self.kernel = self._make_kernel() if use_kernel else None
 
@@ -181,19 +181,28 @@ class TransitionModel:
         :meth:`violations_batch` in Rust (one call instead of a few hundred numpy operations),
         when the arm is the identified product-of-exponentials model and the cone and table are
         :mod:`recon.sim.geometry`'s; otherwise None (numpy, the reference)."""
+        args = self._kernel_args()
+        if args is None:
+            return None
+        from recon import _core
+
+        return _core.TransitionKernel(*args)
+
+    def _kernel_args(self) -> tuple[Any, ...] | None:
+        """The arguments of ``recon._core.TransitionKernel`` for this model (flattened
+        lists), or None where the kernel does not apply (see :meth:`_make_kernel`)."""
         from recon.sim.geometry import TableBox, ViewCone
 
         model, cone, table = self.kin.model, self.problem.cone, self.problem.table
         if model is None or type(cone) is not ViewCone or type(table) is not TableBox:
             return None
-        from recon import _core
 
         def flat(a: Any) -> list[float]:
             return np.asarray(a, dtype=np.float64).ravel().tolist()
 
         s, mask = self.settings, self.sphere_mask
         wfc = np.asarray(cone.world_from_camera, dtype=np.float64)
-        return _core.TransitionKernel(
+        return (
             (flat(model.q_ref), flat(model.axes), flat(model.points), flat(model.gripper_ref),
              flat(model.sphere_ref), [int(k) for k in model.sphere_count]),
             (flat(wfc), flat(np.linalg.inv(wfc)), float(cone.half_angle), float(cone.near),
@@ -284,6 +293,8 @@ class TransitionModel:
             k = int(self.settings.check_substeps) if inside_segments else 0
             lim, cone, table, goal = self.kernel.violations(trajs.reshape(b, m * n), k)
             return {"limits": lim, "cone": cone, "table": table, "goal": goal}
+        if b == 0:  # no trajectories, no violations (as the kernel)
+            return {key: np.zeros(0) for key in ("limits", "cone", "table", "goal")}
         lim = np.maximum(np.max(self.kin.lower - trajs, axis=(1, 2)),
                          np.max(trajs - self.kin.upper, axis=(1, 2)))
         dense = self.densify(trajs) if inside_segments else trajs
@@ -449,25 +460,46 @@ class TransitionModel:
 
     def constraint_values(self, x: np.ndarray) -> np.ndarray:
         """All inequality values (M, c), centimetres, midpoints included (the active-set
-        pruning's view of a trajectory)."""
+        pruning's view of a trajectory). ``x``: (M n,) or (M, n), finite."""
+        xs = self._flat_x(x)
         if self.kernel is not None:
-            return self.kernel.constraint_values(np.ascontiguousarray(x, dtype=np.float64))
+            return self.kernel.constraint_values(xs)
         m, n = self.settings.n_waypoints, self.n
-        return self._constraint_values(self._kinematics(np.reshape(x, (m, n))))[0]
+        return self._constraint_values(self._kinematics(xs.reshape(m, n)))[0]
+
+    def _flat_x(self, x: Any) -> np.ndarray:
+        """``x`` (M n,) or (M, n) as a finite contiguous (M n,) float64 array, else a
+        ValueError naming ``x``."""
+        m, n = self.settings.n_waypoints, self.n
+        shape = np.shape(x)
+        if shape not in ((m * n,), (m, n)):
+            raise invalid("x", f"must have shape ({m * n},) or ({m}, {n}), got {shape}")
+        return as_array(np.reshape(x, m * n), "x", (m * n,))
+
+    def _rotation_targets(self, goal_rotation: np.ndarray | None,
+                          guides: np.ndarray | None) -> np.ndarray | None:
+        """(M, 9) rotation targets, row-major: the slerp ``guides`` (M-1, 3, 3) then
+        ``goal_rotation`` (3, 3); None without either (no rotation terms)."""
+        if goal_rotation is None or guides is None:
+            return None
+        m = self.settings.n_waypoints
+        return np.concatenate([guides, goal_rotation[None]]).reshape(m, 9)
 
     def _evaluate(self, x: np.ndarray, goal_rotation: np.ndarray | None,
                   guide_rotations: np.ndarray | None, active: np.ndarray,
                   rot_targets: np.ndarray | None = None) -> dict[str, Any]:
-        """Cost, gradient, constraints and their Jacobians at x (memoised for the last x).
-        ``rot_targets`` (M, 9): the guides then the goal rotation, if already stacked."""
-        key = x.tobytes()
+        """Cost, gradient, constraints and their Jacobians at x (memoised for the last x,
+        active set and rotation targets). ``rot_targets`` (M, 9): the guides then the goal
+        rotation (:meth:`_rotation_targets`), if already stacked."""
+        if rot_targets is None:
+            rot_targets = self._rotation_targets(goal_rotation, guide_rotations)
+        key = (x.tobytes(), active.shape, active.tobytes(),
+               None if rot_targets is None else rot_targets.tobytes())
         if key == self._last_key:
             return self._last
         if self.kernel is None:
-            self._last = self._evaluate_numpy(x, goal_rotation, guide_rotations, active)
+            self._last = self._evaluate_numpy(x, rot_targets, active)
         else:
-            if rot_targets is None and goal_rotation is not None and guide_rotations is not None:
-                rot_targets = np.concatenate([guide_rotations, goal_rotation[None]]).reshape(-1, 9)
             out = self.kernel.evaluate(np.ascontiguousarray(x, dtype=np.float64), rot_targets,
                                        np.ascontiguousarray(active, dtype=bool))
             self._last = dict(zip(("cost", "grad", "ineq", "ineq_jac", "eq", "eq_jac",
@@ -475,10 +507,10 @@ class TransitionModel:
         self._last_key = key
         return self._last
 
-    def _evaluate_numpy(self, x: np.ndarray, goal_rotation: np.ndarray | None,
-                        guide_rotations: np.ndarray | None, active: np.ndarray
-                        ) -> dict[str, Any]:
-        """:meth:`_evaluate` in numpy (the reference of the Rust kernel)."""
+    def _evaluate_numpy(self, x: np.ndarray, rot_targets: np.ndarray | None,
+                        active: np.ndarray) -> dict[str, Any]:
+        """:meth:`_evaluate` in numpy (the reference of the Rust kernel); ``rot_targets``
+        (M, 9) or None."""
         s = self.settings
         m, n = s.n_waypoints, self.n
         traj = x.reshape(m, n)
@@ -496,8 +528,8 @@ class TransitionModel:
         grad = 2.0 * inv2 * weights[:, None] * np.einsum("min,mi->mn", cjacs, res)
         hdiag = 2.0 * inv2 * weights[:, None] * np.sum(cjacs * cjacs, axis=1)
         hdiag += 4.0 * s.w_smooth
-        if goal_rotation is not None and guide_rotations is not None:
-            rts = np.concatenate([guide_rotations, goal_rotation[None]])
+        if rot_targets is not None:
+            rts = rot_targets.reshape(m, 3, 3)
             wr = np.full(m, s.w_path_rotation)
             wr[-1] = s.w_goal_rotation
             rot = kinem["poses"][:, :3, :3]
@@ -585,10 +617,13 @@ class TransitionModel:
         """
         s = self.settings
         m, n = s.n_waypoints, self.n
-        if guides is None and goal_rotation is not None:
+        if goal_rotation is not None:
+            goal_rotation = as_array(goal_rotation, "goal_rotation", (3, 3))
+        if guides is not None:
+            guides = as_array(guides, "guides", (m - 1, 3, 3))
+        elif goal_rotation is not None:
             guides = self.guide_rotations(goal_rotation)
-        rts = (None if guides is None or goal_rotation is None
-               else np.concatenate([guides, goal_rotation[None]]).reshape(m, 9))
+        rts = self._rotation_targets(goal_rotation, guides)
         x0 = (self.initial_guess(goal_rotation) if initial is None
               else np.asarray(initial, dtype=np.float64)).reshape(m * n)
         x0 = np.clip(x0, np.tile(self.kin.lower, m), np.tile(self.kin.upper, m))
