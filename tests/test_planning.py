@@ -315,19 +315,31 @@ def test_rust_transition_kernel_equals_the_numpy_reference(problem):
         vals = ref.constraint_values(x)
         np.testing.assert_allclose(fast.constraint_values(x), vals, rtol=1e-10, atol=1e-9)
         active = rng.random(vals.shape) < 0.5
-        for goal_rot, guides in ((rot, fast.guide_rotations(rot)), (None, None)):
-            fast._last_key = ref._last_key = None
-            a = fast._evaluate(x, goal_rot, guides, active)
-            b = ref._evaluate(x, goal_rot, guides, active)
-            assert a.keys() == b.keys()
-            for key in b:
-                np.testing.assert_allclose(a[key], b[key], rtol=1e-10, atol=1e-9, err_msg=key)
+        no_mid = active.copy()
+        no_mid[:, 1] = False  # no midpoint active: the branch without the midpoints' kinematics
+        for act in (active, no_mid):
+            for goal_rot, guides in ((rot, fast.guide_rotations(rot)), (None, None)):
+                fast._last_key = ref._last_key = None
+                a = fast._evaluate(x, goal_rot, guides, act)
+                b = ref._evaluate(x, goal_rot, guides, act)
+                assert a.keys() == b.keys()
+                for key in b:
+                    np.testing.assert_allclose(a[key], b[key], rtol=1e-10, atol=1e-9,
+                                               err_msg=key)
+        assert np.all(np.isinf(b["all_ineq"][:, 1]))  # the last was without midpoints
     trajs_arr = np.stack(trajs) + rng.normal(scale=0.2, size=(6, 9, 7))
     for inside in (False, True):
         a, b = fast.violations_batch(trajs_arr, inside), ref.violations_batch(trajs_arr, inside)
         for key in b:
             np.testing.assert_allclose(a[key], b[key], rtol=1e-10, atol=1e-12, err_msg=key)
     np.testing.assert_array_equal(fast.feasible_batch(trajs_arr), ref.feasible_batch(trajs_arr))
+    # no trajectories in, none out, on both paths
+    empty = np.zeros((0, 9, 7))
+    for model in (fast, ref):
+        v = model.violations_batch(empty)
+        assert v.keys() == {"limits", "cone", "table", "goal"}
+        assert all(a.shape == (0,) for a in v.values())
+        assert model.feasible_batch(empty).shape == (0,)
 
 
 def test_batched_seed_preparation_equals_the_one_at_a_time_code(problem):
@@ -362,6 +374,77 @@ def test_rust_transition_kernel_rejects_bad_input_by_name(problem):
         kernel.violations(np.zeros((2, 62)), 3)
     with pytest.raises(ValueError, match="`x`"):
         kernel.constraint_values(np.zeros(64))
+    # shapes, not only total lengths
+    with pytest.raises(ValueError, match="`rot_targets`"):
+        kernel.evaluate(good_x, np.zeros((3, 27)), active)
+    with pytest.raises(ValueError, match="`active`"):
+        kernel.evaluate(good_x, None, np.ones((c, 9), dtype=bool))
+    with pytest.raises(ValueError, match="`trajectories`"):
+        kernel.violations(np.zeros((1, 126)), 3)  # 2 trajectories' worth in one row
+    assert all(a.shape == (0,) for a in kernel.violations(np.zeros((0, 63)), 3))
+
+
+def test_rust_transition_kernel_constructor_rejects_bad_input_by_name(problem):
+    from recon import _core
+
+    model = TransitionModel(problem, TransitionSettings())
+    args = model._kernel_args()
+    assert args is not None
+    _core.TransitionKernel(*args)  # the unchanged arguments are accepted
+
+    def with_(i, j, value):
+        out = list(args)
+        group = list(out[i])
+        group[j] = value
+        out[i] = tuple(group)
+        return out
+
+    weights, spheres, corners = args[3], args[8], args[9]
+    n_spheres = len(args[0][5])
+    cases = [
+        (with_(3, 0, np.nan), "weights"),
+        (with_(3, 4, np.nan), "cone_margin"),
+        (with_(3, 4, np.inf), "cone_margin"),
+        (with_(8, 0, [n_spheres] + list(spheres[0][1:])), "spheres"),
+        (with_(9, 0, list(corners[0]) + [0.0]), "corners"),
+        (with_(9, 0, [np.nan] + list(corners[0][1:])), "corners"),
+    ]
+    assert len(corners[0]) >= 3 and len(spheres[0]) >= 1 and weights[4] == 0.0
+    for bad, name in cases:
+        with pytest.raises(ValueError, match=f"`{name}`"):
+            _core.TransitionKernel(*bad)
+
+
+def test_transition_model_validates_x_and_guides_by_name(problem):
+    fast = TransitionModel(problem, TransitionSettings())
+    ref = TransitionModel(problem, TransitionSettings(), use_kernel=False)
+    x = fast.initial_guess(None)
+    for model in (fast, ref):
+        # (M, n) and (M n,) are the same trajectory on both paths
+        np.testing.assert_array_equal(model.constraint_values(x),
+                                      model.constraint_values(x.ravel()))
+        for bad in (np.zeros(62), np.zeros((7, 9)), np.zeros((9, 8)), np.full(63, np.nan)):
+            with pytest.raises(ValueError, match="`x`"):
+                model.constraint_values(bad)
+    rot = fast.start_pose[:3, :3]
+    for bad in (np.zeros((9, 3, 3)), np.zeros((8, 9)), np.full((8, 3, 3), np.nan)):
+        with pytest.raises(ValueError, match="`guides`"):
+            fast.solve(rot, guides=bad)
+
+
+def test_evaluate_memo_depends_on_the_active_set_and_rotation_targets(problem):
+    model = TransitionModel(problem, TransitionSettings())
+    rot = Rotation.from_rotvec([0.3, -0.5, 0.8]).as_matrix() @ model.start_pose[:3, :3]
+    x = model.initial_guess(rot).ravel()
+    c = model.kernel.n_columns
+    all_on, cone_only = np.ones((9, c), dtype=bool), np.zeros((9, c), dtype=bool)
+    cone_only[:, 0] = True
+    model._last_key = None
+    a = model._evaluate(x, None, None, all_on)
+    b = model._evaluate(x, None, None, cone_only)
+    assert len(a["ineq"]) == 9 * c and len(b["ineq"]) == 9
+    r = model._evaluate(x, rot, model.guide_rotations(rot), cone_only)
+    assert r["cost"] != b["cost"]  # the rotation terms count
 
 
 # ------------------------------------------------------------------------------------------
@@ -543,6 +626,18 @@ def test_farthest_points_cover_the_set():
             farthest_points(bad, 2)
     with pytest.raises(ValueError, match="`start`"):
         farthest_points(pts, 3, start=5000)
+    # (4, 6) is not 8 points: the binding checks the columns itself, not only the wrapper
+    from recon import _core
+
+    with pytest.raises(ValueError, match="`points`"):
+        _core.farthest_points(np.zeros((4, 6)), 2, 0)
+    # min(k, n) for k = 0 is none, in both; k < 0 is named
+    for fps in (farthest_points, farthest_points_numpy):
+        for p in (pts, np.zeros((0, 3))):
+            out = fps(p, 0)
+            assert out.shape == (0,) and out.dtype == np.int64
+        with pytest.raises(ValueError, match="`k`"):
+            fps(pts, -1)
 
 
 def test_tall_object_grasp_from_the_perception_cloud_lifts_it():
