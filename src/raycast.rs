@@ -280,9 +280,57 @@ fn ray_render<'py>(
     ))
 }
 
+/// Occluder meshes with their pose arrays (one `(n, 4, 4)` array per mesh).
+type Occluders = (Vec<Arc<TriMesh>>, Vec<Vec<Affine>>);
+
+fn occluders(
+    meshes: &[PyRef<'_, PyRayMesh>],
+    poses_: &[PyReadonlyArray3<'_, f64>],
+) -> PyResult<Occluders> {
+    if meshes.len() != poses_.len() {
+        return Err(PyValueError::new_err(
+            "invalid argument `occluders`: one pose array per mesh",
+        ));
+    }
+    let ps = poses_
+        .iter()
+        .map(|p| poses(p, "occluders"))
+        .collect::<PyResult<_>>()?;
+    Ok((meshes.iter().map(|m| m.inner.clone()).collect(), ps))
+}
+
+/// The visibility's CSR arrays as a dict (keys as in `python/recon/raycast.py`).
+fn csr_dict<'py>(
+    py: Python<'py>,
+    c: raycast::VisibilityCsr,
+) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+    let d = pyo3::types::PyDict::new(py);
+    d.set_item("face_offsets", c.face_offsets.into_pyarray(py))?;
+    d.set_item("faces", c.faces.into_pyarray(py))?;
+    d.set_item("index_offsets", c.index_offsets.into_pyarray(py))?;
+    d.set_item("indices", c.indices.into_pyarray(py))?;
+    d.set_item("point_offsets", c.point_offsets.into_pyarray(py))?;
+    d.set_item("points", mat(py, c.points, 3)?)?;
+    d.set_item("union_offsets", c.union_offsets.into_pyarray(py))?;
+    d.set_item("unions", c.unions.into_pyarray(py))?;
+    d.set_item("vertex_offsets", c.vertex_offsets.into_pyarray(py))?;
+    d.set_item("vertices", c.vertices.into_pyarray(py))?;
+    d.set_item(
+        "vertex_union_offsets",
+        c.vertex_union_offsets.into_pyarray(py),
+    )?;
+    d.set_item("vertex_unions", c.vertex_unions.into_pyarray(py))?;
+    d.set_item("rays", c.rays.into_pyarray(py))?;
+    d.set_item("hits", c.hits.into_pyarray(py))?;
+    d.set_item("occluded", c.occluded.into_pyarray(py))?;
+    Ok(d)
+}
+
 /// Trajectory visibility; results flattened CSR-style, see `python/recon/raycast.py`.
+/// `points` (nearest point by k-d tree) and `targets` (per-face candidate lists) are two ways
+/// to name the same kind of target: at most one may be given.
 #[pyfunction]
-#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+#[allow(clippy::too_many_arguments)]
 fn ray_visible<'py>(
     py: Python<'py>,
     mesh: PyRef<'py, PyRayMesh>,
@@ -298,16 +346,12 @@ fn ray_visible<'py>(
     face_vertices: bool,
 ) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
     let obj_poses = poses(&camera_from_object, "camera_from_object")?;
-    if occluder_meshes.len() != occluder_poses.len() {
+    let (occ_meshes, occ_poses) = occluders(&occluder_meshes, &occluder_poses)?;
+    if points.is_some() && targets.is_some() {
         return Err(PyValueError::new_err(
-            "invalid argument `occluders`: one pose array per mesh",
+            "invalid arguments `points` and `targets`: give at most one of them",
         ));
     }
-    let occ_poses: Vec<Vec<Affine>> = occluder_poses
-        .iter()
-        .map(|p| poses(p, "occluders"))
-        .collect::<PyResult<_>>()?;
-    let occ_meshes: Vec<Arc<TriMesh>> = occluder_meshes.iter().map(|m| m.inner.clone()).collect();
     let pts = match &points {
         Some(p) => {
             check_cols(p.shape(), 3, "points")?;
@@ -349,26 +393,7 @@ fn ray_visible<'py>(
                 .map(|v| v.to_csr())
         })
         .map_err(raycast_err)?;
-    let d = pyo3::types::PyDict::new(py);
-    d.set_item("face_offsets", c.face_offsets.into_pyarray(py))?;
-    d.set_item("faces", c.faces.into_pyarray(py))?;
-    d.set_item("index_offsets", c.index_offsets.into_pyarray(py))?;
-    d.set_item("indices", c.indices.into_pyarray(py))?;
-    d.set_item("point_offsets", c.point_offsets.into_pyarray(py))?;
-    d.set_item("points", mat(py, c.points, 3)?)?;
-    d.set_item("union_offsets", c.union_offsets.into_pyarray(py))?;
-    d.set_item("unions", c.unions.into_pyarray(py))?;
-    d.set_item("vertex_offsets", c.vertex_offsets.into_pyarray(py))?;
-    d.set_item("vertices", c.vertices.into_pyarray(py))?;
-    d.set_item(
-        "vertex_union_offsets",
-        c.vertex_union_offsets.into_pyarray(py),
-    )?;
-    d.set_item("vertex_unions", c.vertex_unions.into_pyarray(py))?;
-    d.set_item("rays", c.rays.into_pyarray(py))?;
-    d.set_item("hits", c.hits.into_pyarray(py))?;
-    d.set_item("occluded", c.occluded.into_pyarray(py))?;
-    Ok(d)
+    csr_dict(py, c)
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
