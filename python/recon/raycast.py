@@ -50,6 +50,10 @@ __all__ = [
 #: with a ValueError naming this setting (``recon.raycast.MAX_BATCH_BYTES = ...`` to change).
 MAX_BATCH_BYTES: int = 4 * 2**30
 
+#: Largest ``points x faces`` for which :meth:`Mesh.visible` builds per-face candidate lists
+#: (their build is O(faces x points)); larger point sets use the k-d tree, same indices.
+FACE_CANDIDATE_LIMIT: int = 2**25
+
 
 def _check_batch(n_bytes: float, what: str, argument: str) -> None:
     if n_bytes > MAX_BATCH_BYTES:
@@ -558,9 +562,13 @@ class Mesh:
         per_ray = 32.0 if keep_points else 8.0  # worst case: every ray sees the surface
         _check_batch(per_ray * n_t * n_m * camera.n_rays, f"visibility of {n_t} x {n_m} "
                      f"waypoints x {camera.n_rays} rays", "camera_from_object")
-        targets = None if pts is None else self._targets_for(pts)
+        # Per-face candidate lists cost O(faces x points) to build: past the limit the k-d tree
+        # (O(points log points)) finds the same nearest points.
+        targets = None
+        if pts is not None and len(pts) * len(self.faces) <= FACE_CANDIDATE_LIMIT:
+            targets, pts = self._targets_for(pts), None
         raw = _core.ray_visible(self._core, camera._core, poses, n_t, occ_meshes, occ_poses,
-                                None, targets, bool(footprint), bool(keep_points),
+                                pts, targets, bool(footprint), bool(keep_points),
                                 bool(vertices))
         return Visibility(raw, n_t, n_m)
 
