@@ -450,6 +450,44 @@ def test_visible_indices_into_a_given_point_set(cracker, cracker_mesh, planner_c
         np.testing.assert_array_equal(vis.indices(t), np.unique(np.concatenate(per)))
 
 
+def test_large_point_sets_use_the_kd_tree_with_the_same_result(cracker, cracker_mesh,
+                                                                planner_camera, monkeypatch):
+    """Past ``FACE_CANDIDATE_LIMIT`` points x faces, ``visible(points=...)`` skips the per-face
+    candidate lists (O(faces x points) to build) for the k-d tree: the same nearest points."""
+    import recon.raycast as rc
+
+    pts = cracker.sample(2000, seed=3)
+    poses = orbit(2, 3, cracker.bounds.mean(axis=0), 0.7)
+    mesh = Mesh.from_trimesh(cracker)
+    lists = mesh.visible(planner_camera, poses, points=pts, vertices=True)
+    assert mesh._targets is not None  # the default route for this size
+    monkeypatch.setattr(rc, "FACE_CANDIDATE_LIMIT", len(pts) * len(mesh.faces) - 1)
+    fresh = Mesh.from_trimesh(cracker)
+    tree = fresh.visible(planner_camera, poses, points=pts, vertices=True)
+    assert fresh._targets is None  # no candidate lists were built
+    assert lists.counts.sum() > 0
+    np.testing.assert_array_equal(tree.counts, lists.counts)
+    for t in range(2):
+        np.testing.assert_array_equal(tree.indices(t), lists.indices(t))
+        np.testing.assert_array_equal(tree.vertex_indices(t), lists.vertex_indices(t))
+        for m in range(3):
+            np.testing.assert_array_equal(tree.indices(t, m), lists.indices(t, m))
+
+
+def test_visible_binding_rejects_points_and_targets_together(cracker, cracker_mesh,
+                                                            planner_camera):
+    from recon import _core
+
+    pts = cracker.sample(64, seed=5)
+    poses = orbit(1, 1, cracker.bounds.mean(axis=0), 0.7).reshape(1, 4, 4)
+    targets = _core.RayTargets(cracker_mesh._core, pts)
+    args = (cracker_mesh._core, planner_camera._core, poses, 1, [], [])
+    with pytest.raises(ValueError, match="`points` and `targets`"):
+        _core.ray_visible(*args, pts, targets, True, False, False)
+    for p, t in ((pts, None), (None, targets)):  # either alone is fine
+        _core.ray_visible(*args, p, t, True, False, False)
+
+
 def test_points_and_vertices_in_one_call_equal_the_separate_calls(cracker, cracker_mesh,
                                                                    planner_camera):
     """``vertices=True`` adds the seen mesh vertices to a point-set visibility in the same pass:

@@ -132,7 +132,10 @@ def ray_visible(
     footprint: bool,
     keep_points: bool,
     face_vertices: bool,
-) -> dict[str, Any]: ...
+) -> dict[str, Any]:
+    """At most one of ``points`` (k-d tree) and ``targets`` (per-face lists); both is a
+    ValueError."""
+    ...
 
 class RayTargets:
     """Per face of a mesh, the points of a set that can be nearest to a hit on it."""
@@ -273,16 +276,19 @@ class TransitionKernel:
     ) -> tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
                NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
                NDArray[np.float64]]:
-        """(cost, grad, ineq, ineq_jac, eq, eq_jac, all_ineq, hdiag)."""
+        """(cost, grad, ineq, ineq_jac, eq, eq_jac, all_ineq, hdiag); ``x`` (M n,),
+        ``rot_targets`` (M, 9), ``active`` (M, n_columns)."""
         ...
     def constraint_values(self, x: NDArray[np.float64]) -> NDArray[np.float64]: ...
     def violations(
         self, trajectories: NDArray[np.float64], substeps: int
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
                NDArray[np.float64]]:
-        """(limits, cone, table, goal), each (B,)."""
+        """(limits, cone, table, goal), each (B,), of ``trajectories`` (B, M n); B = 0 gives
+        empty arrays."""
         ...
 
 def farthest_points(points: NDArray[np.float64], k: int, start: int) -> NDArray[np.int64]:
-    """Farthest-point sample (ascending indices), as recon.planning.cost.farthest_points."""
+    """Farthest-point sample (ascending indices) of ``points`` (n, 3), ``min(k, n)`` of them
+    (none for k = 0), as recon.planning.cost.farthest_points."""
     ...
