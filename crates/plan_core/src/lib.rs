@@ -158,3 +158,18 @@ pub fn farthest_points(points: &[f64], k: usize, start: usize) -> Result<Vec<usi
     chosen.sort_unstable();
     Ok(chosen)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn farthest_points_sizes() {
+        let pts: Vec<f64> = (0..12).map(|i| i as f64).collect(); // 4 points on a line
+        assert!(farthest_points(&pts, 0, 0).unwrap().is_empty());
+        assert_eq!(farthest_points(&pts, 1, 2).unwrap(), vec![2]);
+        assert_eq!(farthest_points(&pts, 2, 1).unwrap(), vec![1, 3]);
+        assert_eq!(farthest_points(&pts, 9, 0).unwrap(), vec![0, 1, 2, 3]);
+        assert!(farthest_points(&[], 0, 0).unwrap().is_empty());
+    }
+}

@@ -437,3 +437,175 @@ impl TransitionKernel {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 3-joint spatial arm (axes z, y, x through (0,0,0), (0.3,0,0), (0.6,0,0)), gripper at
+    /// (0.8,0,0); the camera at (0.6,0,-1) looking along +z; the table's top at z = -0.2.
+    fn spec() -> TransitionSpec {
+        let grip = [
+            1., 0., 0., 0.8, 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.,
+        ];
+        let chain = Chain::new(
+            &[0.0; 3],
+            &[0., 0., 1., 0., 1., 0., 1., 0., 0.],
+            &[0., 0., 0., 0.3, 0., 0., 0.6, 0., 0.],
+            &grip,
+            &[0.3, 0., 0., 0.6, 0., 0.],
+            &[1, 2],
+        )
+        .unwrap();
+        let wc = [
+            1., 0., 0., 0.6, 0., 1., 0., 0., 0., 0., 1., -1., 0., 0., 0., 1.,
+        ];
+        let cw = [
+            1., 0., 0., -0.6, 0., 1., 0., 0., 0., 0., 1., 1., 0., 0., 0., 1.,
+        ];
+        let cone = ViewCone::new(&wc, &cw, std::f64::consts::FRAC_PI_4, 0.1, 3.0).unwrap();
+        let table = TableBox::new(&[0.5, 0.0, -0.3], &[1.0, 1.0, 0.1]).unwrap();
+        TransitionSpec {
+            chain,
+            cone,
+            table,
+            m: 3,
+            p_t: 0.5,
+            w_smooth: 0.05,
+            w_path_rotation: 0.5,
+            w_goal_rotation: 4.0,
+            cone_margin: 0.01,
+            q_start: vec![0.0; 3],
+            lower: vec![-2.0; 3],
+            upper: vec![2.0; 3],
+            start_centroid: [0.82, 0.0, 0.03],
+            goal: [0.7, 0.2, 0.1],
+            centroid_in_gripper: [0.02, 0.0, 0.03],
+            spheres: vec![0, 1],
+            sphere_radius: vec![0.05, 0.05],
+            sphere_threshold: vec![0.01, 0.01],
+            corners: vec![[0.05, 0.05, -0.05], [-0.05, 0.0, 0.02]],
+            corner_threshold: vec![0.01, 0.01],
+        }
+    }
+
+    /// Rotation targets `(M, 9)`: rotations about z by 0.1, 0.2, 0.3.
+    fn rot_targets() -> Vec<f64> {
+        (1..=3)
+            .flat_map(|j| {
+                let (s, c) = (0.1 * j as f64).sin_cos();
+                [c, -s, 0., s, c, 0., 0., 0., 1.]
+            })
+            .collect()
+    }
+
+    fn x0() -> Vec<f64> {
+        (0..9).map(|i| 0.15 * ((i + 1) as f64).sin()).collect()
+    }
+
+    #[test]
+    fn cost_and_jacobians_match_central_differences() {
+        let k = TransitionKernel::new(spec()).unwrap();
+        let (m, n, c) = (3, 3, k.n_columns());
+        let rt = rot_targets();
+        let active = vec![true; m * c];
+        let x = x0();
+        let e = k.evaluate(&x, Some(&rt), &active).unwrap();
+        assert_eq!(e.ineq.len(), m * c);
+        assert!(e.ineq.iter().all(|v| v.is_finite()));
+        let h = 1e-6;
+        for i in 0..m * n {
+            let (mut xp, mut xm) = (x.clone(), x.clone());
+            xp[i] += h;
+            xm[i] -= h;
+            let a = k.evaluate(&xp, Some(&rt), &active).unwrap();
+            let b = k.evaluate(&xm, Some(&rt), &active).unwrap();
+            let fd = (a.cost - b.cost) / (2.0 * h);
+            let tol = 1e-5 * (1.0 + e.grad[i].abs());
+            assert!(
+                (fd - e.grad[i]).abs() < tol,
+                "grad[{i}]: {fd} vs {}",
+                e.grad[i]
+            );
+            for r in 0..e.ineq.len() {
+                let fd = (a.ineq[r] - b.ineq[r]) / (2.0 * h);
+                let jac = e.ineq_jac[r * m * n + i];
+                assert!(
+                    (fd - jac).abs() < 1e-5 * (1.0 + jac.abs()),
+                    "ineq {r}, x {i}"
+                );
+            }
+            for r in 0..3 {
+                let fd = (a.eq[r] - b.eq[r]) / (2.0 * h);
+                let jac = e.eq_jac[r * m * n + i];
+                assert!((fd - jac).abs() < 1e-5 * (1.0 + jac.abs()), "eq {r}, x {i}");
+            }
+        }
+        // without the midpoints' kinematics the midpoint column is +inf with a zero row
+        let mut no_mid = active.clone();
+        for j in 0..m {
+            no_mid[j * c + 1] = false;
+        }
+        let e2 = k.evaluate(&x, None, &no_mid).unwrap();
+        assert_eq!(e2.ineq.len(), m * (c - 1));
+        assert!((0..m).all(|j| e2.all_ineq[j * c + 1] == f64::INFINITY));
+    }
+
+    #[test]
+    fn constraint_values_at_the_reference_pose_are_the_closed_form() {
+        let k = TransitionKernel::new(spec()).unwrap();
+        let c = k.n_columns();
+        let v = k.constraint_values(&[0.0; 9]).unwrap();
+        // centroid (0.82, 0, 0.03): camera (0.22, 0, 1.03), slant distance (r - z) / sqrt(2)
+        let sd = (0.22 - 1.03) / 2f64.sqrt();
+        let cone = -(sd + 0.01) / POSITION_SCALE;
+        // spheres at z = 0, 0.2 above the table top; corners at z = -0.05 and 0.02
+        let expect = [
+            cone,
+            cone,
+            (0.2 - 0.05 - 0.01) / POSITION_SCALE,
+            (0.2 - 0.05 - 0.01) / POSITION_SCALE,
+            (0.15 - 0.01) / POSITION_SCALE,
+            (0.22 - 0.01) / POSITION_SCALE,
+        ];
+        assert_eq!(c, expect.len());
+        for j in 0..3 {
+            for (col, e) in expect.iter().enumerate() {
+                let got = v[j * c + col];
+                assert!(
+                    (got - e).abs() < 1e-9,
+                    "waypoint {j} column {col}: {got} vs {e}"
+                );
+            }
+        }
+        let viol = k.violations(&[0.0; 9], 2).unwrap();
+        let goal = ((0.82f64 - 0.7).powi(2) + 0.2f64.powi(2) + (0.03f64 - 0.1).powi(2)).sqrt();
+        assert_eq!(
+            (viol.limits[0], viol.cone[0], viol.table[0]),
+            (0.0, 0.0, 0.0)
+        );
+        assert!((viol.goal[0] - goal).abs() < 1e-12);
+    }
+
+    #[test]
+    fn empty_batches_and_bad_input() {
+        let k = TransitionKernel::new(spec()).unwrap();
+        assert_eq!(k.violations(&[], 3).unwrap(), Violations::default());
+        let e = k.violations(&[0.0; 10], 3).unwrap_err();
+        assert!(e.to_string().contains("`trajectories`"));
+        for (f, name) in [
+            (
+                (|s: &mut TransitionSpec| s.cone_margin = f64::NAN) as fn(&mut TransitionSpec),
+                "`cone_margin`",
+            ),
+            (|s| s.corners[1][2] = f64::INFINITY, "`corners`"),
+            (|s| s.p_t = f64::NAN, "`weights`"),
+            (|s| s.spheres[0] = 2, "`spheres`"),
+        ] {
+            let mut s = spec();
+            f(&mut s);
+            let e = TransitionKernel::new(s).unwrap_err();
+            assert!(e.to_string().contains(name), "{e}");
+        }
+    }
+}
