@@ -461,8 +461,9 @@ fn angular_grid_footprint_is_exact() {
 
 #[test]
 fn face_candidates_give_the_kd_trees_nearest_point() {
-    // points on and off the faces of a sphere mesh, against a set of 97 scattered points and,
-    // for exact ties, against a set with duplicated points
+    // 20 random points on every face of a sphere mesh (ray hits lie on faces, the only queries
+    // the per-face lists answer), against 97 points scattered on and off the surface plus, for
+    // exact ties, 10 duplicates of them
     let (v, f) = sphere_mesh(0.1, 12, 24);
     let mesh = TriMesh::new(&v, &f).unwrap();
     let mut rng = Rng(7);
