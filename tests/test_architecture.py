@@ -89,6 +89,17 @@ def test_the_cycle_finder_finds_a_cycle():
     assert _find_cycle({"a": {"b"}, "b": set()}) is None
 
 
+def test_the_planners_do_not_import_the_simulator():
+    """The planners see the world through recon.interfaces (belief); the simulator, which also
+    holds the truth, is not theirs to import, not even for its geometry classes."""
+    graph = _graph()
+    planning = {m for m in graph if m == "recon.planning" or m.startswith("recon.planning.")}
+    assert "recon.planning.transition" in planning
+    offending = {m: sorted(t for t in graph[m] if t == "recon.sim" or t.startswith("recon.sim."))
+                 for m in planning}
+    assert not any(offending.values()), offending
+
+
 @pytest.mark.parametrize("path", sorted(PACKAGE.rglob("*.py")), ids=lambda p: p.name)
 def test_no_function_is_longer_than_80_lines(path):
     long = [f"{node.name} ({node.end_lineno - node.lineno + 1} lines)"

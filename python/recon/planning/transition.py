@@ -180,7 +180,7 @@ class TransitionModel:
         """``recon._core.TransitionKernel``: :meth:`_evaluate`, :meth:`constraint_values` and
         :meth:`violations_batch` in Rust (one call instead of a few hundred numpy operations),
         when the arm is the identified product-of-exponentials model and the cone and table are
-        :mod:`recon.sim.geometry`'s; otherwise None (numpy, the reference)."""
+        :mod:`recon.geometry`'s; otherwise None (numpy, the reference)."""
         args = self._kernel_args()
         if args is None:
             return None
@@ -191,7 +191,7 @@ class TransitionModel:
     def _kernel_args(self) -> tuple[Any, ...] | None:
         """The arguments of ``recon._core.TransitionKernel`` for this model (flattened
         lists), or None where the kernel does not apply (see :meth:`_make_kernel`)."""
-        from recon.sim.geometry import TableBox, ViewCone
+        from recon.geometry import TableBox, ViewCone
 
         model, cone, table = self.kin.model, self.problem.cone, self.problem.table
         if model is None or type(cone) is not ViewCone or type(table) is not TableBox:
