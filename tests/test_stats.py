@@ -167,5 +167,8 @@ def test_comparison_puts_the_sweeps_side_by_side(tmp_path):
     mixed = write_comparison({"a": sweep(0.1, "realistic", "v1"),
                               "b": sweep(0.1, "realistic", "v2")}, tmp_path).read_text()
     assert "**The runs come from 2 code versions.**" in mixed
+    two_seeds = [r for r in sweep(0.1, "realistic", "v1") if r["seed"] < 2]
+    few = write_comparison({"a": two_seeds}, tmp_path).read_text()
+    assert "| direct | 0 / 0 / 0 (4 too few seeds)" in few  # no verdict below 4 seeds
     with pytest.raises(ValueError, match="`sweeps`: no runs in b"):
         write_comparison({"a": sweep(0.1, "realistic", "v1"), "b": []}, tmp_path)

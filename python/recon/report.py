@@ -377,9 +377,17 @@ def statistics(rows: Sequence[dict[str, Any]], objects: Sequence[str],
             verdicts = [c.verdict for c in comps]
             out.append({"metric": metric, "baseline": base, "comparisons": comps,
                         "wins": verdicts.count("win"), "ties": verdicts.count("tie"),
-                        "losses": verdicts.count("loss"), "n_objects": len(diffs),
+                        "losses": verdicts.count("loss"),
+                        "too_few": verdicts.count("too few"), "n_objects": len(diffs),
                         "wilcoxon_p": wilcoxon_signed_rank(diffs)[1] if diffs else None})
     return out
+
+
+def _win_tie_loss(st: dict[str, Any]) -> str:
+    """"w / t / l", and how many objects got no verdict (fewer than MIN_PAIRS paired seeds),
+    so that a sweep with too few seeds does not read as 0 / 0 / 0."""
+    text = f"{st['wins']} / {st['ties']} / {st['losses']}"
+    return text + (f" ({st['too_few']} too few seeds)" if st.get("too_few") else "")
 
 
 def _statistics_markdown(stats: list[dict[str, Any]], objects: Sequence[str]) -> str:
@@ -405,7 +413,7 @@ def _statistics_markdown(stats: list[dict[str, Any]], objects: Sequence[str]) ->
             lines.append(f"| {obj} | " + " | ".join(
                 _ci(st["comparisons"][i], digits) for st in group) + " |")
         lines.append("| **win / tie / loss** | " + " | ".join(
-            f"{st['wins']} / {st['ties']} / {st['losses']}" for st in group) + " |")
+            _win_tie_loss(st) for st in group) + " |")
         lines.append("| **Wilcoxon p (objects)** | " + " | ".join(
             "n/a" if st["wilcoxon_p"] is None else f"{st['wilcoxon_p']:.3g} "
             f"(n={st['n_objects']})" for st in group) + " |")
@@ -568,8 +576,7 @@ def write_comparison(sweeps: Mapping[str, Sequence[dict[str, Any]]], out_dir: st
             for n in names:
                 st = stats[n].get((metric, base))
                 p = None if st is None else st["wilcoxon_p"]
-                cells.append("n/a" if st is None else
-                             f"{st['wins']} / {st['ties']} / {st['losses']}"
+                cells.append("n/a" if st is None else _win_tie_loss(st)
                              + ("" if p is None else f", p = {p:.3g}"))
             md.append(f"| {base} | " + " | ".join(cells) + " |")
         md.append("")
