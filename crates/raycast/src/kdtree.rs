@@ -11,22 +11,29 @@ pub struct KdTree {
     axis: Vec<u8>,
 }
 
+/// The rows of `points` `(k, 3)` row-major, for a point index over u32 ids. Errors name
+/// `points`: empty, not `(k, 3)`, more than 2^32, NaN or inf.
+pub(crate) fn point_rows(points: &[f64]) -> Result<Vec<Vec3>> {
+    if points.is_empty() || !points.len().is_multiple_of(3) {
+        return Err(RaycastError::invalid(
+            "points",
+            "must be a non-empty (k, 3) array",
+        ));
+    }
+    if points.len() / 3 > u32::MAX as usize {
+        return Err(RaycastError::invalid("points", "more than 2^32 points"));
+    }
+    let pts: Vec<Vec3> = points.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    if pts.iter().any(|p| !is_finite3(*p)) {
+        return Err(RaycastError::invalid("points", "contains NaN or inf"));
+    }
+    Ok(pts)
+}
+
 impl KdTree {
     /// Build over `points` `(k, 3)` row-major. Errors name `points`.
     pub fn new(points: &[f64]) -> Result<Self> {
-        if points.is_empty() || !points.len().is_multiple_of(3) {
-            return Err(RaycastError::invalid(
-                "points",
-                "must be a non-empty (k, 3) array",
-            ));
-        }
-        if points.len() / 3 > u32::MAX as usize {
-            return Err(RaycastError::invalid("points", "more than 2^32 points"));
-        }
-        let pts: Vec<Vec3> = points.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-        if pts.iter().any(|p| !is_finite3(*p)) {
-            return Err(RaycastError::invalid("points", "contains NaN or inf"));
-        }
+        let pts = point_rows(points)?;
         let n = pts.len();
         let mut t = KdTree {
             idx: (0..n as u32).collect(),

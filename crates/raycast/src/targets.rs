@@ -5,8 +5,9 @@
 use rayon::prelude::*;
 
 use crate::bvh::Tri;
-use crate::error::{RaycastError, Result};
-use crate::geom::{dot, is_finite3, sub, Vec3};
+use crate::error::Result;
+use crate::geom::{dot, sub, Vec3};
+use crate::kdtree::point_rows;
 use crate::mesh::TriMesh;
 
 /// Per face of one mesh, the indices (ascending) of the points of a set that can be nearest to
@@ -61,19 +62,7 @@ impl FaceCandidates {
     /// Shortlists of `points` `(k, 3)` row-major for every face of `mesh`. Errors name `points`
     /// (empty, not `(k, 3)`, non-finite, more than 2^32).
     pub fn new(mesh: &TriMesh, points: &[f64]) -> Result<Self> {
-        if points.is_empty() || !points.len().is_multiple_of(3) {
-            return Err(RaycastError::invalid(
-                "points",
-                "must be a non-empty (k, 3) array",
-            ));
-        }
-        if points.len() / 3 > u32::MAX as usize {
-            return Err(RaycastError::invalid("points", "more than 2^32 points"));
-        }
-        let pts: Vec<Vec3> = points.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-        if pts.iter().any(|p| !is_finite3(*p)) {
-            return Err(RaycastError::invalid("points", "contains NaN or inf"));
-        }
+        let pts = point_rows(points)?;
         let v = mesh.vertices();
         let lists: Vec<Vec<u32>> = mesh
             .faces()
